@@ -1,0 +1,226 @@
+"""NavigationAgent: the episode loop. start → landmarks + retrieval; step → decision into the map;
+evaluate and reflect → metrics and a new experience."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+
+from pydantic import BaseModel
+
+from app.core.corrector import ExperienceCorrector
+from app.core.decision import Decision
+from app.core.episode import (
+    AgentConfig,
+    CandidateRecord,
+    EpisodeState,
+    Feedback,
+    RetrievedExperience,
+    StepRecord,
+)
+from app.core.experience import Experience
+from app.core.landmarks import LandmarkMatcher
+from app.core.metrics import OutcomeEvaluator
+from app.core.navgraph import NavigationGraph
+from app.core.observation import Observation
+from app.core.perception import candidate_lines
+from app.core.policy import DecisionContext, Policy
+from app.core.retrieval import ExperienceRetriever
+from app.core.scene import SceneDescriber
+from app.core.topological_map import VerbalTopologicalMap
+
+
+class EpisodeStopped(Exception):
+    """A step was sent for an episode that has already stopped."""
+
+
+class StepOutOfOrder(ValueError):
+    """A step index that is not the next one."""
+
+
+class InvalidDecision(ValueError):
+    """A policy chose an action that names no listed candidate."""
+
+
+class StepTiming(BaseModel):
+    total_ms: float
+    llm_ms: float
+    retrieval_ms: float
+
+
+class StepResult(BaseModel):
+    decision: Decision
+    done: bool
+    state: EpisodeState
+    timing: StepTiming
+
+
+class NavigationAgent:
+    """Runs SE-VLN episodes against a retriever, a set of policies and a corrector."""
+
+    def __init__(
+        self,
+        *,
+        retriever: ExperienceRetriever,
+        policies: Mapping[str, Policy],
+        landmarks: LandmarkMatcher | None = None,
+        corrector: ExperienceCorrector | None = None,
+        describer: SceneDescriber | None = None,
+        landmark_llm: object | None = None,
+    ) -> None:
+        self.retriever = retriever
+        self.policies = dict(policies)
+        self.landmarks = landmarks or LandmarkMatcher()
+        self.corrector = corrector or ExperienceCorrector()
+        self.describer = describer or SceneDescriber()
+        self.landmark_llm = landmark_llm
+
+    async def extract_landmarks(self, instruction: str) -> list[str]:
+        """L = F(I): the LLM extractor when configured (constrained to V_landmark), else the matcher."""
+        if self.landmark_llm is not None:
+            found = await self.landmark_llm.extract(instruction)  # type: ignore[attr-defined]
+            if found:
+                return list(found)
+        return self.landmarks.extract(instruction)
+
+    async def start(self, instruction: str, config: AgentConfig | None = None) -> EpisodeState:
+        """Begin an episode: extract landmarks, retrieve N experiences (zero-shot if the index fails)."""
+        config = config or AgentConfig()
+        if not instruction.strip():
+            raise ValueError("the instruction is empty")
+        if config.policy not in self.policies:
+            raise ValueError(f"policy '{config.policy}' is not available on this server")
+        landmarks = await self.extract_landmarks(instruction)
+        t0 = time.perf_counter()
+        note = None
+        try:
+            hits = await self.retriever.retrieve(landmarks, instruction, config.shots)
+        except Exception as exc:  # noqa: BLE001 - any index failure degrades to zero-shot, and says so
+            hits = []
+            note = f"experience retrieval failed ({type(exc).__name__}: {exc}); running zero-shot"
+        retrieval_ms = (time.perf_counter() - t0) * 1000.0
+        return EpisodeState(
+            instruction=instruction,
+            config=config,
+            landmarks=landmarks,
+            experiences=[RetrievedExperience(experience=e, similarity=s) for e, s in hits],
+            map=VerbalTopologicalMap().to_json(),
+            retrieval_ms=retrieval_ms,
+            retrieval_note=note,
+        )
+
+    async def step(
+        self, state: EpisodeState, observation: Observation, step_index: int | None = None
+    ) -> StepResult:
+        """Decide one step; the state passed in is not modified (a new one is returned)."""
+        t0 = time.perf_counter()
+        if state.status != "active":
+            raise EpisodeStopped("the episode has stopped; no further steps are accepted")
+        expected = len(state.steps)
+        if step_index is not None and step_index != expected:
+            raise StepOutOfOrder(f"step_index {step_index} is not the next step ({expected})")
+        state = state.model_copy(deep=True)
+        vmap = VerbalTopologicalMap.from_json(state.map)
+        description = await self.describer.describe(observation)
+        vmap.observe(observation, description)
+        ctx = DecisionContext(
+            step_index=expected,
+            instruction=state.instruction,
+            landmarks=state.landmarks,
+            observation=observation,
+            map=vmap,
+            experiences=[(r.experience, r.similarity) for r in state.experiences],
+            cot=state.config.cot,
+            max_steps=state.config.max_steps,
+            policy_state=state.policy_state,
+        )
+        decision = await self.policies[state.config.policy].decide(ctx)
+        if (
+            decision.action.type == "move"
+            and observation.candidate(str(decision.action.viewpoint_id)) is None
+        ):
+            raise InvalidDecision(
+                f"the policy chose {decision.action.viewpoint_id}, which is not a listed candidate"
+            )
+        vmap.record(decision)
+        lines = candidate_lines(observation)
+        state.steps.append(
+            StepRecord(
+                step_index=expected,
+                viewpoint_id=observation.viewpoint_id,
+                description=description,
+                candidates=[
+                    CandidateRecord(viewpoint_id=ln.viewpoint_id, direction=ln.direction, text=ln.text)
+                    for ln in lines
+                ],
+                decision=decision,
+            )
+        )
+        state.map = vmap.to_json()
+        state.policy_state = ctx.policy_state
+        done = decision.action.type == "stop" or expected + 1 >= state.config.max_steps
+        if done:
+            state.status = "stopped"
+        timing = StepTiming(
+            total_ms=(time.perf_counter() - t0) * 1000.0,
+            llm_ms=decision.llm_ms,
+            retrieval_ms=state.retrieval_ms if expected == 0 else 0.0,
+        )
+        return StepResult(decision=decision, done=done, state=state, timing=timing)
+
+    @staticmethod
+    def evaluate(state: EpisodeState, graph: NavigationGraph, reference_path: list[str]) -> dict[str, float]:
+        """Metrics of the trajectory against the reference path on the environment graph."""
+        return OutcomeEvaluator(graph).evaluate(state.trajectory(), reference_path).as_dict()
+
+    async def reflect(
+        self,
+        state: EpisodeState,
+        *,
+        session_id: str,
+        environment_id: str | None = None,
+        graph: NavigationGraph | None = None,
+        reference_path: list[str] | None = None,
+        metrics: Mapping[str, float] | None = None,
+        feedback: Feedback | None = None,
+    ) -> Experience | None:
+        """The reflection module: evaluate, find the first wrong decision, return the new experience."""
+        if not state.config.reflection or not state.steps:
+            return None
+        if graph is not None and reference_path:
+            metrics = metrics or self.evaluate(state, graph, reference_path)
+        use_llm = self.corrector.llm is not None and state.config.policy == "llm"
+        if use_llm:
+            exp = await self.corrector.with_llm(
+                state,
+                metrics=metrics,
+                feedback=feedback,
+                session_id=session_id,
+                environment_id=environment_id,
+            )
+            if exp is not None:
+                return exp
+        if graph is not None and reference_path:
+            return self.corrector.from_ground_truth(
+                state,
+                graph=graph,
+                reference_path=reference_path,
+                metrics=metrics,
+                session_id=session_id,
+                environment_id=environment_id,
+            )
+        if feedback is not None:
+            return self.corrector.from_feedback(
+                state, feedback=feedback, session_id=session_id, environment_id=environment_id
+            )
+        if metrics:
+            return self.corrector.build_experience(
+                state,
+                session_id=session_id,
+                environment_id=environment_id,
+                revised=None,
+                outcome=metrics,
+                method="metrics_only",
+            )
+        return None
+

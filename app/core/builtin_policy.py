@@ -1,0 +1,273 @@
+"""The built-in policy: offline, deterministic, no LLM; it explains each choice and uses retrieved experience.
+
+Each candidate is scored by SBERT similarity between the current sub-instruction and what the robot sees in
+that direction, by agreement of direction words with the candidate's relative heading and elevation, by
+novelty, and by votes of retrieved corrected decisions that resemble the current situation. Progress through
+the sub-instructions follows landmarks seen and the step count; the agent stops when the final target is in
+view within the usual path length, or when the length budget is spent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.core.decision import Action, Decision
+from app.core.experience import Experience
+from app.core.instruction import SubInstruction, split_instruction
+from app.core.perception import CandidateLine, candidate_lines
+from app.core.policy import DecisionContext
+from app.core.ports import Embedder
+
+
+@dataclass(frozen=True)
+class BuiltinParams:
+    """Weights and thresholds; tuned on R2R train/val_seen only (see bench/tune_builtin.py)."""
+
+    w_text: float = 1.0
+    w_next: float = 0.35
+    w_turn: float = 0.45
+    w_forward: float = 0.25
+    w_vertical: float = 0.5
+    w_revisit: float = 1.2
+    w_experience: float = 0.6
+    min_moves: int = 3
+    expected_moves: int = 5
+    max_moves: int = 6
+    stop_similarity: float = 0.45
+    advance_similarity: float = 0.5
+    scene_match: float = 0.75
+
+
+@dataclass
+class _Scored:
+    line: CandidateLine
+    score: float
+    parts: dict[str, float] = field(default_factory=dict)
+
+
+class BuiltinPolicy:
+    """A Policy that needs only an embedder (all-MiniLM-L6-v2 by default)."""
+
+    name = "builtin"
+
+    def __init__(self, embedder: Embedder, params: BuiltinParams | None = None) -> None:
+        self.embedder = embedder
+        self.params = params or BuiltinParams()
+
+    async def decide(self, ctx: DecisionContext) -> Decision:
+        return await asyncio.to_thread(self.decide_sync, ctx)
+
+    # ---------------------------------------------------------------------------------------------------
+    def decide_sync(self, ctx: DecisionContext) -> Decision:
+        p = self.params
+        obs = ctx.observation
+        subs = split_instruction(ctx.instruction)
+        state = ctx.policy_state
+        moves = sum(1 for d in ctx.map.decisions if d.action.type == "move")
+        idx = min(int(state.get("sub_index", 0)), len(subs) - 1)
+        started = int(state.get("sub_started", 0))
+        lines = [ln for ln in candidate_lines(obs)]
+        here_texts = self._here_texts(ctx)
+
+        texts = [s.target_text for s in subs] + here_texts + [ln.text or ln.direction for ln in lines]
+        vecs = self.embedder.embed(texts)
+        sub_vecs = vecs[: len(subs)]
+        here_vecs = vecs[len(subs) : len(subs) + len(here_texts)]
+        cand_vecs = vecs[len(subs) + len(here_texts) :]
+        here_sim = (sub_vecs @ here_vecs.T).max(axis=1) if len(here_texts) else np.zeros(len(subs))
+
+        advanced = False
+        if (
+            idx < len(subs) - 1
+            and moves > started
+            and (here_sim[idx] >= p.advance_similarity or moves - started >= self._budget(len(subs), idx))
+        ):
+            idx += 1
+            started = moves
+            advanced = True
+        sub = subs[idx]
+        first_of_sub = moves == started
+
+        experience_notes: list[str] = []
+        stop_bias = self._experience_stop_bias(ctx, here_vecs, experience_notes)
+        final_sim = float(here_sim[-1])
+        stop_reason = self._stop_reason(moves, idx, len(subs), final_sim + stop_bias, lines, ctx)
+
+        scored = [
+            self._score(ctx, ln, cand_vecs[i], sub_vecs, idx, sub, first_of_sub) for i, ln in enumerate(lines)
+        ]
+        self._experience_votes(ctx, scored, cand_vecs, here_vecs, experience_notes)
+        scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
+
+        state["sub_index"] = idx
+        state["sub_started"] = started
+        plan = self._planning(subs, idx, moves)
+        if stop_reason or not scored:
+            reason = stop_reason or "no navigable candidate is listed"
+            thinking = (
+                f"I have made {moves} moves and I am on '{sub.text}'. {reason}. "
+                f"The final target '{subs[-1].target_text}' matches this place with similarity {final_sim:.2f}."
+            )
+            if experience_notes:
+                thinking += " " + " ".join(experience_notes)
+            return Decision(
+                step_index=ctx.step_index,
+                viewpoint_id=obs.viewpoint_id,
+                thinking=thinking,
+                planning=plan + " I stop here.",
+                action=Action.stop(),
+            )
+
+        best = scored[0]
+        runner = scored[1] if len(scored) > 1 else None
+        why = ", ".join(f"{k} {v:+.2f}" for k, v in best.parts.items() if abs(v) >= 0.01)
+        thinking = (
+            f"{'I reached the landmark of the previous step, so now' if advanced else 'Now'} I follow "
+            f"'{sub.text}'. The best option is {best.line.render() or best.line.direction} "
+            f"(score {best.score:.2f}: {why})"
+        )
+        if runner is not None:
+            thinking += f"; the runner-up was {runner.line.direction} ({runner.score:.2f})"
+        thinking += "."
+        if experience_notes:
+            thinking += " " + " ".join(experience_notes)
+        return Decision(
+            step_index=ctx.step_index,
+            viewpoint_id=obs.viewpoint_id,
+            thinking=thinking,
+            planning=plan + f" Next I move {best.line.direction} toward '{best.line.text[:80]}'.",
+            action=Action.move(best.line.viewpoint_id),
+        )
+
+    # ---------------------------------------------------------------------------------------------------
+    def _budget(self, n_subs: int, idx: int) -> int:
+        """Moves we expect to spend on one sub-instruction before moving on without seeing its landmark."""
+        return max(1, math.ceil(self.params.expected_moves / n_subs))
+
+    @staticmethod
+    def _here_texts(ctx: DecisionContext) -> list[str]:
+        obs = ctx.observation
+        texts = [v.text for v in obs.views if v.text]
+        if obs.description:
+            texts.append(obs.description)
+        if obs.objects:
+            texts.append(", ".join(dict.fromkeys(o.name for o in obs.objects)))
+        return texts
+
+    def _stop_reason(
+        self,
+        moves: int,
+        idx: int,
+        n_subs: int,
+        final_sim: float,
+        lines: list[CandidateLine],
+        ctx: DecisionContext,
+    ) -> str | None:
+        p = self.params
+        if ctx.step_index >= ctx.max_steps - 1:
+            return f"This is my last allowed step ({ctx.max_steps})"
+        if moves >= p.max_moves:
+            return f"I have walked {moves} moves, the usual length of such a route"
+        if moves >= p.min_moves and idx >= n_subs - 1 and final_sim >= p.stop_similarity:
+            return "I am on the last part of the instruction and its target is in view"
+        if not lines:
+            return "There is nowhere to go from here"
+        return None
+
+    def _score(
+        self,
+        ctx: DecisionContext,
+        line: CandidateLine,
+        vec: np.ndarray,
+        sub_vecs: np.ndarray,
+        idx: int,
+        sub: SubInstruction,
+        first_of_sub: bool,
+    ) -> _Scored:
+        p = self.params
+        parts: dict[str, float] = {}
+        parts["text"] = p.w_text * float(sub_vecs[idx] @ vec)
+        if idx + 1 < len(sub_vecs):
+            parts["next"] = p.w_next * float(sub_vecs[idx + 1] @ vec)
+        rel = math.degrees(line.relative_heading)
+        if first_of_sub and sub.turn is not None:
+            diff = abs((rel - sub.turn + 180.0) % 360.0 - 180.0)
+            parts["turn"] = p.w_turn * math.cos(math.radians(diff))
+        elif ctx.step_index > 0:
+            parts["forward"] = p.w_forward * math.cos(math.radians(rel))
+        if sub.vertical is not None:
+            moved = line.vertical
+            parts["stairs"] = p.w_vertical * (1.0 if moved == sub.vertical else -0.5 if moved else -0.2)
+        visits = ctx.map.visits(line.viewpoint_id)
+        if visits:
+            parts["revisit"] = -p.w_revisit * visits
+        return _Scored(line, sum(parts.values()), parts)
+
+    def _relevant(self, ctx: DecisionContext, here_vecs: np.ndarray) -> list[tuple[Experience, float, float]]:
+        """Retrieved experiences with a revised decision whose scene resembles this place."""
+        out: list[tuple[Experience, float, float]] = []
+        for exp, sim in ctx.experiences:
+            rev = exp.revised
+            if rev is None or not len(here_vecs):
+                continue
+            scene = next((s.description for s in exp.scenes if s.step_index == rev.step_index), "")
+            if not scene:
+                continue
+            scene_vec = self.embedder.embed([scene])[0]
+            match = float((here_vecs @ scene_vec).max())
+            if match >= self.params.scene_match:
+                out.append((exp, sim, match))
+        return out
+
+    def _experience_votes(
+        self,
+        ctx: DecisionContext,
+        scored: list[_Scored],
+        cand_vecs: np.ndarray,
+        here_vecs: np.ndarray,
+        notes: list[str],
+    ) -> None:
+        for exp, sim, match in self._relevant(ctx, here_vecs):
+            rev = exp.revised
+            assert rev is not None
+            if rev.action.type != "move" or not rev.correct_text:
+                continue
+            good, bad = self.embedder.embed([rev.correct_text, rev.wrong_text or rev.correct_text])
+            weight = self.params.w_experience * sim * match
+            for s, vec in zip(scored, cand_vecs, strict=True):
+                vote = float(vec @ good) - (float(vec @ bad) if rev.wrong_text else 0.0)
+                if rev.correct_direction and rev.correct_direction == s.line.direction:
+                    vote += 0.3
+                s.parts["experience"] = s.parts.get("experience", 0.0) + weight * vote
+                s.score += weight * vote
+            notes.append(
+                f"A past episode in a similar place (scene match {match:.2f}) was corrected toward "
+                f"'{rev.correct_text[:60]}', so I favour options like it."
+            )
+
+    def _experience_stop_bias(self, ctx: DecisionContext, here_vecs: np.ndarray, notes: list[str]) -> float:
+        """Corrections in similar places that say 'stop here' raise the urge to stop; 'go on' lowers it."""
+        bias = 0.0
+        for exp, sim, match in self._relevant(ctx, here_vecs):
+            rev = exp.revised
+            assert rev is not None
+            original = next((d for d in exp.decisions if d.step_index == rev.step_index), None)
+            if rev.action.type == "stop" and original is not None and original.action.type == "move":
+                bias += 0.2 * sim * match
+                notes.append(
+                    f"A similar past episode should have stopped at a place like this ({match:.2f})."
+                )
+            elif rev.action.type == "move" and original is not None and original.action.type == "stop":
+                bias -= 0.2 * sim * match
+                notes.append(f"A similar past episode stopped too early at a place like this ({match:.2f}).")
+        return bias
+
+    @staticmethod
+    def _planning(subs: list[SubInstruction], idx: int, moves: int) -> str:
+        done = "; ".join(s.text for s in subs[:idx]) or "nothing yet"
+        todo = "; ".join(s.text for s in subs[idx + 1 :]) or "nothing after it"
+        return f"Done: {done}. Current ({moves} moves so far): {subs[idx].text}. Then: {todo}."

@@ -1,0 +1,72 @@
+"""The serialisable state of one episode, so the API can store it in SQL between steps."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from app.core.decision import Decision
+from app.core.experience import Experience
+
+
+class AgentConfig(BaseModel):
+    """Per-session switches (contract: `config`)."""
+
+    policy: Literal["builtin", "llm"] = "builtin"
+    shots: int = Field(default=2, ge=0, le=10)
+    cot: bool = True
+    reflection: bool = True
+    max_steps: int = Field(default=15, ge=1, le=100)
+
+
+class Feedback(BaseModel):
+    """A person's verdict on an episode, when there is no ground truth."""
+
+    success: bool | None = None
+    comment: str | None = Field(default=None, max_length=2000)
+
+
+class RetrievedExperience(BaseModel):
+    experience: Experience
+    similarity: float
+
+
+class CandidateRecord(BaseModel):
+    """A candidate as it was offered at a step (for reflection)."""
+
+    viewpoint_id: str
+    direction: str
+    text: str
+
+
+class StepRecord(BaseModel):
+    """What the agent saw and chose at one step."""
+
+    step_index: int
+    viewpoint_id: str
+    description: str
+    candidates: list[CandidateRecord]
+    decision: Decision
+
+
+class EpisodeState(BaseModel):
+    """Everything the agent needs to continue, evaluate and reflect on an episode."""
+
+    instruction: str
+    config: AgentConfig = Field(default_factory=AgentConfig)
+    landmarks: list[str] = Field(default_factory=list)
+    experiences: list[RetrievedExperience] = Field(default_factory=list)
+    map: dict[str, Any] = Field(default_factory=dict)
+    steps: list[StepRecord] = Field(default_factory=list)
+    policy_state: dict[str, Any] = Field(default_factory=dict)
+    status: Literal["active", "stopped"] = "active"
+    retrieval_ms: float = 0.0
+    retrieval_note: str | None = None
+
+    def trajectory(self) -> list[str]:
+        """Viewpoints visited in order, including the final one reached by the last move."""
+        traj = [s.viewpoint_id for s in self.steps]
+        if self.steps and self.steps[-1].decision.action.type == "move":
+            traj.append(str(self.steps[-1].decision.action.viewpoint_id))
+        return traj

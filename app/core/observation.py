@@ -1,0 +1,84 @@
+"""What a robot reports at one step (contract v1): absolute angles in radians, distances in metres."""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+MAX_TEXT = 4000
+
+
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError("must be a finite number (NaN and infinity are not angles or distances)")
+    return value
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="ignore")
+
+
+class View(_Frozen):
+    """One captioned view of the panorama, at an absolute heading and elevation."""
+
+    heading: float
+    elevation: float = 0.0
+    text: str | None = Field(default=None, max_length=MAX_TEXT)
+    image: str | None = None
+
+    _check = field_validator("heading", "elevation")(_finite)
+
+
+class SeenObject(_Frozen):
+    """An object the robot detected near its viewpoint."""
+
+    name: str = Field(min_length=1, max_length=200)
+    heading: float | None = None
+    distance: float | None = None
+
+    @field_validator("heading", "distance")
+    @classmethod
+    def _finite_opt(cls, value: float | None) -> float | None:
+        return None if value is None else _finite(value)
+
+
+class Candidate(_Frozen):
+    """A navigable neighbour viewpoint the agent may move to."""
+
+    viewpoint_id: str = Field(min_length=1, max_length=200)
+    heading: float
+    elevation: float = 0.0
+    distance: float | None = None
+    text: str | None = Field(default=None, max_length=MAX_TEXT)
+    image: str | None = None
+    position: tuple[float, float, float] | None = None
+
+    _check = field_validator("heading", "elevation")(_finite)
+
+    @field_validator("distance")
+    @classmethod
+    def _finite_dist(cls, value: float | None) -> float | None:
+        return None if value is None else _finite(value)
+
+
+class Observation(_Frozen):
+    """Everything the agent perceives at one viewpoint."""
+
+    viewpoint_id: str = Field(min_length=1, max_length=200)
+    heading: float = 0.0
+    elevation: float = 0.0
+    position: tuple[float, float, float] | None = None
+    description: str | None = Field(default=None, max_length=MAX_TEXT)
+    views: list[View] = Field(default_factory=list, max_length=72)
+    objects: list[SeenObject] = Field(default_factory=list, max_length=500)
+    candidates: list[Candidate] = Field(default_factory=list, max_length=64)
+
+    _check = field_validator("heading", "elevation")(_finite)
+
+    def candidate(self, viewpoint_id: str) -> Candidate | None:
+        """The candidate with this id, if listed."""
+        for cand in self.candidates:
+            if cand.viewpoint_id == viewpoint_id:
+                return cand
+        return None

@@ -1,0 +1,36 @@
+"""The decision-making interface shared by the built-in policy and the LLM decider."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+from app.core.decision import Decision
+from app.core.experience import Experience
+from app.core.observation import Observation
+from app.core.topological_map import VerbalTopologicalMap
+
+
+@dataclass
+class DecisionContext:
+    """Everything a policy may read to decide step `step_index` (the map already holds this observation)."""
+
+    step_index: int
+    instruction: str
+    landmarks: list[str]
+    observation: Observation
+    map: VerbalTopologicalMap
+    experiences: list[tuple[Experience, float]]
+    cot: bool = True
+    max_steps: int = 15
+    # JSON-serialisable state the policy keeps between steps (persisted by the caller).
+    policy_state: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Chooses <T, P, A> for one step."""
+
+    name: str
+
+    async def decide(self, ctx: DecisionContext) -> Decision: ...
