@@ -1,0 +1,320 @@
+"""MultiStepDecider, PromptGenerator, the tolerant parser and the LLM landmark extractor, with a scripted LLM."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from typing import Any
+
+import pytest
+
+from app.core.decider import (
+    LLMLandmarkExtractor,
+    MultiStepDecider,
+    parse_json_object,
+    resolve_action,
+)
+from app.core.decision import Action, Decision
+from app.core.experience import DecisionRecord, Experience, RevisedDecision
+from app.core.landmarks import LandmarkMatcher
+from app.core.observation import Candidate, Observation, View
+from app.core.perception import scene_description
+from app.core.policy import DecisionContext, Policy
+from app.core.ports import ChatMessage, ChatModel, LLMError, LLMTimeout
+from app.core.prompting import PromptGenerator, option_letters, prompt_size
+from app.core.topological_map import VerbalTopologicalMap
+
+
+class ScriptedLLM:
+    """Stands for a hosted LLM: answers from a script (text, or an exception to raise) and records each call."""
+
+    def __init__(self, script: Sequence[str | Exception], *, model: str = "scripted", vision: bool = False) -> None:
+        self.model = model
+        self.supports_vision = vision
+        self.script = list(script)
+        self.calls: list[dict[str, Any]] = []
+
+    async def complete(
+        self,
+        messages: Sequence[ChatMessage],
+        *,
+        json_schema: dict[str, Any] | None = None,
+        max_tokens: int = 512,
+        temperature: float = 0.0,
+    ) -> str:
+        self.calls.append({"messages": list(messages), "schema": json_schema, "max_tokens": max_tokens})
+        item = self.script.pop(0)
+        if isinstance(item, Exception):
+            raise item
+        return item
+
+
+def _context(*, cot: bool = True, step_index: int = 0, visited_vp2: bool = False) -> DecisionContext:
+    vmap = VerbalTopologicalMap()
+    if visited_vp2:
+        first = Observation(viewpoint_id="vp2", heading=0.0, description="a narrow landing",
+                            candidates=[Candidate(viewpoint_id="vp0", heading=3.1, distance=2.0)])
+        vmap.observe(first, scene_description(first))
+    obs = Observation(
+        viewpoint_id="vp0",
+        heading=0.0,
+        description="a hallway with an arched door",
+        views=[View(heading=0.4, text="a bathroom with a tub")],
+        candidates=[
+            Candidate(viewpoint_id="vp1", heading=0.03, distance=3.2, text="a doorway to the kitchen"),
+            Candidate(viewpoint_id="vp2", heading=-1.6, elevation=0.3, distance=0.8, text="a staircase going up"),
+            Candidate(viewpoint_id="vp3", heading=3.0, distance=1.5, text="a sofa in a living room"),
+        ],
+    )
+    vmap.observe(obs, scene_description(obs))
+    exp = Experience(
+        id="exp_1",
+        landmarks=["kitchen", "refrigerator"],
+        instruction="Go to the kitchen and stop by the fridge.",
+        decisions=[DecisionRecord(step_index=1, viewpoint_id="x1", thinking="t", planning="p",
+                                  action=Action.stop())],
+        revised=RevisedDecision(step_index=1, thinking="The fridge was not in view yet.",
+                                planning="Walk further into the kitchen.", action=Action.move("x2"),
+                                reason="it stopped at the kitchen door"),
+    )
+    return DecisionContext(
+        step_index=step_index,
+        instruction="Walk into the kitchen and stop next to the refrigerator.",
+        landmarks=["kitchen", "refrigerator"],
+        observation=obs,
+        map=vmap,
+        experiences=[(exp, 0.83)],
+        cot=cot,
+        max_steps=15,
+    )
+
+
+def _decider(llm: ScriptedLLM, **kw: Any) -> MultiStepDecider:
+    return MultiStepDecider(llm, PromptGenerator(), **kw)
+
+
+GOOD = json.dumps({"thinking": "The doorway ahead leads to the kitchen.", "planning": "Enter the kitchen.",
+                   "action": "B"})
+
+
+# -- the prompt -----------------------------------------------------------------------------------------------
+def test_prompt_holds_map_experience_options_and_budget() -> None:
+    ctx = _context(visited_vp2=True)
+    messages = PromptGenerator().build(ctx)
+    assert [m.role for m in messages] == ["system", "user"]
+    system, user = messages[0].text, messages[1].text
+    assert '"thinking"' in system and '"planning"' in system
+    assert "Instruction: Walk into the kitchen and stop next to the refrigerator." in user
+    assert ctx.map.encode() in user
+    assert "Trajectory: Place 0 -> Place 1" in user
+    assert "Go to the kitchen and stop by the fridge." in user
+    assert "it stopped at the kitchen door" in user and "Similarity to the current task: 0.83" in user
+    assert "A. stop" in user
+    assert "B. go front 2°, 3.2 m: a doorway to the kitchen [Place 2]" in user
+    assert "C. go left 92°, up, 0.8 m: a staircase going up [Place 0, visited before]" in user
+    assert "D. go behind 172°, 1.5 m: a sofa in a living room [Place 3]" in user
+    assert "step 1 of at most 15; 14 more steps after this one" in user
+    assert '"action" must be one of: A, B, C, D.' in user
+    assert option_letters(ctx) == {"A": None, "B": "vp1", "C": "vp2", "D": "vp3"}
+    chars, tokens = prompt_size(messages)
+    assert chars == len(system) + len(user) and tokens == -(-chars // 4)
+
+
+def test_prompt_without_experience_and_on_last_step() -> None:
+    ctx = _context(step_index=14)
+    ctx.experiences = []
+    user = PromptGenerator().build(ctx)[1].text
+    assert "no similar earlier task is stored yet" in user
+    assert "it is the last one" in user
+
+
+def test_prompt_attaches_images_with_labels() -> None:
+    ctx = _context()
+    obs = ctx.observation
+    cands = [obs.candidates[0].model_copy(update={"image": "iVBORw0KGgoAAA"}), *obs.candidates[1:]]
+    ctx.observation = obs.model_copy(update={"candidates": cands, "views": [View(heading=0.0, image="/9j/4AAQ")]})
+    with_images = PromptGenerator().build(ctx)[1]
+    assert [p.data for p in with_images.images] == ["/9j/4AAQ", "iVBORw0KGgoAAA"]
+    assert "image 1 = the view to the front; image 2 = option B" in with_images.text
+    without = PromptGenerator().build(ctx, images=False)[1]
+    assert without.images == [] and "Images attached" not in without.text
+
+
+# -- decisions --------------------------------------------------------------------------------------------------
+async def test_clean_json_decision() -> None:
+    llm = ScriptedLLM([GOOD])
+    decider = _decider(llm)
+    assert isinstance(decider, Policy) and decider.name == "llm" and isinstance(llm, ChatModel)
+    decision = await decider.decide(_context())
+    assert isinstance(decision, Decision)
+    assert decision.action == Action.move("vp1") and not decision.fallback
+    assert decision.thinking == "The doorway ahead leads to the kitchen."
+    assert decision.planning == "Enter the kitchen."
+    assert decision.step_index == 0 and decision.viewpoint_id == "vp0" and decision.llm_ms >= 0.0
+    schema = llm.calls[0]["schema"]
+    assert schema["properties"]["action"]["enum"] == ["A", "B", "C", "D"]
+    assert llm.calls[0]["max_tokens"] == 400
+
+
+async def test_fenced_json_with_prose_around() -> None:
+    text = "Sure! Here is my decision:\n```json\n{'thinking': 'Stairs on the left.', 'planning': 'Go up.',"
+    text += " 'action': 'C',}\n```\nHope this helps."
+    decision = await _decider(ScriptedLLM([text])).decide(_context())
+    assert decision.action == Action.move("vp2") and not decision.fallback
+    assert decision.thinking == "Stairs on the left."
+
+
+@pytest.mark.parametrize(
+    ("answer", "expected"),
+    [("D", Action.move("vp3")), ("vp3", Action.move("vp3")), ("VP1", Action.move("vp1")),
+     ("stop", Action.stop()), ("STOP", Action.stop()), ("A", Action.stop()), ("B. go front", Action.move("vp1")),
+     ("Option C", Action.move("vp2"))],
+)
+async def test_letter_viewpoint_and_stop_answers(answer: str, expected: Action) -> None:
+    text = json.dumps({"thinking": "t", "planning": "p", "action": answer})
+    decision = await _decider(ScriptedLLM([text])).decide(_context())
+    assert decision.action == expected and not decision.fallback
+
+
+async def test_malformed_then_repaired() -> None:
+    llm = ScriptedLLM(['{"thinking": "go", "planning": "p", "action": "Z"}', GOOD])
+    decision = await _decider(llm).decide(_context())
+    assert decision.action == Action.move("vp1") and not decision.fallback
+    assert len(llm.calls) == 2
+    repair = llm.calls[1]["messages"]
+    assert [m.role for m in repair] == ["system", "user", "assistant", "user"]
+    assert '"Z"' in repair[-1].text and "not one of the listed options" in repair[-1].text
+    assert "A, B, C, D" in repair[-1].text
+
+
+async def test_malformed_twice_falls_back_to_nearest_unvisited() -> None:
+    llm = ScriptedLLM(["I think we should go to the kitchen.", "Still no JSON, sorry."])
+    decision = await _decider(llm).decide(_context())
+    assert decision.fallback and len(llm.calls) == 2
+    # vp2 is nearest (0.8 m) and not visited.
+    assert decision.action == Action.move("vp2")
+    assert decision.thinking.startswith("Fallback: the LLM gave no usable answer in 2 attempts")
+    assert "nearest unvisited candidate vp2" in decision.thinking
+
+
+async def test_fallback_skips_visited_and_stops_when_all_visited() -> None:
+    ctx = _context(visited_vp2=True)
+    decision = await _decider(ScriptedLLM(["nope", "nope"])).decide(ctx)
+    assert decision.fallback and decision.action == Action.move("vp3")
+    for vp in ("vp1", "vp3"):
+        ctx.map.graph.nodes[vp]["visited"] = True
+    decision = await _decider(ScriptedLLM(["nope", "nope"])).decide(ctx)
+    assert decision.fallback and decision.action == Action.stop()
+    assert "every candidate has been visited" in decision.thinking
+
+
+async def test_timeout_falls_back_with_reason() -> None:
+    llm = ScriptedLLM([LLMTimeout("the LLM at http://x did not answer within 30 s (3 attempts)")])
+    decision = await _decider(llm).decide(_context())
+    assert decision.fallback and len(llm.calls) == 1
+    assert decision.thinking.startswith("Fallback: the LLM timed out: ")
+    assert "within 30 s" in decision.thinking
+    assert decision.action == Action.move("vp2")
+
+
+async def test_llm_error_falls_back_with_reason() -> None:
+    decision = await _decider(ScriptedLLM([LLMError("HTTP 401: bad key")])).decide(_context())
+    assert decision.fallback and "the LLM failed: HTTP 401: bad key" in decision.thinking
+
+
+async def test_no_repair_rounds_means_one_call() -> None:
+    llm = ScriptedLLM(["garbage"])
+    decision = await _decider(llm, repair_rounds=0).decide(_context())
+    assert decision.fallback and len(llm.calls) == 1 and "in 1 attempt:" in decision.thinking
+
+
+async def test_no_cot_mode() -> None:
+    llm = ScriptedLLM(['{"action": "D"}'])
+    decision = await _decider(llm).decide(_context(cot=False))
+    assert decision.action == Action.move("vp3") and not decision.fallback
+    assert decision.thinking.startswith("Not requested") and decision.planning.startswith("Not requested")
+    call = llm.calls[0]
+    assert list(call["schema"]["properties"]) == ["action"]
+    assert call["max_tokens"] < 400
+    assert '"thinking"' not in call["messages"][0].text
+
+
+async def test_cot_answer_without_thinking_is_repaired() -> None:
+    llm = ScriptedLLM(['{"action": "B"}', GOOD])
+    decision = await _decider(llm).decide(_context())
+    assert not decision.fallback and len(llm.calls) == 2
+    assert '"thinking" field is missing' in llm.calls[1]["messages"][-1].text
+
+
+async def test_mapgpt_style_labelled_text_is_accepted() -> None:
+    text = "Thought: The kitchen door is ahead.\nNew Planning: Go in, find the fridge.\nAction: B"
+    decision = await _decider(ScriptedLLM([text])).decide(_context())
+    assert decision.action == Action.move("vp1") and decision.planning == "Go in, find the fridge."
+
+
+async def test_images_only_reach_a_vision_model() -> None:
+    ctx = _context()
+    ctx.observation = ctx.observation.model_copy(update={"views": [View(heading=0.0, image="/9j/4AAQ")]})
+    blind = ScriptedLLM([GOOD])
+    await _decider(blind).decide(ctx)
+    assert blind.calls[0]["messages"][1].images == []
+    seeing = ScriptedLLM([GOOD], vision=True)
+    await _decider(seeing).decide(ctx)
+    assert [p.data for p in seeing.calls[0]["messages"][1].images] == ["/9j/4AAQ"]
+
+
+# -- the tolerant parser ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ('{"a": 1}', {"a": 1}),
+        ('Answer: {"a": "x}y", "b": [1, 2,],} done', {"a": "x}y", "b": [1, 2]}),
+        ("```\n{'a': True, 'b': None}\n```", {"a": True, "b": None}),
+        ('noise {not json} then {"a": {"b": 2}}', {"a": {"b": 2}}),
+        ('{"thinking": "I walked and walked and', {"thinking": "I walked and walked and"}),
+        ('{"a": 1, "b": [1, 2', {"a": 1, "b": [1, 2]}),
+        ('{ "thinking": ");\n```\nline two", "action": "B"}', {"thinking": ");\n```\nline two", "action": "B"}),
+    ],
+)
+def test_parse_json_object_tolerates(text: str, expected: dict[str, Any]) -> None:
+    assert parse_json_object(text) == expected
+
+
+@pytest.mark.parametrize("text", ["", "   ", "no braces here", "[1, 2, 3]"])
+def test_parse_json_object_rejects(text: str) -> None:
+    with pytest.raises(ValueError):
+        parse_json_object(text)
+
+
+def test_resolve_action_rejects_unknown() -> None:
+    options = {"A": None, "B": "vp1"}
+    assert resolve_action("C", options) is None
+    assert resolve_action("Because the door", options) is None
+    assert resolve_action(True, options) is None
+    assert resolve_action({"type": "move", "viewpoint_id": "vp1"}, options) == Action.move("vp1")
+
+
+# -- LLM landmark extractor ---------------------------------------------------------------------------------------
+async def test_landmark_extractor_keeps_vocabulary_terms_in_instruction_order() -> None:
+    matcher = LandmarkMatcher()
+    answer = '{"landmarks": ["Stairs", "bathroom", "kitchens", "spaceship", "Sofa", "kitchen"]}'
+    instruction = "Walk past the sofas, through the kitchen and up the stairs."
+    llm = ScriptedLLM([answer, answer])
+    extractor = LLMLandmarkExtractor(llm, matcher.vocabulary, matcher.normalise)
+    got = await extractor.extract(instruction)
+    assert got == ["sofa", "kitchen", "stairs"]
+    # Keeping inferred terms: "bathroom" (in the vocabulary, not in the instruction) goes last.
+    loose = LLMLandmarkExtractor(llm, matcher.vocabulary, matcher.normalise, require_mention=False)
+    assert await loose.extract(instruction) == ["sofa", "kitchen", "stairs", "bathroom"]
+    call = llm.calls[0]
+    assert "Vocabulary:" in call["messages"][1].text and "sofa" in call["messages"][1].text
+    assert call["schema"]["properties"]["landmarks"]["items"]["enum"][:3] == list(matcher.vocabulary[:3])
+
+
+async def test_landmark_extractor_returns_empty_on_failure() -> None:
+    extractor = LLMLandmarkExtractor(ScriptedLLM([LLMTimeout("slow")]), ["sofa"])
+    assert await extractor.extract("Pass the sofa.") == [] and extractor.last_error == "slow"
+    extractor = LLMLandmarkExtractor(ScriptedLLM(["no json at all"]), ["sofa"])
+    assert await extractor.extract("Pass the sofa.") == []
+    extractor = LLMLandmarkExtractor(ScriptedLLM(['{"landmarks": "sofa"}']), ["sofa"])
+    assert await extractor.extract("Pass the sofa.") == []
