@@ -59,7 +59,7 @@ class SentenceTransformerEmbedder:
         if missing:
             keys = list(missing)
             vectors = self._model.encode(
-                keys, batch_size=64, normalize_embeddings=True, convert_to_numpy=True, show_progress_bar=False
+                keys, batch_size=16, normalize_embeddings=True, convert_to_numpy=True, show_progress_bar=False
             ).astype(np.float32)
             with self._lock:
                 for key, vec in zip(keys, vectors, strict=True):

@@ -16,9 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.core.decision import Action, Decision
-from app.core.experience import Experience
 from app.core.instruction import SubInstruction, split_instruction
-from app.core.perception import CandidateLine, candidate_lines
+from app.core.perception import CandidateLine, candidate_lines, scene_description
 from app.core.policy import DecisionContext
 from app.core.ports import Embedder
 
@@ -33,13 +32,36 @@ class BuiltinParams:
     w_forward: float = 0.25
     w_vertical: float = 0.5
     w_revisit: float = 1.2
-    w_experience: float = 0.6
+    w_experience: float = 1.5
     min_moves: int = 3
     expected_moves: int = 5
     max_moves: int = 6
     stop_similarity: float = 0.45
     advance_similarity: float = 0.5
-    scene_match: float = 0.75
+    scene_match: float = 0.8
+    experience_stop: float = 0.5
+
+
+def scene_key(description: str, limit: int = 300) -> str:
+    """The part of D_t used to recognise a place: its first line (the overall description), clipped.
+
+    Short keys keep embedding cheap (the full D_t runs to hundreds of tokens) and do not depend on the
+    heading the agent arrived with, so the same place matches itself."""
+    first = description.strip().split("\n", 1)[0]
+    return first[:limit]
+
+
+@dataclass(frozen=True)
+class _Guide:
+    """One past decision that applies here: what was done (or should have been), and how much to trust it."""
+
+    action: str
+    text: str
+    direction: str
+    wrong_text: str
+    corrected: bool
+    trust: float
+    match: float
 
 
 @dataclass
@@ -73,8 +95,13 @@ class BuiltinPolicy:
         lines = [ln for ln in candidate_lines(obs)]
         here_texts = self._here_texts(ctx)
 
-        texts = [s.target_text for s in subs] + here_texts + [ln.text or ln.direction for ln in lines]
+        scene = scene_key(scene_description(obs))
+        texts = (
+            [s.target_text for s in subs] + here_texts + [ln.text or ln.direction for ln in lines] + [scene]
+        )
         vecs = self.embedder.embed(texts)
+        scene_vec = vecs[-1]
+        vecs = vecs[:-1]
         sub_vecs = vecs[: len(subs)]
         here_vecs = vecs[len(subs) : len(subs) + len(here_texts)]
         cand_vecs = vecs[len(subs) + len(here_texts) :]
@@ -93,14 +120,13 @@ class BuiltinPolicy:
         first_of_sub = moves == started
 
         experience_notes: list[str] = []
-        stop_bias = self._experience_stop_bias(ctx, here_vecs, experience_notes)
-        final_sim = float(here_sim[-1])
-        stop_reason = self._stop_reason(moves, idx, len(subs), final_sim + stop_bias, lines, ctx)
-
         scored = [
             self._score(ctx, ln, cand_vecs[i], sub_vecs, idx, sub, first_of_sub) for i, ln in enumerate(lines)
         ]
-        self._experience_votes(ctx, scored, cand_vecs, here_vecs, experience_notes)
+        guides = self._guidance(ctx, scene_vec) if ctx.experiences else []
+        stop_bias = self._apply_guidance(guides, scored, cand_vecs, experience_notes)
+        final_sim = float(here_sim[-1])
+        stop_reason = self._stop_reason(moves, idx, len(subs), final_sim, stop_bias, lines, ctx)
         scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
 
         state["sub_index"] = idx
@@ -164,15 +190,18 @@ class BuiltinPolicy:
         idx: int,
         n_subs: int,
         final_sim: float,
+        stop_bias: float,
         lines: list[CandidateLine],
         ctx: DecisionContext,
     ) -> str | None:
         p = self.params
+        if stop_bias >= p.experience_stop and moves >= 1:
+            return "Past experience says this place is the destination"
         if ctx.step_index >= ctx.max_steps - 1:
             return f"This is my last allowed step ({ctx.max_steps})"
         if moves >= p.max_moves:
             return f"I have walked {moves} moves, the usual length of such a route"
-        if moves >= p.min_moves and idx >= n_subs - 1 and final_sim >= p.stop_similarity:
+        if moves >= p.min_moves and idx >= n_subs - 1 and final_sim + stop_bias >= p.stop_similarity:
             return "I am on the last part of the instruction and its target is in view"
         if not lines:
             return "There is nowhere to go from here"
@@ -207,64 +236,80 @@ class BuiltinPolicy:
             parts["revisit"] = -p.w_revisit * visits
         return _Scored(line, sum(parts.values()), parts)
 
-    def _relevant(self, ctx: DecisionContext, here_vecs: np.ndarray) -> list[tuple[Experience, float, float]]:
-        """Retrieved experiences with a revised decision whose scene resembles this place."""
-        out: list[tuple[Experience, float, float]] = []
+    def _guidance(self, ctx: DecisionContext, here_vec: np.ndarray) -> list[_Guide]:
+        """Decisions from retrieved experiences taken in places like this one, with how much to trust each.
+
+        Decisions before the first corrected one were judged reasonable (all of them when the episode
+        succeeded); the corrected decision replaces the wrong one. Trust grows with the landmark similarity
+        of the experience and with how closely its scene matches the current place."""
+        p = self.params
+        guides: list[_Guide] = []
         for exp, sim in ctx.experiences:
             rev = exp.revised
-            if rev is None or not len(here_vecs):
+            succeeded = bool(exp.outcome and exp.outcome.get("sr", 0.0) >= 1.0)
+            if rev is None and not succeeded:
                 continue
-            scene = next((s.description for s in exp.scenes if s.step_index == rev.step_index), "")
-            if not scene:
-                continue
-            scene_vec = self.embedder.embed([scene])[0]
-            match = float((here_vecs @ scene_vec).max())
-            if match >= self.params.scene_match:
-                out.append((exp, sim, match))
-        return out
-
-    def _experience_votes(
-        self,
-        ctx: DecisionContext,
-        scored: list[_Scored],
-        cand_vecs: np.ndarray,
-        here_vecs: np.ndarray,
-        notes: list[str],
-    ) -> None:
-        for exp, sim, match in self._relevant(ctx, here_vecs):
-            rev = exp.revised
-            assert rev is not None
-            if rev.action.type != "move" or not rev.correct_text:
-                continue
-            good, bad = self.embedder.embed([rev.correct_text, rev.wrong_text or rev.correct_text])
-            weight = self.params.w_experience * sim * match
-            for s, vec in zip(scored, cand_vecs, strict=True):
-                vote = float(vec @ good) - (float(vec @ bad) if rev.wrong_text else 0.0)
-                if rev.correct_direction and rev.correct_direction == s.line.direction:
-                    vote += 0.3
-                s.parts["experience"] = s.parts.get("experience", 0.0) + weight * vote
-                s.score += weight * vote
-            notes.append(
-                f"A past episode in a similar place (scene match {match:.2f}) was corrected toward "
-                f"'{rev.correct_text[:60]}', so I favour options like it."
-            )
-
-    def _experience_stop_bias(self, ctx: DecisionContext, here_vecs: np.ndarray, notes: list[str]) -> float:
-        """Corrections in similar places that say 'stop here' raise the urge to stop; 'go on' lowers it."""
-        bias = 0.0
-        for exp, sim, match in self._relevant(ctx, here_vecs):
-            rev = exp.revised
-            assert rev is not None
-            original = next((d for d in exp.decisions if d.step_index == rev.step_index), None)
-            if rev.action.type == "stop" and original is not None and original.action.type == "move":
-                bias += 0.2 * sim * match
-                notes.append(
-                    f"A similar past episode should have stopped at a place like this ({match:.2f})."
+            scenes = {sc.step_index: sc.description for sc in exp.scenes}
+            items: list[tuple[int, str, str, str, str, bool]] = []
+            for d in exp.decisions:
+                if rev is not None and d.step_index >= rev.step_index:
+                    break
+                items.append((d.step_index, d.action.type, d.chosen_text, d.chosen_direction, "", False))
+            if rev is not None:
+                items.append(
+                    (
+                        rev.step_index,
+                        rev.action.type,
+                        rev.correct_text,
+                        rev.correct_direction,
+                        rev.wrong_text,
+                        True,
+                    )
                 )
-            elif rev.action.type == "move" and original is not None and original.action.type == "stop":
-                bias -= 0.2 * sim * match
-                notes.append(f"A similar past episode stopped too early at a place like this ({match:.2f}).")
-        return bias
+            texts = [scene_key(scenes.get(i[0], "")) for i in items]
+            if not any(texts):
+                continue
+            vecs = self.embedder.embed([t or "-" for t in texts])
+            for item, text, vec in zip(items, texts, vecs, strict=True):
+                if not text:
+                    continue
+                match = float(vec @ here_vec)
+                if match < p.scene_match:
+                    continue
+                trust = p.w_experience * max(sim, 0.0) * (match - p.scene_match) / (1.0 - p.scene_match)
+                guides.append(_Guide(item[1], item[2], item[3], item[4], item[5], trust, match))
+        return guides
+
+    def _apply_guidance(
+        self, guides: list[_Guide], scored: list[_Scored], cand_vecs: np.ndarray, notes: list[str]
+    ) -> float:
+        """Add experience votes to the candidates; return the stop bias (positive: stop here)."""
+        stop_bias = 0.0
+        moves = [g for g in guides if g.action == "move" and g.text]
+        if moves:
+            good = self.embedder.embed([g.text for g in moves])
+            bad = self.embedder.embed([g.wrong_text or g.text for g in moves])
+            for g, gv, bv in zip(moves, good, bad, strict=True):
+                for s, vec in zip(scored, cand_vecs, strict=True):
+                    vote = float(vec @ gv) ** 3 - (float(vec @ bv) ** 3 if g.wrong_text else 0.0)
+                    if g.direction and g.direction == s.line.direction:
+                        vote += 0.3
+                    s.parts["experience"] = s.parts.get("experience", 0.0) + g.trust * vote
+                    s.score += g.trust * vote
+            top = max(moves, key=lambda g: g.trust)
+            kind = "a corrected decision" if top.corrected else "a decision that worked"
+            notes.append(
+                f"Past experience in a place like this (scene match {top.match:.2f}) holds {kind}: "
+                f"go {top.direction or 'toward'} '{top.text[:60]}', so I favour options like it."
+            )
+        for g in guides:
+            if g.action == "stop":
+                stop_bias += g.trust
+            elif g.corrected and g.wrong_text == "" and g.action == "move":
+                stop_bias -= g.trust
+        if stop_bias > 0.0:
+            notes.append(f"Past experience says a place like this is where to stop (weight {stop_bias:.2f}).")
+        return stop_bias
 
     @staticmethod
     def _planning(subs: list[SubInstruction], idx: int, moves: int) -> str:

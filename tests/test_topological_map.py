@@ -1,0 +1,60 @@
+import math
+
+from app.core.decision import Action, Decision
+from app.core.observation import Candidate, Observation
+from app.core.topological_map import VerbalTopologicalMap
+
+
+def _obs(vp: str, cands: list[tuple[str, float, str]], heading: float = 0.0) -> Observation:
+    return Observation(
+        viewpoint_id=vp, heading=heading, position=(0.0, 0.0, 1.5), description=f"room at {vp}",
+        candidates=[Candidate(viewpoint_id=c, heading=h, distance=2.0, text=t) for c, h, t in cands],
+    )
+
+
+def _decision(step: int, vp: str, target: str | None) -> Decision:
+    action = Action.move(target) if target else Action.stop()
+    return Decision(step_index=step, viewpoint_id=vp, thinking=f"t{step}", planning=f"p{step}", action=action)
+
+
+def test_map_tracks_visited_frontier_and_decisions():
+    m = VerbalTopologicalMap()
+    m.observe(_obs("a", [("b", 0.0, "a hall"), ("c", math.pi, "a bathroom")]), "start room")
+    m.record(_decision(0, "a", "b"))
+    m.observe(_obs("b", [("a", math.pi, "back"), ("d", 0.5, "a kitchen")]), "hall room")
+    m.record(_decision(1, "b", "d"))
+    assert m.trajectory == ["a", "b"]
+    assert sorted(m.frontier()) == ["c", "d"]
+    assert m.is_visited("a") and not m.is_visited("c")
+    assert m.number("a") == 0 and m.number("c") == 2 and m.number("d") == 3
+    text = m.encode()
+    assert "Trajectory: Place 0 -> Place 1" in text
+    assert "Place 0: Place 1, Place 2" in text
+    assert "Place 2: a bathroom" in text  # frontier keeps what was seen from where the agent stood
+    assert "Previous planning (step 1): p1" in text
+
+
+def test_map_json_round_trip_is_lossless():
+    m = VerbalTopologicalMap()
+    m.observe(_obs("a", [("b", 0.0, "a hall")]), "start")
+    m.record(_decision(0, "a", "b"))
+    again = VerbalTopologicalMap.from_json(m.to_json())
+    assert again.to_json() == m.to_json()
+    assert again.encode() == m.encode()
+    wire = again.to_wire()
+    assert wire["trajectory"] == ["a"]
+    assert wire["decisions"][0]["action"] == {"type": "move", "viewpoint_id": "b"}
+    assert {n["id"] for n in wire["nodes"]} == {"a", "b"}
+    assert wire["nodes"][0]["position"] == [0.0, 0.0, 1.5]
+
+
+def test_recording_the_same_step_twice_replaces_it():
+    m = VerbalTopologicalMap()
+    m.observe(_obs("a", [("b", 0.0, "x")]), "start")
+    m.record(_decision(0, "a", "b"))
+    m.record(_decision(0, "a", None))
+    assert len(m.decisions) == 1 and m.decisions[0].action.type == "stop"
+
+
+def test_empty_map_encoding():
+    assert "first step" in VerbalTopologicalMap().encode()
