@@ -39,7 +39,8 @@ class SentenceTransformerEmbedder:
             raise FileNotFoundError(f"embedding model folder {path} does not exist")
         self._model = SentenceTransformer(str(path), device=device)
         self.model_name = DEFAULT_MODEL if model_path is None else path.name
-        self.dimension = int(self._model.get_sentence_embedding_dimension() or 0)
+        dim = getattr(self._model, "get_embedding_dimension", None) or self._model.get_sentence_embedding_dimension
+        self.dimension = int(dim() or 0)
         self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._cache_size = cache_size
         self._lock = threading.Lock()

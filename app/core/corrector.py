@@ -241,6 +241,8 @@ class ExperienceCorrector:
             )
             answer: dict[str, Any] = parse_json_object(text)
             index = int(answer["step_index"])
+            if not 0 <= index < len(state.steps):
+                return None
             step = state.steps[index]
             raw_action = str(answer["action"]).strip()
         except (LLMError, ValueError, KeyError, IndexError, TypeError):

@@ -52,12 +52,11 @@ def candidate_lines(observation: Observation) -> list[CandidateLine]:
 def scene_description(observation: Observation, *, max_views: int = 8, max_objects: int = 12) -> str:
     """D_t from text: the overall description, the captioned views by egocentric direction, nearby objects."""
     parts: list[str] = []
-    if observation.description:
+    if observation.description and observation.description.strip():
         parts.append(observation.description.strip())
-    views = [v for v in observation.views if v.text]
-    for view in views[:max_views]:
-        rel = relative_heading(view.heading, observation.heading)
-        parts.append(f"{direction_word(rel)}: {view.text.strip()}")  # type: ignore[union-attr]
+    views = [(v.heading, v.text.strip()) for v in observation.views if v.text and v.text.strip()]
+    for heading, text in views[:max_views]:
+        parts.append(f"{direction_word(relative_heading(heading, observation.heading))}: {text}")
     if observation.objects:
         names: list[str] = []
         for obj in sorted(observation.objects, key=lambda o: o.distance if o.distance is not None else 99.0):

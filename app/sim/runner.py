@@ -10,6 +10,7 @@ from typing import Any
 from app.core.agent import NavigationAgent
 from app.core.episode import AgentConfig
 from app.core.metrics import EpisodeMetrics, OutcomeEvaluator, summarize
+from app.core.retrieval import MAX_SHOTS
 from app.sim.world import Episode, NavigationWorld
 
 
@@ -43,8 +44,12 @@ class EpisodeRunner:
     """Runs episodes in dataset order; with reflection on, each new experience is stored before the next."""
 
     def __init__(
-        self, world: NavigationWorld, agent: NavigationAgent, config: AgentConfig,
-        *, experience_filter: Callable[[Episode], Callable[[Any], bool]] | None = None,
+        self,
+        world: NavigationWorld,
+        agent: NavigationAgent,
+        config: AgentConfig,
+        *,
+        experience_filter: Callable[[Episode], Callable[[Any], bool]] | None = None,
     ) -> None:
         self.world = world
         self.agent = agent
@@ -53,10 +58,16 @@ class EpisodeRunner:
 
     async def run_episode(self, episode: Episode) -> EpisodeReport:
         world, agent = self.world, self.agent
-        state = await agent.start(episode.instruction, self.config)
-        if self.experience_filter is not None:
+        if self.experience_filter is None:
+            state = await agent.start(episode.instruction, self.config)
+        else:
+            # Over-fetch, drop what the protocol forbids, keep the best `shots` of the rest.
+            wide = self.config.model_copy(update={"shots": min(MAX_SHOTS, self.config.shots + 8)})
+            state = await agent.start(episode.instruction, wide)
             keep = self.experience_filter(episode)
-            state.experiences = [r for r in state.experiences if keep(r.experience)]
+            allowed = [r for r in state.experiences if keep(r.experience)]
+            state.experiences = allowed[: self.config.shots]
+            state.config = self.config
         heading = episode.heading
         here = episode.start
         step_ms: list[float] = []
@@ -80,18 +91,29 @@ class EpisodeRunner:
         exp_id = None
         if self.config.reflection:
             exp = await agent.reflect(
-                state, session_id=f"{episode.dataset}:{episode.id}", environment_id=episode.scan,
-                graph=world.graph(episode.scan), reference_path=episode.path, metrics=metrics,
+                state,
+                session_id=f"{episode.dataset}:{episode.id}",
+                environment_id=episode.scan,
+                graph=world.graph(episode.scan),
+                reference_path=episode.path,
+                metrics=metrics,
             )
             if exp is not None:
                 exp.metadata.update({"episode_id": episode.id, "path_id": str(episode.path_id)})
                 agent.retriever.add([exp])
                 exp_id = exp.id
         return EpisodeReport(
-            id=episode.id, scan=episode.scan, instruction=episode.instruction, trajectory=trajectory,
-            reference_path=list(episode.path), metrics=metrics, steps=len(state.steps),
+            id=episode.id,
+            scan=episode.scan,
+            instruction=episode.instruction,
+            trajectory=trajectory,
+            reference_path=list(episode.path),
+            metrics=metrics,
+            steps=len(state.steps),
             experiences_in_store=agent.retriever.index.count(),
-            retrieved=[r.experience.id for r in state.experiences], step_ms=step_ms, policy_ms=policy_ms,
+            retrieved=[r.experience.id for r in state.experiences],
+            step_ms=step_ms,
+            policy_ms=policy_ms,
             experience_id=exp_id,
         )
 
