@@ -40,6 +40,7 @@ class BuiltinParams:
     advance_similarity: float = 0.5
     scene_match: float = 0.8
     experience_stop: float = 0.5
+    instruction_gate: float = 0.75
 
 
 def scene_key(description: str, limit: int = 300) -> str:
@@ -244,7 +245,15 @@ class BuiltinPolicy:
         of the experience and with how closely its scene matches the current place."""
         p = self.params
         guides: list[_Guide] = []
-        for exp, sim in ctx.experiences:
+        instr_vecs = self.embedder.embed([ctx.instruction] + [e.instruction for e, _ in ctx.experiences])
+        for (exp, sim), instr_vec in zip(ctx.experiences, instr_vecs[1:], strict=True):
+            # Advice about a place only carries over to a task that reads like the one it was given for.
+            gate = 1.0
+            if p.instruction_gate > 0.0:
+                closeness = float(instr_vecs[0] @ instr_vec)
+                gate = min(max((closeness - p.instruction_gate) / (1.0 - p.instruction_gate), 0.0), 1.0)
+                if gate <= 0.0:
+                    continue
             rev = exp.revised
             succeeded = bool(exp.outcome and exp.outcome.get("sr", 0.0) >= 1.0)
             if rev is None and not succeeded:
@@ -276,7 +285,7 @@ class BuiltinPolicy:
                 match = float(vec @ here_vec)
                 if match < p.scene_match:
                     continue
-                trust = p.w_experience * max(sim, 0.0) * (match - p.scene_match) / (1.0 - p.scene_match)
+                trust = gate * p.w_experience * max(sim, 0.0) * (match - p.scene_match) / (1.0 - p.scene_match)
                 if trust <= 0.0:
                     continue
                 guides.append(_Guide(item[1], item[2], item[3], item[4], item[5], trust, match))
