@@ -1,0 +1,33 @@
+# SE-VLN service: the embedded default (SQLite + Chroma under /data, in-process worker and event bus).
+# Build:  docker build -t sevln .            (pass --build-arg TORCH_INDEX_URL=<a CPU wheel index> to avoid the
+#                                             multi-GB CUDA build of torch)
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    HF_HUB_OFFLINE=1 \
+    TOKENIZERS_PARALLELISM=false
+
+ARG TORCH_INDEX_URL=""
+WORKDIR /srv
+
+COPY pyproject.toml README.md ./
+COPY app ./app
+RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL" "torch==2.13.0"; \
+    else pip install "torch==2.13.0"; fi \
+ && pip install . \
+ && useradd --system --uid 10001 --home-dir /srv sevln \
+ && mkdir -p /data && chown sevln /data
+
+USER sevln
+ENV SEVLN_VAR_DIR=/data \
+    SEVLN_HOST=0.0.0.0 \
+    SEVLN_PORT=8000
+VOLUME ["/data"]
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=5s --start-period=60s \
+  CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
+# Binding 0.0.0.0 needs API keys: the server refuses to run open beyond loopback (set SEVLN_API_KEYS).
+CMD ["sevln", "serve"]

@@ -1,0 +1,129 @@
+"""Chroma-backed ExperienceIndex: our own embeddings (never Chroma's default ONNX model), cosine space.
+
+The collection is named after the embedding model so a model change never mixes vectors. Each record's document is
+the experience JSON, so a query returns whole experiences; `status` is metadata and only `active` ones match.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+import numpy as np
+
+from app.adapters.embedder import collection_safe
+from app.core.experience import Experience
+
+COLLECTION_PREFIX = "sevln-exp-"
+
+
+def collection_name(model_name: str) -> str:
+    """The collection for vectors of `model_name` (3–63 chars, as Chroma requires)."""
+    return f"{COLLECTION_PREFIX}{collection_safe(model_name)}"[:63]
+
+
+def make_client(*, path: Path | None = None, url: str | None = None) -> Any:
+    """A PersistentClient under `path`, or an HttpClient for a `chroma run` server at `url`."""
+    import chromadb
+    from chromadb.config import Settings as ChromaSettings
+
+    chroma_settings = ChromaSettings(anonymized_telemetry=False, allow_reset=False)
+    if url:
+        parsed = urlparse(url)
+        return chromadb.HttpClient(
+            host=parsed.hostname or "127.0.0.1",
+            port=parsed.port or (443 if parsed.scheme == "https" else 8000),
+            ssl=parsed.scheme == "https",
+            settings=chroma_settings,
+        )
+    if path is None:
+        raise ValueError("a Chroma path or URL is required")
+    path.mkdir(parents=True, exist_ok=True)
+    return chromadb.PersistentClient(path=str(path), settings=chroma_settings)
+
+
+class ChromaExperienceIndex:
+    """ExperienceIndex over one Chroma collection. Methods are blocking: call them from a worker thread."""
+
+    def __init__(self, client: Any, *, model_name: str, dimension: int) -> None:
+        self.client = client
+        self.name = collection_name(model_name)
+        self.dimension = dimension
+        self._lock = threading.Lock()
+        self._collection = self._open()
+
+    def _open(self) -> Any:
+        return self.client.get_or_create_collection(
+            self.name,
+            embedding_function=None,
+            configuration={"hnsw": {"space": "cosine"}},
+            metadata={"embedding_model": self.name[len(COLLECTION_PREFIX) :], "dimension": self.dimension},
+        )
+
+    def upsert(self, experiences: Sequence[Experience], vectors: np.ndarray) -> None:
+        if not experiences:
+            return
+        vecs = np.asarray(vectors, dtype=np.float32)
+        if vecs.shape != (len(experiences), self.dimension):
+            raise ValueError(
+                f"expected {len(experiences)} vectors of dimension {self.dimension}, got {vecs.shape}"
+            )
+        with self._lock:
+            self._collection.upsert(
+                ids=[e.id for e in experiences],
+                embeddings=vecs,
+                documents=[e.model_dump_json() for e in experiences],
+                metadatas=[_metadata(e) for e in experiences],
+            )
+
+    def query(self, vector: np.ndarray, k: int) -> list[tuple[Experience, float]]:
+        if k <= 0:
+            return []
+        query = np.asarray(vector, dtype=np.float32).reshape(1, -1)
+        with self._lock:
+            result = self._collection.query(
+                query_embeddings=query,
+                n_results=k,
+                where={"status": "active"},
+                include=["documents", "distances"],
+            )
+        docs = (result.get("documents") or [[]])[0]
+        dists = (result.get("distances") or [[]])[0]
+        return [
+            (Experience.model_validate_json(doc), 1.0 - float(dist))
+            for doc, dist in zip(docs, dists, strict=True)
+            if doc is not None
+        ]
+
+    def delete(self, ids: Sequence[str]) -> None:
+        if not ids:
+            return
+        with self._lock:
+            self._collection.delete(ids=list(ids))
+
+    def count(self) -> int:
+        with self._lock:
+            return int(self._collection.count())
+
+    def ids(self) -> list[str]:
+        """Every id in the collection (any status)."""
+        with self._lock:
+            return list(self._collection.get(include=[])["ids"])
+
+    def clear(self) -> None:
+        """Drop and recreate the collection (for a full reindex)."""
+        with self._lock:
+            self.client.delete_collection(self.name)
+            self._collection = self._open()
+
+
+def _metadata(exp: Experience) -> dict[str, str | int]:
+    meta: dict[str, str | int] = {"status": exp.status, "version": exp.version}
+    if exp.environment_id:
+        meta["environment_id"] = exp.environment_id
+    if exp.source_session_id:
+        meta["source_session_id"] = exp.source_session_id
+    return meta

@@ -1,0 +1,35 @@
+"""Bodies of PUT/GET /v1/environments/{id}."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+
+from pydantic import BaseModel, Field, field_validator
+
+
+class EnvNode(BaseModel):
+    id: str = Field(min_length=1, max_length=200)
+    position: tuple[float, float, float]
+
+    @field_validator("position")
+    @classmethod
+    def _finite(cls, value: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(c) for c in value):
+            raise ValueError("positions must be finite numbers")
+        return value
+
+
+class EnvironmentIn(BaseModel):
+    nodes: list[EnvNode] = Field(min_length=1, max_length=20_000)
+    edges: list[tuple[str, str]] = Field(default_factory=list, max_length=200_000)
+
+
+class EnvironmentOut(BaseModel):
+    id: str
+    nodes: list[EnvNode]
+    edges: list[tuple[str, str]]
+    node_count: int
+    edge_count: int
+    created_at: datetime
+    updated_at: datetime

@@ -1,0 +1,25 @@
+"""Routes of jobs."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request
+
+from app.api.auth import ReaderCaller
+from app.api.jobs.schemas import JobOut
+from app.api.jobs.service import JobService
+
+
+def get_service(request: Request) -> JobService:
+    return request.app.state.resources.jobs
+
+
+JobsDep = Annotated[JobService, Depends(get_service)]
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+
+@router.get("/{job_id}")
+async def get_job(job_id: str, service: JobsDep, _caller: ReaderCaller) -> JobOut:
+    """A background job: status, attempts, result (`experience_ids`) and the last error."""
+    return await service.get(job_id)

@@ -1,0 +1,380 @@
+"""Sessions: start an episode, decide steps (idempotent, one at a time per session), finish and queue reflection."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+import uuid
+import weakref
+from typing import Any
+
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.ext.asyncio import AsyncSession
+
+from app.api.auth import Principal
+from app.api.common import Page, wire_action
+from app.api.errors import (
+    AlreadyFinished,
+    Invalid,
+    NotFound,
+    PolicyUnavailable,
+    SessionNotActive,
+    StepOutOfOrder,
+    sentence,
+)
+from app.api.events.service import EventService, Outbox
+from app.api.ops.metrics import ServiceMetrics
+from app.api.sessions.schemas import (
+    FinishIn,
+    FinishOut,
+    JobRef,
+    MapOut,
+    RetrievedRef,
+    ServerTiming,
+    SessionCreate,
+    SessionOut,
+    StepIn,
+    StepOut,
+)
+from app.core.agent import EpisodeStopped, InvalidDecision, NavigationAgent
+from app.core.episode import EpisodeState
+from app.core.navgraph import NavigationGraph
+from app.core.observation import Observation
+from app.core.topological_map import VerbalTopologicalMap
+from app.db.engine import Database
+from app.db.models import JobRow, SessionRow, StepRow, utcnow
+from app.db.repositories import environments as env_repo
+from app.db.repositories import sessions as repo
+from app.db.repositories.paging import BadCursor, encode_cursor
+from app.settings import Settings
+
+
+def new_id(prefix: str) -> str:
+    return f"{prefix}_{uuid.uuid4().hex[:20]}"
+
+
+def session_out(row: SessionRow) -> SessionOut:
+    return SessionOut(
+        id=row.id,
+        status=row.status,  # type: ignore[arg-type]
+        instruction=row.instruction,
+        landmarks=list(row.landmarks),
+        experiences=[RetrievedRef.model_validate(r) for r in row.retrieved],
+        config=row.config,  # type: ignore[arg-type]
+        created_at=row.created_at,
+        environment_id=row.environment_id,
+        external_id=row.external_id,
+        metadata=row.meta,
+        step_count=row.step_count,
+        retrieval_note=row.retrieval_note,
+        metrics=row.metrics,
+        updated_at=row.updated_at,
+        finished_at=row.finished_at,
+    )
+
+
+class SessionService:
+    """The robot-facing episode lifecycle. Each call owns its short transactions; no transaction spans the
+    policy/LLM call, and a per-session lock keeps steps of one session strictly one at a time."""
+
+    def __init__(
+        self,
+        *,
+        db: Database,
+        agent: NavigationAgent,
+        events: EventService,
+        metrics: ServiceMetrics,
+        settings: Settings,
+        wakeup: asyncio.Event,
+    ) -> None:
+        self.db = db
+        self.agent = agent
+        self.events = events
+        self.metrics = metrics
+        self.settings = settings
+        self.wakeup = wakeup
+        self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
+
+    def _lock(self, session_id: str) -> asyncio.Lock:
+        lock = self._locks.get(session_id)
+        if lock is None:
+            lock = asyncio.Lock()
+            self._locks[session_id] = lock
+        return lock
+
+    async def _load(self, db: AsyncSession, session_id: str, *, for_update: bool = False) -> SessionRow:
+        row = await repo.get(db, session_id, for_update=for_update)
+        if row is None:
+            raise NotFound(f"There is no session {session_id}.")
+        return row
+
+    # -- create / read -----------------------------------------------------------------------------------
+    async def create(self, body: SessionCreate, principal: Principal) -> SessionOut:
+        if body.config.policy not in self.agent.policies:
+            raise PolicyUnavailable(
+                f"The '{body.config.policy}' policy is not available: no LLM is configured on this server "
+                "(set SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL)."
+            )
+        try:
+            state = await self.agent.start(body.instruction, body.config)
+        except ValueError as exc:
+            raise Invalid(sentence(str(exc))) from exc
+        retrieved = [
+            {"id": r.experience.id, "landmarks": list(r.experience.landmarks), "similarity": r.similarity}
+            for r in state.experiences
+        ]
+        now = utcnow()
+        row = SessionRow(
+            id=new_id("ses"),
+            status="active",
+            instruction=body.instruction,
+            environment_id=body.environment_id,
+            external_id=body.external_id,
+            config=body.config.model_dump(mode="json"),
+            meta=body.metadata,
+            landmarks=list(state.landmarks),
+            retrieved=retrieved,
+            retrieval_note=state.retrieval_note,
+            state=state.model_dump(mode="json"),
+            step_count=0,
+            last_seq=0,
+            created_by=principal.actor,
+            created_at=now,
+            updated_at=now,
+        )
+        outbox = Outbox()
+        async with self.db.begin() as db:
+            db.add(row)
+            await db.flush()
+            await self.events.emit(
+                db,
+                outbox,
+                row,
+                "session.created",
+                {
+                    "instruction": row.instruction,
+                    "landmarks": row.landmarks,
+                    "experiences": retrieved,
+                    "config": row.config,
+                    "environment_id": row.environment_id,
+                    "external_id": row.external_id,
+                },
+            )
+        self.events.publish(outbox)
+        self.metrics.sessions.inc()
+        return session_out(row)
+
+    async def get(self, session_id: str) -> SessionOut:
+        async with self.db() as db:
+            return session_out(await self._load(db, session_id))
+
+    async def page(
+        self, *, status: str | None, environment_id: str | None, limit: int, cursor: str | None
+    ) -> Page[SessionOut]:
+        try:
+            async with self.db() as db:
+                rows = await repo.page(
+                    db, status=status, environment_id=environment_id, limit=limit + 1, cursor=cursor
+                )
+        except BadCursor as exc:
+            raise Invalid("The cursor is not one this server issued.") from exc
+        more = len(rows) > limit
+        rows = rows[:limit]
+        nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
+        return Page[SessionOut](items=[session_out(r) for r in rows], next_cursor=nxt)
+
+    async def map(self, session_id: str) -> MapOut:
+        async with self.db() as db:
+            row = await self._load(db, session_id)
+        state = row.state
+        return MapOut.model_validate(VerbalTopologicalMap.from_json(state.get("map") or {}).to_wire())
+
+    # -- steps --------------------------------------------------------------------------------------------
+    def _check_observation(self, obs: Observation) -> None:
+        limit = self.settings.max_image_chars
+        images = [("views", i, v.image) for i, v in enumerate(obs.views)]
+        images += [("candidates", i, c.image) for i, c in enumerate(obs.candidates)]
+        for where, i, image in images:
+            if image is not None and len(image) > limit:
+                raise Invalid(
+                    f"observation.{where}.{i}.image is {len(image)} characters; the limit is {limit}."
+                )
+        seen: set[str] = set()
+        for cand in obs.candidates:
+            if cand.viewpoint_id in seen:
+                raise Invalid(f"Candidate {cand.viewpoint_id} is listed twice in the observation.")
+            if cand.viewpoint_id == obs.viewpoint_id:
+                raise Invalid(f"Candidate {cand.viewpoint_id} is the viewpoint the robot stands on.")
+            seen.add(cand.viewpoint_id)
+
+    async def step(self, session_id: str, body: StepIn) -> StepOut:
+        started = time.perf_counter()
+        async with self._lock(session_id):
+            async with self.db() as db:
+                row = await self._load(db, session_id)
+                if row.step_count > 0 and body.step_index == row.step_count - 1:
+                    stored = await repo.get_step(db, session_id, body.step_index)
+                    if stored is not None:
+                        return StepOut.model_validate(stored.response)
+                if body.step_index != row.step_count:
+                    raise StepOutOfOrder(
+                        f"step_index {body.step_index} is out of order: {row.step_count} steps are decided, "
+                        f"so the next step_index is {row.step_count}."
+                    )
+                if row.status != "active":
+                    raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
+                state = EpisodeState.model_validate(row.state)
+            self._check_observation(body.observation)
+            try:
+                result = await self.agent.step(state, body.observation, body.step_index)
+            except InvalidDecision as exc:
+                raise Invalid(sentence(str(exc))) from exc
+            except EpisodeStopped as exc:
+                raise SessionNotActive(
+                    f"Session {session_id} has stopped; it accepts no more steps."
+                ) from exc
+            return await self._store_step(session_id, body, result, started)
+
+    async def _store_step(self, session_id: str, body: StepIn, result: Any, started: float) -> StepOut:
+        decision = result.decision
+        outbox = Outbox()
+        try:
+            async with self.db.begin() as db:
+                row = await self._load(db, session_id, for_update=True)
+                if row.step_count != body.step_index:
+                    raise _Raced()
+                now = utcnow()
+                response = StepOut(
+                    step_index=body.step_index,
+                    thinking=decision.thinking,
+                    planning=decision.planning,
+                    action=wire_action(decision.action),
+                    done=result.done,
+                    server_timing=ServerTiming(
+                        total_ms=0.0,
+                        llm_ms=result.timing.llm_ms,
+                        retrieval_ms=result.timing.retrieval_ms,
+                        policy_ms=result.timing.total_ms,
+                    ),
+                    fallback=decision.fallback,
+                )
+                row.state = result.state.model_dump(mode="json")
+                row.step_count = body.step_index + 1
+                row.updated_at = now
+                step_data = {
+                    "step_index": body.step_index,
+                    "viewpoint_id": decision.viewpoint_id,
+                    "thinking": decision.thinking,
+                    "planning": decision.planning,
+                    "action": decision.action.wire(),
+                    "done": result.done,
+                }
+                await self.events.emit(db, outbox, row, "step.decided", step_data)
+                if result.done:
+                    row.status = "stopped"
+                    row.stopped_at = now
+                    reason = "stop" if decision.action.type == "stop" else "max_steps"
+                    await self.events.emit(
+                        db, outbox, row, "session.stopped", {"reason": reason, "steps": row.step_count}
+                    )
+                response.server_timing.total_ms = round((time.perf_counter() - started) * 1000.0, 3)
+                db.add(
+                    StepRow(
+                        session_id=session_id,
+                        step_index=body.step_index,
+                        viewpoint_id=body.observation.viewpoint_id,
+                        observation=body.observation.model_dump(mode="json"),
+                        decision=decision.model_dump(mode="json"),
+                        response=response.model_dump(mode="json"),
+                        done=result.done,
+                        created_at=now,
+                    )
+                )
+        except (_Raced, IntegrityError):
+            # Another process stored this step first: return what it stored (same index) or refuse.
+            async with self.db() as db:
+                stored = await repo.get_step(db, session_id, body.step_index)
+            if stored is None:
+                raise StepOutOfOrder(
+                    f"step_index {body.step_index} was overtaken by another request."
+                ) from None
+            return StepOut.model_validate(stored.response)
+        self.events.publish(outbox)
+        self.metrics.steps.labels(result.state.config.policy).inc()
+        overhead = max(0.0, response.server_timing.total_ms - result.timing.total_ms) / 1000.0
+        self.metrics.step_overhead.observe(overhead)
+        return response
+
+    # -- finish -------------------------------------------------------------------------------------------
+    async def finish(self, session_id: str, body: FinishIn) -> FinishOut:
+        async with self._lock(session_id):
+            async with self.db() as db:
+                row = await self._load(db, session_id)
+                if row.status == "finished":
+                    raise AlreadyFinished(f"Session {session_id} is already finished.")
+                env = await env_repo.get(db, row.environment_id) if row.environment_id else None
+            state = EpisodeState.model_validate(row.state)
+            metrics = body.metrics
+            if body.reference_path and env is not None:
+                graph = NavigationGraph.from_wire(env.nodes, env.edges)
+                unknown = [vp for vp in body.reference_path if vp not in graph]
+                if unknown:
+                    raise Invalid(
+                        f"reference_path names viewpoints not in environment {env.id}: {', '.join(unknown[:5])}."
+                    )
+                if state.steps:
+                    metrics = await asyncio.to_thread(self.agent.evaluate, state, graph, body.reference_path)
+            outbox = Outbox()
+            async with self.db.begin() as db:
+                row = await self._load(db, session_id, for_update=True)
+                if row.status == "finished":
+                    raise AlreadyFinished(f"Session {session_id} is already finished.")
+                now = utcnow()
+                if row.status == "active":
+                    row.stopped_at = now
+                    await self.events.emit(
+                        db, outbox, row, "session.stopped", {"reason": "finished", "steps": row.step_count}
+                    )
+                row.status = "finished"
+                row.finished_at = now
+                row.updated_at = now
+                row.metrics = metrics
+                row.reference_path = body.reference_path
+                row.feedback = body.feedback.model_dump(mode="json") if body.feedback else None
+                job: JobRow | None = None
+                if state.config.reflection:
+                    job = JobRow(
+                        id=new_id("job"),
+                        kind="reflection",
+                        status="queued",
+                        session_id=session_id,
+                        attempts=0,
+                        max_attempts=self.settings.job_max_attempts,
+                        created_at=now,
+                        updated_at=now,
+                    )
+                    db.add(job)
+                await self.events.emit(
+                    db,
+                    outbox,
+                    row,
+                    "session.finished",
+                    {
+                        "metrics": metrics,
+                        "reflection_job_id": job.id if job else None,
+                        "feedback": row.feedback,
+                    },
+                )
+            self.events.publish(outbox)
+        if job is not None:
+            self.wakeup.set()
+        return FinishOut(
+            session_id=session_id,
+            status="finished",
+            metrics=metrics,
+            reflection_job=JobRef(id=job.id, status=job.status) if job else None,
+        )
+
+
+class _Raced(Exception):
+    """The step was stored by someone else between our read and our write."""

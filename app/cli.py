@@ -1,0 +1,116 @@
+"""`sevln` command line: serve, worker, reindex, export-openapi (sub-commands hang off one typer app)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from app.settings import Settings, is_loopback
+
+cli = typer.Typer(
+    help="SE-VLN: a training-free, self-evolving vision-language navigation agent.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+OPENAPI_PATH = Path("openapi/openapi.json")
+
+
+def check_bind(settings: Settings, host: str) -> None:
+    """Refuse to listen beyond loopback when no API keys are configured."""
+    if settings.open_mode and not is_loopback(host):
+        raise typer.BadParameter(
+            f"refusing to bind {host}: no API keys are configured (set SEVLN_API_KEYS='key:role,...'), "
+            "so the server may only listen on loopback",
+            param_hint="--host",
+        )
+
+
+@cli.command()
+def serve(
+    host: Annotated[str | None, typer.Option(help="address to bind (default SEVLN_HOST)")] = None,
+    port: Annotated[int | None, typer.Option(help="port (default SEVLN_PORT)")] = None,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+) -> None:
+    """Run the API with the embedded reflection worker (SQLite + Chroma under ./var by default)."""
+    import uvicorn
+
+    from app.main import create_app
+
+    settings = Settings()
+    bind = host or settings.host
+    check_bind(settings, bind)
+    uvicorn.run(create_app(settings), host=bind, port=port or settings.port, log_level=log_level)
+
+
+@cli.command()
+def worker() -> None:
+    """Run reflection workers only (the scaled deployment, with a queue at SEVLN_QUEUE_URL)."""
+    settings = Settings()
+    if not settings.queue_url:
+        typer.echo(
+            "sevln worker runs workers against a shared queue and needs SEVLN_QUEUE_URL (e.g. redis://...); "
+            "without one, `sevln serve` already runs the embedded worker.",
+            err=True,
+        )
+        raise typer.Exit(code=2)
+    typer.echo("the queue-backed worker (SEVLN_QUEUE_URL) is not part of this build yet", err=True)
+    raise typer.Exit(code=2)
+
+
+@cli.command()
+def reindex() -> None:
+    """Rebuild the Chroma experience index from SQL (the system of record)."""
+    count = asyncio.run(_reindex(Settings()))
+    typer.echo(f"reindexed {count} experiences")
+
+
+async def _reindex(settings: Settings) -> int:
+    from app.api.ops.metrics import ServiceMetrics
+    from app.main import close_resources, open_resources
+
+    resources = await open_resources(settings, ServiceMetrics())
+    try:
+        return await resources.experiences.reindex()
+    finally:
+        await close_resources(resources, owns_llm=True)
+
+
+def openapi_document() -> dict:
+    """The OpenAPI schema of the app (no startup needed)."""
+    from app.main import create_app
+
+    return create_app(Settings(_env_file=None)).openapi()  # type: ignore[call-arg]
+
+
+def render_openapi() -> str:
+    return json.dumps(openapi_document(), indent=2, sort_keys=True, ensure_ascii=False) + "\n"
+
+
+@cli.command("export-openapi")
+def export_openapi(
+    out: Annotated[Path, typer.Option(help="where to write the schema")] = OPENAPI_PATH,
+    check: Annotated[bool, typer.Option(help="fail if the file differs instead of writing it")] = False,
+) -> None:
+    """Write openapi/openapi.json (or check that it is current)."""
+    text = render_openapi()
+    if check:
+        if not out.exists() or out.read_text() != text:
+            typer.echo(f"{out} is stale: run `sevln export-openapi`", err=True)
+            raise typer.Exit(code=1)
+        typer.echo(f"{out} is current")
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    typer.echo(f"wrote {out}")
+
+
+def main() -> None:
+    cli()
+
+
+if __name__ == "__main__":
+    main()

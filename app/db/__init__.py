@@ -1,0 +1,1 @@
+"""Persistence: SQLAlchemy models, engine, repositories and Alembic migrations (SQL is the system of record)."""

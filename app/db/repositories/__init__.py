@@ -1,0 +1,1 @@
+"""Repositories: the SQL queries of each domain, taking an AsyncSession inside the caller's transaction."""

@@ -1,0 +1,11 @@
+"""Registered navigation graphs."""
+
+from __future__ import annotations
+
+from sqlalchemy.ext.asyncio import AsyncSession
+
+from app.db.models import EnvironmentRow
+
+
+async def get(db: AsyncSession, environment_id: str) -> EnvironmentRow | None:
+    return await db.get(EnvironmentRow, environment_id)

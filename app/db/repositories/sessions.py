@@ -1,0 +1,35 @@
+"""Sessions and their steps."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from sqlalchemy import select
+from sqlalchemy.ext.asyncio import AsyncSession
+
+from app.db.models import SessionRow, StepRow
+from app.db.repositories.paging import after_cursor
+
+
+async def get(db: AsyncSession, session_id: str, *, for_update: bool = False) -> SessionRow | None:
+    stmt = select(SessionRow).where(SessionRow.id == session_id)
+    if for_update:
+        stmt = stmt.with_for_update()
+    return (await db.execute(stmt)).scalar_one_or_none()
+
+
+async def page(
+    db: AsyncSession, *, status: str | None, environment_id: str | None, limit: int, cursor: str | None
+) -> Sequence[SessionRow]:
+    stmt = select(SessionRow)
+    if status:
+        stmt = stmt.where(SessionRow.status == status)
+    if environment_id:
+        stmt = stmt.where(SessionRow.environment_id == environment_id)
+    stmt = after_cursor(stmt, SessionRow.created_at, SessionRow.id, cursor).limit(limit)
+    return (await db.execute(stmt)).scalars().all()
+
+
+async def get_step(db: AsyncSession, session_id: str, step_index: int) -> StepRow | None:
+    stmt = select(StepRow).where(StepRow.session_id == session_id, StepRow.step_index == step_index)
+    return (await db.execute(stmt)).scalar_one_or_none()

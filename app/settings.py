@@ -1,0 +1,99 @@
+"""One settings object for the service, read from the environment (prefix SEVLN_) and an optional .env file."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+Role = Literal["robot", "viewer", "admin"]
+ROLES: tuple[Role, ...] = ("robot", "viewer", "admin")
+LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "[::1]"})
+
+
+class Settings(BaseSettings):
+    """Unset URLs mean the embedded default: SQLite + Chroma PersistentClient under `var_dir`, in-process bus."""
+
+    model_config = SettingsConfigDict(env_prefix="SEVLN_", env_file=".env", extra="ignore")
+
+    var_dir: Path = Path("var")
+    database_url: str | None = None
+    chroma_url: str | None = None
+    chroma_path: Path | None = None
+    queue_url: str | None = None
+    events_url: str | None = None
+    data_dir: Path | None = None
+
+    api_keys: str = ""
+
+    llm_base_url: str | None = None
+    llm_model: str | None = None
+    llm_api_key: str | None = None
+    llm_timeout_s: float = Field(default=60.0, gt=0)
+    llm_vision: bool = False
+
+    embedding_model_path: Path | None = None
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=1, le=65535)
+
+    embedded_worker: bool = True
+    job_lease_s: float = Field(default=120.0, gt=0)
+    job_max_attempts: int = Field(default=3, ge=1)
+    worker_poll_s: float = Field(default=1.0, gt=0)
+
+    ws_queue_size: int = Field(default=256, ge=1)
+    max_image_chars: int = Field(default=2_000_000, ge=1)
+    max_body_bytes: int = Field(default=32_000_000, ge=1024)
+
+    @field_validator("api_keys")
+    @classmethod
+    def _check_keys(cls, value: str) -> str:
+        _parse_keys(value)
+        return value
+
+    @cached_property
+    def keys(self) -> dict[str, Role]:
+        """API key → role, from `key:role,key:role`."""
+        return _parse_keys(self.api_keys)
+
+    @property
+    def open_mode(self) -> bool:
+        """No keys configured: every caller is admin, and the server must stay on loopback."""
+        return not self.keys
+
+    @property
+    def sql_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite+aiosqlite:///{(self.var_dir / 'sevln.db').resolve()}"
+
+    @property
+    def chroma_dir(self) -> Path:
+        return self.chroma_path or self.var_dir / "chroma"
+
+    @property
+    def llm_configured(self) -> bool:
+        return bool(self.llm_base_url and self.llm_model)
+
+
+def _parse_keys(raw: str) -> dict[str, Role]:
+    keys: dict[str, Role] = {}
+    for item in (part.strip() for part in raw.split(",")):
+        if not item:
+            continue
+        key, sep, role = item.rpartition(":")
+        if not sep or not key or role not in ROLES:
+            raise ValueError(
+                f"SEVLN_API_KEYS entries must look like key:role with role in {', '.join(ROLES)}"
+            )
+        keys[key] = role  # type: ignore[assignment]
+    return keys
+
+
+def is_loopback(host: str) -> bool:
+    """True for addresses that only this machine can reach."""
+    return host in LOOPBACK_HOSTS or host.startswith("127.")

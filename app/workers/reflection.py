@@ -1,0 +1,301 @@
+"""The reflection job: lease from SQL → evaluate and correct → store the experience exactly once.
+
+Exactly once: the job's `attempts` is a fencing token. The experience, the job's completion and the events are
+written in one transaction that first re-checks that this worker still holds this attempt's lease; a worker whose
+lease expired (and was re-leased by another) writes nothing. The experience id is deterministic, so even a second
+completion path could only upsert the same row.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import socket
+import uuid
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+from app.api.events.service import EventService, Outbox
+from app.api.experiences.service import ExperienceService
+from app.api.ops.metrics import ServiceMetrics
+from app.core.agent import NavigationAgent
+from app.core.episode import EpisodeState, Feedback
+from app.core.experience import Experience
+from app.core.navgraph import NavigationGraph
+from app.db.engine import Database
+from app.db.models import JobRow, utcnow
+from app.db.repositories import environments as env_repo
+from app.db.repositories import jobs as jobs_repo
+from app.db.repositories import sessions as sessions_repo
+
+log = logging.getLogger(__name__)
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+
+
+@dataclass(frozen=True)
+class Lease:
+    job_id: str
+    session_id: str
+    attempt: int
+    max_attempts: int
+
+
+class LeaseLost(Exception):
+    """Another worker took the job over (our lease expired)."""
+
+
+class _Stopped(Exception):
+    """The worker is shutting down."""
+
+
+class ReflectionWorker:
+    """Leases reflection jobs one at a time and runs them; many workers may share one database."""
+
+    def __init__(
+        self,
+        *,
+        db: Database,
+        agent: NavigationAgent,
+        experiences: ExperienceService,
+        events: EventService,
+        metrics: ServiceMetrics,
+        lease_s: float,
+        poll_s: float,
+        worker_id: str | None = None,
+    ) -> None:
+        self.db = db
+        self.agent = agent
+        self.experiences = experiences
+        self.events = events
+        self.metrics = metrics
+        self.lease_s = lease_s
+        self.poll_s = poll_s
+        self.worker_id = worker_id or worker_name()
+        self.actor = f"worker:{self.worker_id}"
+        self._stop = asyncio.Event()
+
+    async def run_forever(self, wakeup: asyncio.Event, stop: asyncio.Event) -> None:
+        """Process jobs until `stop` is set; sleep until woken (a finish) or the poll interval passes.
+
+        Shutdown is cooperative: a running reflection is abandoned (its lease handed back) but no database
+        transaction is ever cancelled half-way, which would leave SQLite's write lock held."""
+        self._stop = stop
+        while not stop.is_set():
+            try:
+                worked = await self.run_once()
+            except Exception:  # noqa: BLE001 - a broken database must not kill the worker loop
+                log.exception("reflection worker iteration failed")
+                worked = False
+            if worked or stop.is_set():
+                continue
+            wakeup.clear()
+            waits = [asyncio.ensure_future(wakeup.wait()), asyncio.ensure_future(stop.wait())]
+            try:
+                await asyncio.wait(waits, timeout=self.poll_s, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                for w in waits:
+                    w.cancel()
+
+    async def lease(self) -> Lease | None:
+        outbox = Outbox()
+        async with self.db.begin() as db:
+            for dead in await jobs_repo.expired_exhausted(db):
+                dead.error = f"the lease expired on all {dead.attempts} attempts (the worker stopped mid-job)"
+                _finish(dead, status="failed", result=None)
+                session = await sessions_repo.get(db, str(dead.session_id), for_update=True)
+                if session is not None:
+                    await self.events.emit(
+                        db,
+                        outbox,
+                        session,
+                        "reflection.failed",
+                        {"job_id": dead.id, "attempts": dead.attempts, "error": dead.error},
+                    )
+            job = await jobs_repo.lease_next(db, worker_id=self.worker_id, lease_s=self.lease_s)
+            lease = None
+            if job is not None:
+                lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts)
+                session = await sessions_repo.get(db, lease.session_id, for_update=True)
+                if session is not None:
+                    await self.events.emit(
+                        db, outbox, session, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
+                    )
+        self.events.publish(outbox)
+        return lease
+
+    async def run_once(self) -> bool:
+        """Lease and run one job; False when there was none."""
+        lease = await self.lease()
+        if lease is None:
+            return False
+        beat_stop = asyncio.Event()
+        heartbeat = asyncio.create_task(self._heartbeat(lease, beat_stop))
+        try:
+            inputs = await self._inputs(lease)
+            experience = await self._until_stopped(self.agent.reflect(**inputs), heartbeat)
+            beat_stop.set()
+            await heartbeat  # raises LeaseLost if the lease went to another worker meanwhile
+            await self._complete(lease, experience)
+        except LeaseLost:
+            log.warning("lost the lease of job %s (attempt %s)", lease.job_id, lease.attempt)
+        except _Stopped:
+            await self._release(lease)
+        except Exception as exc:  # noqa: BLE001 - the failure is recorded on the job
+            log.exception("reflection job %s failed", lease.job_id)
+            await self._fail(lease, exc)
+        finally:
+            beat_stop.set()
+            with contextlib.suppress(LeaseLost, Exception):
+                await heartbeat
+        return True
+
+    async def _until_stopped(self, work: Any, heartbeat: asyncio.Task[None]) -> Experience | None:
+        """Run the reflection; abandon it when the worker stops or the lease is lost."""
+        task: asyncio.Task[Experience | None] = asyncio.ensure_future(work)
+        stop = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait([task, stop, heartbeat], return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+        if task.done():
+            return task.result()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await task
+        if heartbeat.done():
+            heartbeat.result()  # raises LeaseLost
+        raise _Stopped()
+
+    async def _heartbeat(self, lease: Lease, done: asyncio.Event) -> None:
+        """Extend the lease while the job runs; raise LeaseLost when it is no longer ours."""
+        while True:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(done.wait(), timeout=self.lease_s / 3)
+            if done.is_set():
+                return
+            async with self.db.begin() as db:
+                job = await jobs_repo.get_fenced(
+                    db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
+                )
+                if job is None:
+                    raise LeaseLost(lease.job_id)
+                job.lease_until = utcnow() + timedelta(seconds=self.lease_s)
+
+    async def _inputs(self, lease: Lease) -> dict[str, Any]:
+        """Everything agent.reflect needs, read from SQL."""
+        async with self.db() as db:
+            session = await sessions_repo.get(db, lease.session_id)
+            if session is None:
+                raise RuntimeError(f"session {lease.session_id} no longer exists")
+            env = await env_repo.get(db, session.environment_id) if session.environment_id else None
+        state = EpisodeState.model_validate(session.state)
+        graph = NavigationGraph.from_wire(env.nodes, env.edges) if env is not None else None
+        reference = list(session.reference_path) if session.reference_path else None
+        if graph is not None and reference and any(vp not in graph for vp in reference):
+            graph = None  # the environment was replaced since finish; fall back to the stored metrics
+        feedback = Feedback.model_validate(session.feedback) if session.feedback else None
+        return {
+            "state": state,
+            "session_id": session.id,
+            "environment_id": session.environment_id,
+            "graph": graph,
+            "reference_path": reference,
+            "metrics": session.metrics,
+            "feedback": feedback,
+        }
+
+    async def _complete(self, lease: Lease, experience: Experience | None) -> None:
+        outbox = Outbox()
+        vectors = await self.experiences.embed([experience]) if experience is not None else None
+        async with self.db.begin() as db:
+            job = await jobs_repo.get_fenced(
+                db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
+            )
+            if job is None:
+                raise LeaseLost(lease.job_id)
+            session = await sessions_repo.get(db, lease.session_id, for_update=True)
+            ids = [experience.id] if experience is not None else []
+            created = False
+            if experience is not None:
+                created = await self.experiences.insert_if_absent(db, experience, actor=self.actor)
+                await self.experiences.index_upsert([experience], vectors)
+            _finish(job, status="done", result={"experience_ids": ids})
+            if session is not None:
+                await self.events.emit(
+                    db,
+                    outbox,
+                    session,
+                    "reflection.done",
+                    {"job_id": job.id, "attempt": job.attempts, "experience_ids": ids},
+                )
+                if created and experience is not None:
+                    await self.events.emit(
+                        db,
+                        outbox,
+                        session,
+                        "experience.created",
+                        {
+                            "experience_id": experience.id,
+                            "landmarks": experience.landmarks,
+                            "revised_step": experience.revised.step_index if experience.revised else None,
+                        },
+                    )
+        self.events.publish(outbox)
+        self.metrics.jobs.labels("reflection", "done").inc()
+
+    async def _fail(self, lease: Lease, exc: BaseException) -> None:
+        outbox = Outbox()
+        error = f"{type(exc).__name__}: {exc}"[:2000]
+        async with self.db.begin() as db:
+            job = await jobs_repo.get_fenced(
+                db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
+            )
+            if job is None:
+                return
+            job.error = error
+            final = job.attempts >= job.max_attempts
+            if final:
+                _finish(job, status="failed", result=None)
+                session = await sessions_repo.get(db, lease.session_id, for_update=True)
+                if session is not None:
+                    await self.events.emit(
+                        db,
+                        outbox,
+                        session,
+                        "reflection.failed",
+                        {"job_id": job.id, "attempts": job.attempts, "error": error},
+                    )
+            else:
+                job.status, job.lease_until, job.leased_by, job.updated_at = "queued", None, None, utcnow()
+        self.events.publish(outbox)
+        self.metrics.jobs.labels("reflection", "failed" if final else "retried").inc()
+
+    async def _release(self, lease: Lease) -> None:
+        """On shutdown: hand the job back so the next worker need not wait for the lease to expire."""
+        with contextlib.suppress(Exception):
+            async with self.db.begin() as db:
+                job = await jobs_repo.get_fenced(
+                    db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
+                )
+                if job is not None:
+                    job.status, job.lease_until, job.leased_by, job.updated_at = (
+                        "queued",
+                        None,
+                        None,
+                        utcnow(),
+                    )
+
+
+def _finish(job: JobRow, *, status: str, result: dict | None) -> None:
+    now = utcnow()
+    job.status = status
+    job.result = result
+    job.lease_until = None
+    job.finished_at = now
+    job.updated_at = now

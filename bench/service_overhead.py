@@ -1,0 +1,215 @@
+"""Service overhead per step over real HTTP: a robot drives synthetic episodes against a uvicorn server.
+
+The store is seeded with N experiences (default 1,000) through POST /v1/experiences/import. For every step the
+server reports `server_timing.total_ms` (its whole handling of the step) and `policy_ms` (the agent's own step:
+scene text, built-in policy, LLM when used); overhead = total − policy. The client-side round trip minus policy
+time (HTTP, JSON, uvicorn included) is reported beside it. Not a timed test: run it by hand.
+
+    .venv/bin/python bench/service_overhead.py --episodes 40 --experiences 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from app.core.experience import Experience  # noqa: E402
+from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES  # noqa: E402
+from app.sim.synthetic import SyntheticWorld  # noqa: E402
+
+TERMS = " ".join(ROOMS + OBJECTS + STRUCTURES).split()
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def seed_lines(count: int, rng: random.Random) -> bytes:
+    """`count` plausible experiences as JSON Lines (random landmark sets, one revised decision each)."""
+    lines = []
+    for i in range(count):
+        lms = rng.sample(TERMS, rng.randint(2, 5))
+        exp = Experience.model_validate(
+            {
+                "id": f"exp_bench_{i:05d}",
+                "landmarks": lms,
+                "instruction": "Walk past the " + ", then the ".join(lms) + " and stop.",
+                "scenes": [
+                    {"step_index": s, "viewpoint_id": f"v{s}", "description": f"a room with a {lm}"}
+                    for s, lm in enumerate(lms)
+                ],
+                "decisions": [
+                    {
+                        "step_index": 0,
+                        "viewpoint_id": "v0",
+                        "thinking": "t",
+                        "planning": "p",
+                        "action": {"type": "move", "viewpoint_id": "v1"},
+                        "chosen_text": f"a {lms[0]}",
+                    }
+                ],
+                "revised": {
+                    "step_index": 0,
+                    "thinking": "the other way",
+                    "planning": "turn around",
+                    "action": {"type": "move", "viewpoint_id": "v2"},
+                    "correct_text": f"a {lms[-1]}",
+                },
+                "outcome": {"ne": rng.uniform(0, 10), "sr": float(rng.random() < 0.5)},
+            }
+        )
+        lines.append(exp.model_dump_json())
+    return ("\n".join(lines) + "\n").encode()
+
+
+def pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, round(q / 100 * (len(ordered) - 1))))]
+
+
+def summary(values: list[float]) -> dict[str, float]:
+    return {
+        "p50": round(pct(values, 50), 3),
+        "p90": round(pct(values, 90), 3),
+        "p99": round(pct(values, 99), 3),
+        "mean": round(statistics.fmean(values), 3),
+        "max": round(max(values), 3),
+    }
+
+
+def wait_ready(client: httpx.Client, proc: subprocess.Popen[bytes], timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the server exited with code {proc.returncode}")
+        try:
+            if client.get("/readyz").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.25)
+    raise RuntimeError("the server did not become ready")
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    rng = random.Random(args.seed)
+    world = SyntheticWorld(seed=args.seed, houses=4)
+    episodes = world.episodes("synthetic:test")[: args.episodes]
+    port = free_port()
+    with tempfile.TemporaryDirectory(prefix="sevln-bench-") as tmp:
+        env = {**os.environ, "SEVLN_VAR_DIR": tmp, "SEVLN_API_KEYS": "", "SEVLN_WORKER_POLL_S": "0.5"}
+        for name in ("SEVLN_DATABASE_URL", "SEVLN_CHROMA_URL", "SEVLN_CHROMA_PATH", "SEVLN_LLM_BASE_URL"):
+            env.pop(name, None)
+        cmd = [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "--factory",
+            "app.main:create_app",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--log-level",
+            "warning",
+            "--no-access-log",
+        ]
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env)
+        try:
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
+                wait_ready(client, proc)
+                imported = client.post(
+                    "/v1/experiences/import",
+                    content=seed_lines(args.experiences, rng),
+                    headers={"content-type": "application/x-ndjson"},
+                    timeout=900,
+                ).json()
+                server, rtt, policy = [], [], []
+                for scan in sorted({e.scan for e in episodes}):
+                    client.put(
+                        f"/v1/environments/{scan}", json=world.environment_wire(scan)
+                    ).raise_for_status()
+                for episode in episodes:
+                    session = client.post(
+                        "/v1/sessions",
+                        json={
+                            "instruction": episode.instruction,
+                            "environment_id": episode.scan,
+                            "config": {"shots": args.shots},
+                        },
+                    ).json()
+                    vp, heading = episode.start, episode.heading
+                    for index in range(100):
+                        obs = world.observe(episode.scan, vp, heading).model_dump(mode="json")
+                        t0 = time.perf_counter()
+                        resp = client.post(
+                            f"/v1/sessions/{session['id']}/steps",
+                            json={"step_index": index, "observation": obs},
+                        )
+                        elapsed = (time.perf_counter() - t0) * 1000.0
+                        resp.raise_for_status()
+                        step = resp.json()
+                        timing = step["server_timing"]
+                        server.append(timing["total_ms"] - timing["policy_ms"])
+                        rtt.append(elapsed - timing["policy_ms"])
+                        policy.append(timing["policy_ms"])
+                        if step["action"]["type"] == "move":
+                            nxt = step["action"]["viewpoint_id"]
+                            heading = world.heading_after_move(episode.scan, vp, nxt)
+                            vp = nxt
+                        if step["done"]:
+                            break
+                    client.post(
+                        f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path}
+                    ).raise_for_status()
+                indexed = client.get("/readyz").json()["checks"]["experiences_indexed"]
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+    return {
+        "experiences_imported": imported,
+        "experiences_indexed": indexed,
+        "episodes": len(episodes),
+        "steps": len(server),
+        "cpu_count": os.cpu_count(),
+        "server_overhead_ms": summary(server),
+        "client_roundtrip_minus_policy_ms": summary(rtt),
+        "policy_ms": summary(policy),
+        "targets": {"p50_ms": 10.0, "p99_ms": 40.0},
+        "meets_targets": pct(server, 50) <= 10.0 and pct(server, 99) <= 40.0,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--experiences", type=int, default=1000)
+    parser.add_argument("--shots", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=REPO / "bench-out" / "service_overhead.json")
+    args = parser.parse_args()
+    report = run(args)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

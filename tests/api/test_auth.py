@@ -1,0 +1,96 @@
+"""Roles: robot, viewer, admin via Bearer keys (and ?token= on WebSockets); open mode only on loopback."""
+
+from __future__ import annotations
+
+import pytest
+import typer
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from app.cli import check_bind
+from app.settings import Settings
+
+from . import house
+from .conftest import AppFactory, error_of, running
+
+KEYS = "robot-key:robot,viewer-key:viewer,admin-key:admin"
+
+
+def _auth(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}
+
+
+async def test_keys_and_roles(app_factory: AppFactory) -> None:
+    async with running(app_factory(api_keys=KEYS)) as client:
+        missing = await client.post("/v1/sessions", json={"instruction": "go to the kitchen"})
+        assert missing.status_code == 401 and error_of(missing) == "Unauthorized"
+        assert missing.headers["www-authenticate"] == "Bearer"
+        wrong = await client.get("/v1/sessions", headers=_auth("nope"))
+        assert wrong.status_code == 401
+
+        viewer_post = await client.post(
+            "/v1/sessions", json={"instruction": "go"}, headers=_auth("viewer-key")
+        )
+        assert viewer_post.status_code == 403 and error_of(viewer_post) == "Forbidden"
+        made = await client.post(
+            "/v1/sessions", json={"instruction": "go to the kitchen"}, headers=_auth("robot-key")
+        )
+        assert made.status_code == 201
+        sid = made.json()["id"]
+        for key in ("robot-key", "viewer-key", "admin-key"):
+            assert (await client.get(f"/v1/sessions/{sid}", headers=_auth(key))).status_code == 200
+        step = {"step_index": 0, "observation": house.observation("hall0")}
+        assert (
+            await client.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("viewer-key"))
+        ).status_code == 403
+        assert (
+            await client.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("robot-key"))
+        ).status_code == 200
+
+        assert (await client.get("/v1/experiences", headers=_auth("robot-key"))).status_code == 403
+        assert (await client.get("/v1/experiences", headers=_auth("viewer-key"))).status_code == 200
+        body = {"landmarks": ["sofa"], "instruction": "walk to the sofa"}
+        assert (
+            await client.post("/v1/experiences", json=body, headers=_auth("viewer-key"))
+        ).status_code == 403
+        created = await client.post("/v1/experiences", json=body, headers=_auth("admin-key"))
+        assert created.status_code == 201
+        history = (
+            await client.get(f"/v1/experiences/{created.json()['id']}/history", headers=_auth("viewer-key"))
+        ).json()
+        assert history[0]["actor"].startswith("admin:") and "admin-key" not in history[0]["actor"]
+        assert (await client.get("/v1/experiences/export", headers=_auth("viewer-key"))).status_code == 403
+        assert (await client.get("/healthz")).status_code == 200
+
+
+def test_websocket_token(app_factory: AppFactory) -> None:
+    with TestClient(app_factory(api_keys=KEYS)) as tc:
+        for url, code in [
+            ("/v1/events", 4401),
+            ("/v1/events?token=bad", 4401),
+            ("/v1/events?token=robot-key", 4403),
+        ]:
+            with pytest.raises(WebSocketDisconnect) as info, tc.websocket_connect(url) as ws:
+                ws.receive_json()
+            assert info.value.code == code
+        sid = tc.post(
+            "/v1/sessions", json={"instruction": "go to the kitchen"}, headers=_auth("robot-key")
+        ).json()["id"]
+        with tc.websocket_connect(f"/v1/sessions/{sid}/events?token=viewer-key") as ws:
+            assert ws.receive_json()["type"] == "session.created"
+        with tc.websocket_connect(f"/v1/sessions/{sid}/events", headers=_auth("admin-key")) as ws:
+            assert ws.receive_json()["type"] == "session.created"
+
+
+def test_open_mode_only_binds_loopback() -> None:
+    open_settings = Settings(_env_file=None)  # type: ignore[call-arg]
+    check_bind(open_settings, "127.0.0.1")
+    check_bind(open_settings, "::1")
+    with pytest.raises(typer.BadParameter, match="no API keys"):
+        check_bind(open_settings, "0.0.0.0")
+    check_bind(Settings(_env_file=None, api_keys=KEYS), "0.0.0.0")  # type: ignore[call-arg]
+
+
+def test_malformed_keys_are_refused() -> None:
+    with pytest.raises(ValueError, match="key:role"):
+        Settings(_env_file=None, api_keys="k:superuser")  # type: ignore[call-arg]

@@ -1,0 +1,53 @@
+"""The Chroma adapter against the in-memory reference: same answers, only active ones, our own vectors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.adapters.chroma_index import ChromaExperienceIndex, collection_name, make_client
+from app.adapters.memory_index import InMemoryExperienceIndex
+from app.core.experience import Experience
+
+
+def _exps() -> list[Experience]:
+    lms = [["sofa", "kitchen"], ["stairs", "bedroom"], ["bathtub"], ["sofa", "television"], ["garage"]]
+    return [
+        Experience(id=f"e{i}", landmarks=lm, instruction=f"go {i}", status="archived" if i == 3 else "active")
+        for i, lm in enumerate(lms)
+    ]
+
+
+def test_matches_in_memory_index_and_persists(tmp_path: Path, embedder: Any) -> None:
+    exps = _exps()
+    vecs = embedder.embed([e.key_text() for e in exps])
+    chroma = ChromaExperienceIndex(
+        make_client(path=tmp_path / "c"), model_name=embedder.model_name, dimension=embedder.dimension
+    )
+    memory = InMemoryExperienceIndex()
+    for index in (chroma, memory):
+        index.upsert(exps, vecs)
+    query = embedder.embed(["sofa, kitchen"])[0]
+    got = chroma.query(query, 3)
+    want = memory.query(query, 3)
+    assert [e.id for e, _ in got] == [e.id for e, _ in want]
+    assert np.allclose([s for _, s in got], [s for _, s in want], atol=1e-4)
+    assert "e3" not in {e.id for e, _ in chroma.query(query, 10)}
+    assert got[0][0] == exps[0]
+
+    chroma.delete(["e0"])
+    assert chroma.count() == 4 and "e0" not in {e.id for e, _ in chroma.query(query, 10)}
+    reopened = ChromaExperienceIndex(
+        make_client(path=tmp_path / "c"), model_name=embedder.model_name, dimension=embedder.dimension
+    )
+    assert sorted(reopened.ids()) == ["e1", "e2", "e3", "e4"]
+    assert reopened._collection.configuration.get("embedding_function") is None
+    reopened.clear()
+    assert reopened.count() == 0
+
+
+def test_collection_is_named_after_the_model() -> None:
+    assert collection_name("all-MiniLM-L6-v2") == "sevln-exp-all-MiniLM-L6-v2"
+    assert collection_name("org/model v2") == "sevln-exp-org-model-v2"

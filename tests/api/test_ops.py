@@ -1,0 +1,123 @@
+"""Operations: probes, metrics, body limit, the schema file, and migrations matching the models."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from sqlalchemy import inspect
+
+from app.cli import OPENAPI_PATH, render_openapi
+from app.db.engine import create_engine
+from app.db.migrate import schema_diff, upgrade_head
+from app.db.models import Base
+
+from . import house
+from .conftest import AppFactory, error_of, running
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+async def test_health_ready_and_metrics(client: httpx.AsyncClient) -> None:
+    assert (await client.get("/healthz")).json() == {"status": "ok"}
+    ready = await client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["checks"]["worker"] == "ok"
+    sid = (await client.post("/v1/sessions", json={"instruction": house.INSTRUCTION})).json()["id"]
+    await client.post(
+        f"/v1/sessions/{sid}/steps", json={"step_index": 0, "observation": house.observation("hall0")}
+    )
+    text = (await client.get("/metrics")).text
+    assert 'sevln_steps_total{policy="builtin"} 1.0' in text
+    assert (
+        'sevln_http_requests_total{method="POST",route="/v1/sessions/{session_id}/steps",status="200"} 1.0'
+        in text
+    )
+    assert "sevln_step_overhead_seconds_count 1.0" in text
+
+
+async def test_readyz_reports_a_broken_index(
+    client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    resources: Any = client._transport.app.state.resources  # type: ignore[attr-defined]
+
+    def broken() -> int:
+        raise ConnectionError("chroma is down")
+
+    monkeypatch.setattr(resources.index, "count", broken)
+    resp = await client.get("/readyz")
+    assert resp.status_code == 503 and resp.json()["error"] == "NotReady"
+    assert "chroma is down" in resp.json()["checks"]["index"]
+
+
+async def test_retrieval_failure_degrades_to_zero_shot(
+    client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    resources: Any = client._transport.app.state.resources  # type: ignore[attr-defined]
+
+    def broken(*_a: Any) -> list[Any]:
+        raise ConnectionError("chroma is down")
+
+    monkeypatch.setattr(resources.index, "query", broken)
+    resp = await client.post("/v1/sessions", json={"instruction": house.INSTRUCTION})
+    assert resp.status_code == 201 and resp.json()["experiences"] == []
+    assert "zero-shot" in resp.json()["retrieval_note"]
+    search = await client.post("/v1/experiences/search", json={"query": "kitchen"})
+    assert search.status_code == 503 and error_of(search) == "Unavailable"
+
+
+async def test_oversized_body_is_413(app_factory: AppFactory) -> None:
+    async with running(app_factory(max_body_bytes=4096)) as client:
+        resp = await client.post("/v1/sessions", json={"instruction": "go " * 2000})
+        assert resp.status_code == 413 and error_of(resp) == "PayloadTooLarge"
+
+
+def test_openapi_file_is_current() -> None:
+    committed = (REPO / OPENAPI_PATH).read_text()
+    assert committed == render_openapi(), "openapi/openapi.json is stale: run `sevln export-openapi`"
+
+
+def test_openapi_has_every_contract_route() -> None:
+    import json
+
+    paths = json.loads(render_openapi())["paths"]
+    expected = {
+        ("post", "/v1/sessions"),
+        ("get", "/v1/sessions"),
+        ("get", "/v1/sessions/{session_id}"),
+        ("post", "/v1/sessions/{session_id}/steps"),
+        ("post", "/v1/sessions/{session_id}/finish"),
+        ("get", "/v1/sessions/{session_id}/map"),
+        ("get", "/v1/jobs/{job_id}"),
+        ("put", "/v1/environments/{environment_id}"),
+        ("get", "/v1/environments/{environment_id}"),
+        ("get", "/v1/experiences"),
+        ("post", "/v1/experiences"),
+        ("get", "/v1/experiences/{experience_id}"),
+        ("patch", "/v1/experiences/{experience_id}"),
+        ("delete", "/v1/experiences/{experience_id}"),
+        ("get", "/v1/experiences/{experience_id}/history"),
+        ("post", "/v1/experiences/search"),
+        ("get", "/v1/experiences/export"),
+        ("post", "/v1/experiences/import"),
+        ("get", "/healthz"),
+        ("get", "/readyz"),
+        ("get", "/metrics"),
+    }
+    assert expected <= {(m, p) for p, ops in paths.items() for m in ops}
+
+
+async def test_migrations_match_models(tmp_path: Path) -> None:
+    engine = create_engine(f"sqlite+aiosqlite:///{tmp_path / 'm.db'}")
+    try:
+        await upgrade_head(engine)
+        await upgrade_head(engine)  # idempotent
+        assert await schema_diff(engine) == []
+        async with engine.connect() as conn:
+            tables = await conn.run_sync(lambda c: set(inspect(c).get_table_names()))
+            mode = (await conn.exec_driver_sql("PRAGMA journal_mode")).scalar_one()
+        assert set(Base.metadata.tables) <= tables and "alembic_version" in tables
+        assert mode == "wal"
+    finally:
+        await engine.dispose()

@@ -1,0 +1,179 @@
+"""Reflection jobs: completion, retrieval by the next session, failures, and a restart in the middle of a job."""
+
+from __future__ import annotations
+
+import asyncio
+from datetime import timedelta
+from typing import Any
+
+import httpx
+import pytest
+from sqlalchemy import func, select
+
+from app.db.models import EventRow, ExperienceHistoryRow, ExperienceRow, JobRow, utcnow
+from app.db.repositories import jobs as jobs_repo
+from app.sim.synthetic import SyntheticWorld
+
+from .conftest import AppFactory, running, wait_job
+from .robot import drive, register
+
+WORLD = SyntheticWorld(seed=5, houses=2)
+
+
+def _resources(client: httpx.AsyncClient) -> Any:
+    return client._transport.app.state.resources  # type: ignore[attr-defined]
+
+
+async def _finished_episode(client: httpx.AsyncClient, index: int = 0) -> tuple[str, dict[str, Any]]:
+    episode = WORLD.episodes("synthetic:test")[index]
+    await register(client, WORLD, episode.scan)
+    session, _, _ = await drive(client, WORLD, episode)
+    resp = await client.post(f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path})
+    assert resp.status_code == 202, resp.text
+    return session["id"], resp.json()
+
+
+async def _count(client: httpx.AsyncClient, model: Any, *where: Any) -> int:
+    async with _resources(client).db() as db:
+        return int((await db.execute(select(func.count()).select_from(model).where(*where))).scalar_one())
+
+
+async def test_reflection_job_stores_experience_and_next_session_retrieves_it(
+    client: httpx.AsyncClient,
+) -> None:
+    sid, fin = await _finished_episode(client)
+    job = await wait_job(client, fin["reflection_job"]["id"])
+    assert job["status"] == "done" and job["attempts"] == 1 and job["error"] is None
+    (exp_id,) = job["result"]["experience_ids"]
+
+    exp = (await client.get(f"/v1/experiences/{exp_id}")).json()
+    assert exp["source_session_id"] == sid and exp["version"] == 1 and exp["status"] == "active"
+    session = (await client.get(f"/v1/sessions/{sid}")).json()
+    assert exp["landmarks"] == session["landmarks"]
+    assert exp["outcome"] == fin["metrics"]
+
+    history = (await client.get(f"/v1/experiences/{exp_id}/history")).json()
+    assert [h["action"] for h in history] == ["created"] and history[0]["actor"].startswith("worker:")
+
+    again = await client.post("/v1/sessions", json={"instruction": session["instruction"]})
+    retrieved = again.json()["experiences"]
+    assert retrieved and retrieved[0]["id"] == exp_id and retrieved[0]["similarity"] > 0.99
+
+    types = [e.type for e in await _events(client, sid)]
+    assert types[-3:] == ["reflection.started", "reflection.done", "experience.created"]
+
+
+async def _events(client: httpx.AsyncClient, sid: str) -> list[EventRow]:
+    async with _resources(client).db() as db:
+        rows = await db.execute(select(EventRow).where(EventRow.session_id == sid).order_by(EventRow.seq))
+        return list(rows.scalars().all())
+
+
+async def test_zero_shot_when_reflection_disabled(client: httpx.AsyncClient) -> None:
+    episode = WORLD.episodes("synthetic:test")[0]
+    await register(client, WORLD, episode.scan)
+    session, _, _ = await drive(client, WORLD, episode, config={"reflection": False, "shots": 0})
+    resp = await client.post(f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path})
+    assert resp.status_code == 202 and resp.json()["reflection_job"] is None
+    assert await _count(client, JobRow) == 0
+
+
+async def test_failing_job_records_error_and_attempts(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    async with running(app_factory(job_max_attempts=2)) as client:
+        calls: list[str] = []
+
+        async def broken(*_a: Any, **_k: Any) -> None:
+            calls.append("x")
+            raise RuntimeError("corrector exploded")
+
+        monkeypatch.setattr(_resources(client).agent, "reflect", broken)
+        sid, fin = await _finished_episode(client)
+        job = await wait_job(client, fin["reflection_job"]["id"])
+        assert job["status"] == "failed" and job["attempts"] == 2 and len(calls) == 2
+        assert job["error"] == "RuntimeError: corrector exploded"
+        assert [e.type for e in await _events(client, sid)][-1] == "reflection.failed"
+        assert await _count(client, ExperienceRow) == 0
+
+
+async def test_dead_worker_lease_expires_and_job_completes_exactly_once(app_factory: AppFactory) -> None:
+    """A worker that leased the job and died (no heartbeat, no release): the next app re-leases it after expiry."""
+    async with running(app_factory(embedded_worker=False)) as client:
+        sid, fin = await _finished_episode(client)
+        job_id = fin["reflection_job"]["id"]
+        async with _resources(client).db.begin() as db:
+            dead = await jobs_repo.lease_next(db, worker_id="dead-worker", lease_s=0.5)
+            assert dead is not None and dead.id == job_id
+        assert (await client.get(f"/v1/jobs/{job_id}")).json()["status"] == "running"
+
+    await asyncio.sleep(0.6)
+    async with running(app_factory()) as client:
+        job = await wait_job(client, job_id)
+        assert job["status"] == "done" and job["attempts"] == 2
+        (exp_id,) = job["result"]["experience_ids"]
+        # The dead worker's fencing token is stale: it can no longer complete or touch the job.
+        async with _resources(client).db() as db:
+            assert await jobs_repo.get_fenced(db, job_id, worker_id="dead-worker", attempt=1) is None
+        assert await _count(client, ExperienceRow) == 1
+        assert await _count(client, ExperienceHistoryRow, ExperienceHistoryRow.experience_id == exp_id) == 1
+        types = [e.type for e in await _events(client, sid)]
+        assert types.count("reflection.started") == 1  # the dead worker wrote none (leased by hand)
+        assert types.count("reflection.done") == 1 and types.count("experience.created") == 1
+        hits = (
+            await client.post(
+                "/v1/experiences/search",
+                json={
+                    "query": "x",
+                    "landmarks": (await client.get(f"/v1/experiences/{exp_id}")).json()["landmarks"],
+                },
+            )
+        ).json()
+        assert [h["experience"]["id"] for h in hits].count(exp_id) == 1
+
+
+async def test_restart_in_the_middle_of_a_job(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The app stops while reflect() is running; the next app runs the job again and stores it once."""
+    app = app_factory(job_lease_s=0.6)
+    async with running(app) as client:
+        entered = asyncio.Event()
+
+        async def hang(*_a: Any, **_k: Any) -> None:
+            entered.set()
+            await asyncio.sleep(3600)
+
+        monkeypatch.setattr(_resources(client).agent, "reflect", hang)
+        sid, fin = await _finished_episode(client)
+        job_id = fin["reflection_job"]["id"]
+        await asyncio.wait_for(entered.wait(), 10)
+        await asyncio.sleep(0.4)  # long enough for one heartbeat to renew the lease
+        running_job = (await client.get(f"/v1/jobs/{job_id}")).json()
+        assert running_job["status"] == "running" and running_job["attempts"] == 1
+
+    async with running(app_factory()) as client:
+        job = await wait_job(client, job_id)
+        assert job["status"] == "done" and job["attempts"] == 2
+        assert await _count(client, ExperienceRow) == 1
+        types = [e.type for e in await _events(client, sid)]
+        assert types.count("reflection.started") == 2
+        assert types.count("reflection.done") == 1 and types.count("experience.created") == 1
+
+
+async def test_rerun_of_a_completed_reflection_does_not_duplicate(client: httpx.AsyncClient) -> None:
+    """Re-queue a done job by hand: the deterministic id makes the second run store nothing new."""
+    sid, fin = await _finished_episode(client)
+    job_id = fin["reflection_job"]["id"]
+    first = await wait_job(client, job_id)
+    async with _resources(client).db.begin() as db:
+        row = await db.get(JobRow, job_id)
+        assert row is not None
+        row.status, row.updated_at, row.created_at = "queued", utcnow(), utcnow() - timedelta(seconds=1)
+    _resources(client).worker_wakeup.set()
+    await asyncio.sleep(0.1)
+    second = await wait_job(client, job_id)
+    assert second["attempts"] == 2 and second["result"] == first["result"]
+    assert await _count(client, ExperienceRow) == 1
+    types = [e.type for e in await _events(client, sid)]
+    assert types.count("reflection.done") == 2 and types.count("experience.created") == 1
