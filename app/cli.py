@@ -108,6 +108,15 @@ def export_openapi(
     typer.echo(f"wrote {out}")
 
 
+def _register_run() -> None:
+    from app.sim.experiment import run_command
+
+    cli.command("run")(run_command)
+
+
+_register_run()
+
+
 def main() -> None:
     cli()
 
