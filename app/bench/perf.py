@@ -1,0 +1,493 @@
+"""Performance figures: steps/s with 1/8/32 robots (built-in policy, and the LLM policy against a fake
+OpenAI-compatible server answering after a fixed delay), HTTP vs in-process wall time, retrieval latency with
+1k/10k/100k experiences in a real Chroma store, and prompt size at steps 1, 5, 10 and 15."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import random
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.bench.config import BenchConfig
+from app.bench.harness import load_embedder, open_backend, open_world, play, set_torch_threads
+from app.bench.records import EpisodeRecord
+from app.bench.report import percentiles
+from app.core.decision import Action, Decision
+from app.core.policy import DecisionContext, Policy
+from app.core.ports import Embedder
+from app.sim.world import Episode, NavigationWorld
+
+PROMPT_STEPS = (1, 5, 10, 15)
+Log = Callable[[str], None]
+
+
+@dataclass
+class PerfOptions:
+    dataset: str = "synthetic:test"
+    data_dir: Path | None = None
+    concurrency: list[int] = field(default_factory=lambda: [1, 8, 32])
+    episodes_per_robot: int = 2
+    retrieval_sizes: list[int] = field(default_factory=lambda: [1000, 10000, 100000])
+    retrieval_queries: int = 200
+    llm_delay_ms: float = 500.0
+    prompt_episodes: int = 10
+    prompt_warmup: int = 20
+    overhead_episodes: int = 30
+    torch_threads: int = 1
+    parts: set[str] = field(default_factory=lambda: {"throughput", "llm", "retrieval", "prompt", "overhead"})
+
+
+def _pool(world: NavigationWorld, dataset: str, n: int) -> list[Episode]:
+    """n episodes (the split's first ones, repeated if the split is shorter)."""
+    episodes = world.episodes(dataset)
+    return [episodes[i % len(episodes)] for i in range(n)]
+
+
+def _rate(records: Sequence[EpisodeRecord], wall: float) -> dict[str, Any]:
+    steps = sum(r.steps for r in records)
+    return {
+        "episodes": len(records),
+        "steps": steps,
+        "wall_s": round(wall, 3),
+        "steps_per_s": round(steps / max(wall, 1e-9), 3),
+        "step_wall_ms": percentiles(t.wall_ms for r in records for t in r.step_timings),
+        "step_split_mean_ms": {
+            part: round(
+                statistics.fmean(getattr(t, f"{part}_ms") for r in records for t in r.step_timings), 2
+            )
+            for part in ("http", "service", "policy", "llm")
+        },
+        "session_start_ms": percentiles(r.start_ms for r in records),
+    }
+
+
+async def _measure(backend: Any, episodes: list[Episode], cfg: BenchConfig) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    records, error = await play(backend, episodes, cfg)
+    wall = time.perf_counter() - t0
+    if error:
+        raise RuntimeError(error)
+    return _rate(records, wall)
+
+
+async def throughput(opts: PerfOptions, world: NavigationWorld, *, llm: bool, log: Log) -> dict[str, Any]:
+    """Steps/s over HTTP for each robot count, reflection off (a fixed, empty store).
+
+    Built-in policy: every robot count plays the same max(N)·k episodes on a fresh embedded server (so no run
+    profits from embeddings another one cached), after one warm-up episode from the end of the split. LLM
+    policy (fake server, fixed delay): one server, N·k episodes per robot count; the policy does no embedding.
+    """
+    from app.bench.fake_llm import FakeLLMServer
+
+    counts = sorted(set(opts.concurrency))
+    fake = FakeLLMServer(delay_ms=opts.llm_delay_ms, mode="fixed", stop_at=6) if llm else None
+    base: dict[str, Any] = {
+        "dataset": opts.dataset,
+        "data_dir": opts.data_dir,
+        "reflection": False,
+        "shots": 2,
+    }
+    if fake is not None:
+        fake.start()
+        base.update({"policy": "llm", "llm": {"base_url": fake.base_url, "model": "fake"}})
+    split = world.episodes(opts.dataset)
+    warmup = [split[-1]]
+    rows: dict[str, Any] = {}
+    info: dict[str, Any] = {}
+    try:
+        top = BenchConfig.model_validate({**base, "concurrency": max(counts)})
+        if llm:
+            async with open_backend(top, world) as (backend, info):
+                await play(backend, warmup, BenchConfig.model_validate(base))
+                for n in counts:
+                    cfg = BenchConfig.model_validate({**base, "concurrency": n})
+                    rows[str(n)] = await _measure(
+                        backend, _pool(world, opts.dataset, n * opts.episodes_per_robot), cfg
+                    )
+                    log(f"llm throughput, {n} robots: {rows[str(n)]['steps_per_s']} steps/s")
+        else:
+            episodes = _pool(world, opts.dataset, max(counts) * opts.episodes_per_robot)
+            for n in counts:
+                cfg = BenchConfig.model_validate({**base, "concurrency": n})
+                async with open_backend(cfg, world) as (backend, info):
+                    await play(backend, warmup, BenchConfig.model_validate(base))
+                    rows[str(n)] = await _measure(backend, episodes, cfg)
+                log(f"builtin throughput, {n} robots: {rows[str(n)]['steps_per_s']} steps/s")
+    finally:
+        if fake is not None:
+            fake.stop()
+    one = rows[str(counts[0])]["steps_per_s"]
+    for row in rows.values():
+        row["speedup_vs_1"] = round(row["steps_per_s"] / one, 2) if one else None
+    return {
+        "policy": "llm (fake server)" if llm else "builtin",
+        "llm_delay_ms": opts.llm_delay_ms if llm else None,
+        "server": info,
+        "robots": rows,
+    }
+
+
+async def overhead(opts: PerfOptions, world: NavigationWorld, log: Log) -> dict[str, Any]:
+    """Wall time of the same episodes with reflection, in-process vs over HTTP (one robot, dataset order).
+
+    Each side loads its own embedder (a cold embedding cache, as a fresh run has).
+    """
+    out: dict[str, Any] = {}
+    episodes = world.episodes(opts.dataset)[: opts.overhead_episodes]
+    for mode in ("in-process", "http"):
+        cfg = BenchConfig.model_validate(
+            {
+                "dataset": opts.dataset,
+                "data_dir": opts.data_dir,
+                "mode": mode,
+                "torch_threads": opts.torch_threads,
+            }
+        )
+        async with open_backend(cfg, world) as (backend, _info):
+            t0 = time.perf_counter()
+            records, error = await play(backend, episodes, cfg)
+            wall = time.perf_counter() - t0
+        if error:
+            raise RuntimeError(error)
+        out[mode] = {**_rate(records, wall), "trajectories": [r.trajectory for r in records]}
+        log(f"{mode}: {len(records)} episodes with reflection in {wall:.1f} s")
+    same = sum(
+        a == b
+        for a, b in zip(out["in-process"].pop("trajectories"), out["http"].pop("trajectories"), strict=True)
+    )
+    return {
+        "episodes": len(episodes),
+        "in_process_s": out["in-process"]["wall_s"],
+        "http_s": out["http"]["wall_s"],
+        "ratio": round(out["http"]["wall_s"] / max(out["in-process"]["wall_s"], 1e-9), 3),
+        "identical_trajectories": same,
+        "detail": out,
+    }
+
+
+def _synthetic_experience_json(i: int, rng: random.Random, terms: Sequence[str]) -> tuple[str, str]:
+    from app.core.experience import Experience
+
+    lms = rng.sample(list(terms), rng.randint(2, 5))
+    exp = Experience.model_validate(
+        {
+            "id": f"exp_perf_{i:06d}",
+            "landmarks": lms,
+            "instruction": "Walk past the " + ", then the ".join(lms) + " and stop.",
+            "environment_id": f"scan{i % 90:02d}",
+            "scenes": [
+                {"step_index": s, "viewpoint_id": f"v{s}", "description": f"a room with a {lm}"}
+                for s, lm in enumerate(lms)
+            ],
+            "decisions": [
+                {
+                    "step_index": 0,
+                    "viewpoint_id": "v0",
+                    "thinking": "t",
+                    "planning": "p",
+                    "action": {"type": "move", "viewpoint_id": "v1"},
+                    "chosen_text": f"a {lms[0]}",
+                }
+            ],
+            "revised": {
+                "step_index": 0,
+                "thinking": "the other way",
+                "planning": "turn around",
+                "action": {"type": "move", "viewpoint_id": "v2"},
+                "correct_text": f"a {lms[-1]}",
+            },
+            "outcome": {"ne": round(rng.uniform(0, 10), 2), "sr": float(rng.random() < 0.5)},
+        }
+    )
+    return exp.id, exp.model_dump_json()
+
+
+def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]:
+    """Latency of one retrieval at each store size in a real Chroma PersistentClient (ChromaExperienceIndex).
+
+    Stored vectors are random unit vectors (embedding 100k texts would take longer than the benchmark itself);
+    queries are real: `index` = ChromaExperienceIndex.query(k=2) with a random unit vector (it filters
+    `where status = active` inside Chroma), `unfiltered` = the same collection queried without that metadata
+    filter (what the index would cost if inactive experiences were kept out of the collection instead),
+    `retriever` = ExperienceRetriever.retrieve_sync(k=2), i.e. a fresh (uncached) MiniLM embedding of a
+    landmark query plus the index query.
+    """
+    from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+    from app.core.experience import Experience
+    from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
+    from app.core.retrieval import ExperienceRetriever
+
+    terms = sorted({t for t in (*ROOMS, *OBJECTS, *STRUCTURES) if t})
+    rng = random.Random(0)
+    nprng = np.random.default_rng(0)
+    sizes = sorted(set(opts.retrieval_sizes))
+    rows: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="sevln-perf-chroma-") as tmp:
+        client = make_client(path=Path(tmp))
+        index = ChromaExperienceIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
+        retriever = ExperienceRetriever(embedder, index)
+        collection = index._collection  # bulk load straight into the same collection the index queries
+        batch = min(int(client.get_max_batch_size()), 5000)
+        have = 0
+        for size in sizes:
+            t0 = time.perf_counter()
+            while have < size:
+                n = min(batch, size - have)
+                pairs = [_synthetic_experience_json(have + j, rng, terms) for j in range(n)]
+                vecs = nprng.standard_normal((n, embedder.dimension)).astype(np.float32)
+                vecs /= np.linalg.norm(vecs, axis=1, keepdims=True)
+                collection.add(
+                    ids=[p[0] for p in pairs],
+                    embeddings=vecs,
+                    documents=[p[1] for p in pairs],
+                    metadatas=[
+                        {"status": "active", "version": 1, "environment_id": f"scan{(have + j) % 90:02d}"}
+                        for j in range(n)
+                    ],
+                )
+                have += n
+            load_s = time.perf_counter() - t0
+            qs = nprng.standard_normal((opts.retrieval_queries, embedder.dimension)).astype(np.float32)
+            qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+            index.query(qs[0], 2)
+            idx_ms = []
+            for q in qs:
+                t1 = time.perf_counter()
+                hits = index.query(q, 2)
+                idx_ms.append((time.perf_counter() - t1) * 1000.0)
+                assert len(hits) == 2 and isinstance(hits[0][0], Experience)
+            raw_ms = []
+            for q in qs:
+                t1 = time.perf_counter()
+                raw = collection.query(
+                    query_embeddings=q.reshape(1, -1), n_results=2, include=["documents", "distances"]
+                )
+                raw_ms.append((time.perf_counter() - t1) * 1000.0)
+                assert len(raw["ids"][0]) == 2
+            full_ms = []
+            for j in range(min(100, opts.retrieval_queries)):
+                lms = rng.sample(terms, 3) + [f"perf-{size}-{j}"]
+                t1 = time.perf_counter()
+                retriever.retrieve_sync(lms, "walk past " + " and ".join(lms), 2)
+                full_ms.append((time.perf_counter() - t1) * 1000.0)
+            rows[str(size)] = {
+                "count": index.count(),
+                "load_s": round(load_s, 2),
+                "index_query_ms": percentiles(idx_ms),
+                "unfiltered_query_ms": percentiles(raw_ms),
+                "retriever_ms": percentiles(full_ms),
+            }
+            log(
+                f"retrieval at {size}: index p50 {rows[str(size)]['index_query_ms']['p50']} ms, "
+                f"with embedding p50 {rows[str(size)]['retriever_ms']['p50']} ms"
+            )
+    return {
+        "store": "Chroma PersistentClient (hnsw, cosine) via app.adapters.chroma_index",
+        "k": 2,
+        "sizes": rows,
+    }
+
+
+class PromptProbe:
+    """Wraps the built-in policy: records the LLM prompt's size for each step's context, and keeps walking
+    (nearest unvisited candidate, else the first one) when the policy would stop early, so contexts reach
+    step 15."""
+
+    name = "builtin"
+
+    def __init__(self, inner: Policy) -> None:
+        from app.core.prompting import PromptGenerator
+
+        self.inner = inner
+        self.generator = PromptGenerator()
+        self.sizes: dict[int, list[tuple[int, int, int]]] = {}
+
+    async def decide(self, ctx: DecisionContext) -> Decision:
+        from app.core.decider import fallback_action
+        from app.core.prompting import prompt_size
+
+        chars, tokens = prompt_size(self.generator.build(ctx, images=False))
+        self.sizes.setdefault(ctx.step_index + 1, []).append((chars, tokens, len(ctx.experiences)))
+        decision = await self.inner.decide(ctx)
+        if decision.action.type == "stop" and ctx.step_index + 1 < ctx.max_steps:
+            action, _what = fallback_action(ctx)
+            if action.type == "stop" and ctx.observation.candidates:
+                action = Action.move(ctx.observation.candidates[0].viewpoint_id)
+            decision = decision.model_copy(update={"action": action})
+        return decision
+
+
+async def prompt_sizes(
+    opts: PerfOptions, world: NavigationWorld, embedder: Embedder, log: Log
+) -> dict[str, Any]:
+    """Prompt size of the LLM decider (PromptGenerator, S_R + user message, 2 shots) at steps 1/5/10/15."""
+    from app.adapters.memory_index import InMemoryExperienceIndex
+    from app.bench.inprocess import InProcessBackend, build_agent
+
+    agent = build_agent(embedder, InMemoryExperienceIndex(), None)
+    backend = InProcessBackend(world, agent)
+    episodes = world.episodes(opts.dataset)
+    warm = BenchConfig.model_validate(
+        {"dataset": opts.dataset, "data_dir": opts.data_dir, "mode": "in-process"}
+    )
+    await play(backend, episodes[: opts.prompt_warmup], warm)
+    probe = PromptProbe(agent.policies["builtin"])
+    agent.policies["builtin"] = probe
+    cfg = BenchConfig.model_validate(
+        {"dataset": opts.dataset, "data_dir": opts.data_dir, "mode": "in-process", "reflection": False}
+    )
+    await play(
+        backend, episodes[opts.prompt_warmup : opts.prompt_warmup + opts.prompt_episodes], cfg, first_index=0
+    )
+    rows = {}
+    for step in PROMPT_STEPS:
+        got = probe.sizes.get(step, [])
+        if not got:
+            continue
+        chars = [c for c, _t, _e in got]
+        rows[str(step)] = {
+            "contexts": len(got),
+            "chars_mean": round(statistics.fmean(chars), 1),
+            "chars_max": max(chars),
+            "tokens_mean": round(statistics.fmean(t for _c, t, _e in got), 1),
+            "tokens_max": max(t for _c, t, _e in got),
+            "experiences_mean": round(statistics.fmean(e for _c, _t, e in got), 2),
+        }
+    log(f"prompt sizes: {json.dumps(rows)}")
+    return {
+        "method": "characters of the system + user message text from app.core.prompting.PromptGenerator (images "
+        "off); approx tokens = ceil(chars / 4), the rule of thumb of app.core.prompting.prompt_size",
+        "warmup_episodes": opts.prompt_warmup,
+        "store_size": agent.retriever.index.count(),
+        "steps": rows,
+    }
+
+
+async def run_perf(opts: PerfOptions, *, log: Log = print) -> dict[str, Any]:
+    """The selected parts, in one document."""
+    world = open_world(BenchConfig.model_validate({"dataset": opts.dataset, "data_dir": opts.data_dir}))
+    set_torch_threads(opts.torch_threads)
+    embedder = await asyncio.to_thread(load_embedder)
+    result: dict[str, Any] = {
+        "dataset": opts.dataset,
+        "cpu_count": os.cpu_count(),
+        "started_at": time.time(),
+        "load_avg_at_start": list(os.getloadavg()),
+    }
+    if "prompt" in opts.parts:
+        result["prompt_size"] = await prompt_sizes(opts, world, embedder, log)
+    if "retrieval" in opts.parts:
+        result["retrieval"] = await asyncio.to_thread(retrieval, opts, embedder, log)
+    if "throughput" in opts.parts:
+        result["throughput_builtin"] = await throughput(opts, world, llm=False, log=log)
+    if "llm" in opts.parts:
+        result["throughput_llm"] = await throughput(opts, world, llm=True, log=log)
+    if "overhead" in opts.parts:
+        result["http_vs_in_process"] = await overhead(opts, world, log)
+    result["load_avg_at_end"] = list(os.getloadavg())
+    return result
+
+
+def _ratio_line(block: dict[str, Any], target: float, robots: int) -> str:
+    """Whether `robots` robots reach `target`× one robot's steps/s (the issue's targets)."""
+    row = block["robots"].get(str(robots))
+    if row is None:
+        return f"No run with {robots} robots, so the {target}× target at {robots} robots is not measured."
+    got = row["speedup_vs_1"]
+    verdict = "meets" if got is not None and got >= target else "misses"
+    return f"{robots} robots reach {got}× one robot's steps/s: {verdict} the issue's target of {target}×."
+
+
+def perf_markdown(result: dict[str, Any]) -> str:
+    """perf.md: the same figures as tables."""
+    load = ", ".join(f"{x:.1f}" for x in result.get("load_avg_at_start", []))
+    lines = [
+        f"# Performance figures ({result['dataset']}, {result['cpu_count']} CPUs)",
+        "",
+        f"Machine load average (1/5/15 min) when the measurement started: {load}.",
+        "",
+    ]
+    for key, title, target, robots in (
+        ("throughput_builtin", "Built-in policy over HTTP", 1.6, 8),
+        ("throughput_llm", "LLM policy over HTTP against the fake OpenAI-compatible server", 20.0, 32),
+    ):
+        block = result.get(key)
+        if not block:
+            continue
+        delay = f", answers after {block['llm_delay_ms']:.0f} ms" if block.get("llm_delay_ms") else ""
+        lines += [
+            f"## {title}{delay}",
+            "",
+            "| robots | episodes | steps | wall (s) | steps/s | × one robot | step p50 (ms) | step p99 (ms) | "
+            "mean http / service / policy / llm (ms) | session start p50 (ms) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for n, row in sorted(block["robots"].items(), key=lambda kv: int(kv[0])):
+            split = row["step_split_mean_ms"]
+            lines.append(
+                f"| {n} | {row['episodes']} | {row['steps']} | {row['wall_s']:.2f} | {row['steps_per_s']:.2f} | "
+                f"{row['speedup_vs_1']} | {row['step_wall_ms']['p50']:.1f} | {row['step_wall_ms']['p99']:.1f} | "
+                f"{split['http']:.1f} / {split['service']:.1f} / {split['policy']:.1f} / {split['llm']:.1f} | "
+                f"{row['session_start_ms']['p50']:.1f} |"
+            )
+        lines += ["", _ratio_line(block, target, robots), ""]
+    ov = result.get("http_vs_in_process")
+    if ov:
+        lines += [
+            "## HTTP vs in-process (same episodes, reflection on, one robot)",
+            "",
+            f"{ov['episodes']} episodes: in-process {ov['in_process_s']:.2f} s, HTTP {ov['http_s']:.2f} s, ratio "
+            f"{ov['ratio']:.2f} (target ≤ 1.3); identical trajectories {ov['identical_trajectories']}/{ov['episodes']}.",
+            "",
+        ]
+    rt = result.get("retrieval")
+    if rt:
+        lines += [
+            f"## Retrieval latency ({rt['store']}, k = {rt['k']})",
+            "",
+            "| experiences | load (s) | index p50 (ms) | index p99 (ms) | unfiltered p50 (ms) | "
+            "unfiltered p99 (ms) | with embedding p50 (ms) | with embedding p99 (ms) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for _size, row in sorted(rt["sizes"].items(), key=lambda kv: int(kv[0])):
+            lines.append(
+                f"| {row['count']} | {row['load_s']:.1f} | {row['index_query_ms']['p50']:.2f} | "
+                f"{row['index_query_ms']['p99']:.2f} | {row['unfiltered_query_ms']['p50']:.2f} | "
+                f"{row['unfiltered_query_ms']['p99']:.2f} | {row['retriever_ms']['p50']:.2f} | "
+                f"{row['retriever_ms']['p99']:.2f} |"
+            )
+        lines += [
+            "",
+            "index = ChromaExperienceIndex.query (Chroma `where status = active`); unfiltered = the same "
+            "collection without the metadata filter; with embedding = ExperienceRetriever.retrieve_sync "
+            "(uncached MiniLM query embedding + index query). Target: under 20 ms p50 at 100k.",
+            "",
+        ]
+    ps = result.get("prompt_size")
+    if ps:
+        lines += [
+            "## Prompt size of the LLM decider",
+            "",
+            f"Method: {ps['method']}. Store of {ps['store_size']} experiences after {ps['warmup_episodes']} "
+            "warm-up episodes.",
+            "",
+            "| step | contexts | chars (mean) | chars (max) | tokens ≈ (mean) | tokens ≈ (max) | shots |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for step, row in sorted(ps["steps"].items(), key=lambda kv: int(kv[0])):
+            lines.append(
+                f"| {step} | {row['contexts']} | {row['chars_mean']:.0f} | {row['chars_max']} | "
+                f"{row['tokens_mean']:.0f} | {row['tokens_max']} | {row['experiences_mean']:.1f} |"
+            )
+        lines.append("")
+    return "\n".join(lines)

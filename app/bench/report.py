@@ -1,0 +1,347 @@
+"""report.json, the Markdown summary, `compare A B`, and recomputing every metric from the trajectories."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from app.bench.harness import BenchResult
+from app.bench.records import EpisodeRecord
+from app.core.metrics import EpisodeMetrics, OutcomeEvaluator, summarize
+from app.sim.world import NavigationWorld
+
+SCHEMA = "sevln-bench/1"
+METRIC_KEYS = ("ne", "osr", "sr", "spl", "ndtw", "sdtw", "cls", "tl")
+METRIC_LABELS = {
+    "ne": "NE",
+    "osr": "OSR",
+    "sr": "SR",
+    "spl": "SPL",
+    "ndtw": "nDTW",
+    "sdtw": "SDTW",
+    "cls": "CLS",
+    "tl": "TL",
+}
+# The paper's GPT-4o figures (arXiv 2507.13152, as quoted in DESIGN §1): theirs, for side-by-side display only.
+PAPER_GPT4O: dict[str, dict[str, float]] = {
+    "r2r:val_unseen": {"ne": 5.03, "osr": 66.0, "sr": 57.0, "spl": 50.0},
+    "mapgpt72": {"ne": 5.07, "osr": 64.1, "sr": 54.7, "spl": 47.0},
+    "reverie:val_unseen": {"osr": 43.7, "sr": 35.2, "spl": 24.8},
+}
+TOLERANCE = 1e-9
+
+
+def percentiles(values: Iterable[float]) -> dict[str, float]:
+    """p50/p90/p99/mean/max (nearest rank) of a sample, rounded to 0.001; zeros for an empty one."""
+    data = sorted(values)
+    if not data:
+        return {"n": 0, "p50": 0.0, "p90": 0.0, "p99": 0.0, "mean": 0.0, "max": 0.0}
+
+    def rank(q: float) -> float:
+        return data[min(len(data) - 1, max(0, math.ceil(q / 100.0 * len(data)) - 1))]
+
+    return {
+        "n": len(data),
+        "p50": round(rank(50), 3),
+        "p90": round(rank(90), 3),
+        "p99": round(rank(99), 3),
+        "mean": round(statistics.fmean(data), 3),
+        "max": round(data[-1], 3),
+    }
+
+
+def latency(records: Sequence[EpisodeRecord]) -> dict[str, dict[str, float]]:
+    """Per-step split (wall, http, service, policy, llm) and per-episode phases, in milliseconds."""
+    steps = [t for r in records for t in r.step_timings]
+    return {
+        "step_wall": percentiles(t.wall_ms for t in steps),
+        "step_http": percentiles(t.http_ms for t in steps),
+        "step_service": percentiles(t.service_ms for t in steps),
+        "step_policy": percentiles(t.policy_ms for t in steps),
+        "step_llm": percentiles(t.llm_ms for t in steps),
+        "retrieval": percentiles(r.retrieval_ms for r in records),
+        "session_start": percentiles(r.start_ms for r in records),
+        "protocol_guard": percentiles(r.protocol_ms for r in records),
+        "finish": percentiles(r.finish_ms for r in records),
+        "reflection": percentiles(r.reflection_ms for r in records),
+        "reflection_job": percentiles(r.job_ms for r in records if r.job_ms is not None),
+        "episode": percentiles(r.wall_ms for r in records),
+    }
+
+
+def _server_mismatches(records: Sequence[EpisodeRecord]) -> int:
+    """HTTP runs: episodes whose server-side R2R metrics differ from the client's (REVERIE excluded)."""
+    bad = 0
+    for r in records:
+        if r.server_metrics is None or r.target_viewpoints:
+            continue
+        if any(
+            abs(r.server_metrics.get(k, math.nan) - r.metrics[k]) > 1e-6 for k in ("ne", "sr", "spl", "osr")
+        ):
+            bad += 1
+    return bad
+
+
+def summary(result: BenchResult) -> dict[str, Any]:
+    """Means over episodes (rates ×100, metres) plus throughput and store counters."""
+    records = result.records
+    out: dict[str, Any] = dict(summarize([EpisodeMetrics(**r.metrics) for r in records])) if records else {}
+    steps = sum(r.steps for r in records)
+    wall = max(result.wall_s, 1e-9)
+    out.update(
+        {
+            "episodes": len(records),
+            "planned_episodes": result.planned,
+            "complete": result.error is None and len(records) == result.planned,
+            "steps": steps,
+            "wall_s": round(result.wall_s, 3),
+            "episodes_per_s": round(len(records) / wall, 4),
+            "steps_per_s": round(steps / wall, 3),
+            "ms_per_episode": round(1000.0 * wall / max(len(records), 1), 1),
+            "stopped_pct": round(100.0 * sum(r.stopped for r in records) / max(len(records), 1), 2),
+            "experiences_start": result.store_start,
+            "experiences_end": result.store_end,
+            "experiences_created": len({i for r in records for i in r.experience_ids}),
+            "leaked_retrievals": sum(r.leaked for r in records),
+            "fallback_steps": sum(t.fallback for r in records for t in r.step_timings),
+            "reflection_failures": sum(r.job_status == "failed" for r in records),
+            "server_metric_mismatches": _server_mismatches(records),
+        }
+    )
+    return out
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=False
+        )
+    except OSError:
+        return None
+    return out.stdout.strip() or None
+
+
+def build_report(result: BenchResult) -> dict[str, Any]:
+    """The whole report.json document."""
+    return {
+        "schema": SCHEMA,
+        "label": result.config.describe(),
+        "config": result.config.model_dump(mode="json"),
+        "backend": result.backend,
+        "host": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "git_commit": _git_commit(),
+            "load_avg_at_end": list(os.getloadavg()),
+        },
+        "started_at": result.started_at,
+        "error": result.error,
+        "summary": summary(result),
+        "latency_ms": latency(result.records),
+        "paper_gpt4o": PAPER_GPT4O.get(result.config.dataset),
+        "episodes": [r.model_dump(mode="json") for r in result.records],
+    }
+
+
+def load_report(path: Path) -> dict[str, Any]:
+    """A report.json (or the folder holding one)."""
+    file = path / "report.json" if path.is_dir() else path
+    data = json.loads(file.read_text())
+    if data.get("schema") != SCHEMA:
+        raise ValueError(f"{file} is not a {SCHEMA} report (schema {data.get('schema')!r})")
+    return data
+
+
+def records_of(report: dict[str, Any]) -> list[EpisodeRecord]:
+    return [EpisodeRecord.model_validate(e) for e in report["episodes"]]
+
+
+# -- recompute ------------------------------------------------------------------------------------------------
+def recompute(report: dict[str, Any], world: NavigationWorld) -> list[str]:
+    """Re-score every trajectory with OutcomeEvaluator on the world's graphs; returns the disagreements."""
+    problems: list[str] = []
+    recomputed: list[EpisodeMetrics] = []
+    for ep in report["episodes"]:
+        evaluator = OutcomeEvaluator(world.graph(ep["scan"]))
+        if ep.get("target_viewpoints"):
+            m = evaluator.evaluate_reverie(
+                ep["trajectory"], ep["reference_path"], set(ep["target_viewpoints"])
+            )
+        else:
+            m = evaluator.evaluate(ep["trajectory"], ep["reference_path"])
+        recomputed.append(m)
+        for key, value in m.as_dict().items():
+            if abs(value - ep["metrics"][key]) > TOLERANCE:
+                problems.append(
+                    f"episode {ep['id']}: {key} is {ep['metrics'][key]} in the report, {value} recomputed"
+                )
+        if len(ep["trajectory"]) - 1 > ep["steps"]:
+            problems.append(f"episode {ep['id']}: {len(ep['trajectory']) - 1} moves in {ep['steps']} steps")
+    if recomputed:
+        means = summarize(recomputed)
+        for key, value in means.items():
+            stored = report["summary"].get(key)
+            if stored is None or abs(float(stored) - value) > 1e-6:
+                problems.append(f"summary: {key} is {stored} in the report, {value} recomputed")
+    return problems
+
+
+# -- Markdown -------------------------------------------------------------------------------------------------
+def _fmt(value: Any, digits: int = 2) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def metrics_row(label: str, values: dict[str, Any]) -> str:
+    cells = [label, _fmt(values.get("episodes"))] + [_fmt(values.get(k)) for k in METRIC_KEYS]
+    return "| " + " | ".join(cells) + " |"
+
+
+METRICS_HEADER = (
+    "| run | episodes | "
+    + " | ".join(METRIC_LABELS[k] for k in METRIC_KEYS)
+    + " |\n"
+    + "|---" * (len(METRIC_KEYS) + 2)
+    + "|"
+)
+
+
+def evolution_table(records: Sequence[EpisodeRecord], parts: int = 4) -> list[dict[str, Any]]:
+    """SR/OSR/SPL over consecutive slices of the run (dataset order) with the store size at each slice."""
+    rows: list[dict[str, Any]] = []
+    n = len(records)
+    if n == 0:
+        return rows
+    parts = min(parts, n)
+    for p in range(parts):
+        chunk = records[p * n // parts : (p + 1) * n // parts]
+        rows.append(
+            {
+                "episodes": f"{chunk[0].index + 1}–{chunk[-1].index + 1}",
+                "experiences": f"{chunk[0].experiences_before}–{chunk[-1].experiences_before}",
+                **{k: 100.0 * statistics.fmean(r.metrics[k] for r in chunk) for k in ("sr", "osr", "spl")},
+            }
+        )
+    return rows
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """summary.md: metrics, throughput, latency split, self-evolution slices."""
+    s = report["summary"]
+    cfg = report["config"]
+    lines = [f"# {report['label']}", ""]
+    if report.get("error"):
+        lines += [f"**Incomplete run**: {report['error']}", ""]
+    lines += [
+        f"Dataset `{cfg['dataset']}`, {s['episodes']} episodes (limit {cfg['limit']}), mode {cfg['mode']}, "
+        f"policy {cfg['policy']}, {cfg['shots']} shots, CoT {_fmt(cfg['cot'])}, reflection {_fmt(cfg['reflection'])}, "
+        f"evaluator {_fmt(cfg['evaluator'])}, protocol {cfg['protocol']}, concurrency {cfg['concurrency']}, "
+        f"{'fresh' if cfg['fresh_store'] else 'kept'} store.",
+        "",
+        METRICS_HEADER,
+        metrics_row("this run", s),
+    ]
+    paper = report.get("paper_gpt4o")
+    if paper:
+        lines.append(metrics_row("paper, GPT-4o (theirs)", paper))
+    lines += [
+        "",
+        "Rates ×100; NE and TL in metres.",
+        "",
+        f"Wall {s['wall_s']:.1f} s: {s['ms_per_episode']:.0f} ms per episode, {s['steps_per_s']:.2f} steps/s, "
+        f"{s['steps']} steps; episodes that stopped themselves {s['stopped_pct']:.1f}%. Experiences in the store "
+        f"{s['experiences_start']} → {_fmt(s['experiences_end'])} ({s['experiences_created']} created); leaked "
+        f"retrievals {s['leaked_retrievals']}; LLM fallback steps {s['fallback_steps']}; reflection failures "
+        f"{s['reflection_failures']}; server/client metric mismatches {s['server_metric_mismatches']}.",
+        "",
+        "| latency (ms) | n | p50 | p90 | p99 | mean | max |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, st in report["latency_ms"].items():
+        lines.append(
+            f"| {name} | {st['n']} | {st['p50']:.2f} | {st['p90']:.2f} | {st['p99']:.2f} | {st['mean']:.2f} | "
+            f"{st['max']:.2f} |"
+        )
+    lines += [
+        "",
+        "Step split: wall = what the robot waited; http = wall − server_timing.total_ms; service = server total − "
+        "agent step; policy = agent step − LLM time; llm = time inside LLM calls. retrieval is at session start.",
+        "",
+        "| episodes | experiences in store | SR | OSR | SPL |",
+        "|---|---|---|---|---|",
+    ]
+    for row in evolution_table(records_of(report)):
+        lines.append(
+            f"| {row['episodes']} | {row['experiences']} | {row['sr']:.1f} | {row['osr']:.1f} | {row['spl']:.1f} |"
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
+# -- compare --------------------------------------------------------------------------------------------------
+COMPARE_ROWS: tuple[tuple[str, str, bool], ...] = (
+    ("episodes", "episodes", False),
+    ("ne", "NE (m)", False),
+    ("osr", "OSR", True),
+    ("sr", "SR", True),
+    ("spl", "SPL", True),
+    ("ndtw", "nDTW", True),
+    ("sdtw", "SDTW", True),
+    ("cls", "CLS", True),
+    ("tl", "TL (m)", False),
+    ("steps_per_s", "steps/s", True),
+    ("ms_per_episode", "ms/episode", False),
+    ("experiences_end", "experiences at end", False),
+    ("leaked_retrievals", "leaked retrievals", False),
+)
+
+
+def compare(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """Rows (name, A, B, B − A) over the summaries, p50 step latency, and differing config switches."""
+    rows: list[tuple[str, str, str, str]] = []
+    sa, sb = a["summary"], b["summary"]
+    for key, name, _higher_better in COMPARE_ROWS:
+        va, vb = sa.get(key), sb.get(key)
+        delta = f"{vb - va:+.2f}" if isinstance(va, int | float) and isinstance(vb, int | float) else ""
+        rows.append((name, _fmt(va), _fmt(vb), delta))
+    for key in ("step_wall", "step_http", "step_service", "step_policy", "step_llm", "retrieval"):
+        va, vb = a["latency_ms"][key]["p50"], b["latency_ms"][key]["p50"]
+        rows.append((f"{key} p50 (ms)", _fmt(va), _fmt(vb), f"{vb - va:+.2f}"))
+    ca, cb = a["config"], b["config"]
+    for key in sorted(set(ca) | set(cb)):
+        if ca.get(key) != cb.get(key):
+            rows.append((f"config.{key}", _fmt(ca.get(key)), _fmt(cb.get(key)), "differs"))
+    return rows
+
+
+def compare_markdown(a: dict[str, Any], b: dict[str, Any]) -> str:
+    lines = [f"| | A: {a['label']} | B: {b['label']} | B − A |", "|---|---|---|---|"]
+    lines += [f"| {n} | {x} | {y} | {d} |" for n, x, y, d in compare(a, b)]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(result: BenchResult, out: Path) -> dict[str, Any]:
+    """report.json, summary.md and the PNG plots into `out`; returns the report."""
+    from app.bench.plots import write_plots
+
+    out.mkdir(parents=True, exist_ok=True)
+    report = build_report(result)
+    report["plots"] = write_plots(report, out)
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "summary.md").write_text(markdown(report))
+    return report
