@@ -100,7 +100,7 @@ def test_quarantined_and_archived_are_never_returned(retriever: ExperienceRetrie
             _exp("ok", ["garage", "car"]),
         ]
     )
-    assert retriever.index.count() == 3
+    assert retriever.index.count() == 1  # non-active experiences live in SQL only, never in the index
     hits = retriever.retrieve_sync(["kitchen", "sofa"], "x", 10)
     assert [e.id for e, _ in hits] == ["ok"]
 

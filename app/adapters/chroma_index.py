@@ -1,7 +1,9 @@
 """Chroma-backed ExperienceIndex: our own embeddings (never Chroma's default ONNX model), cosine space.
 
 The collection is named after the embedding model so a model change never mixes vectors. Each record's document is
-the experience JSON, so a query returns whole experiences; `status` is metadata and only `active` ones match.
+the experience JSON, so a query returns whole experiences. Only `active` experiences are kept in the collection:
+a quarantined or archived one is removed from it (SQL keeps it), so queries need no metadata filter, which in
+Chroma turns the HNSW search into a scan (368 ms instead of ~2 ms at 100k records, measured by `sevln bench perf`).
 """
 
 from __future__ import annotations
@@ -71,13 +73,18 @@ class ChromaExperienceIndex:
             raise ValueError(
                 f"expected {len(experiences)} vectors of dimension {self.dimension}, got {vecs.shape}"
             )
+        keep = [i for i, e in enumerate(experiences) if e.status == "active"]
+        drop = [e.id for e in experiences if e.status != "active"]
         with self._lock:
-            self._collection.upsert(
-                ids=[e.id for e in experiences],
-                embeddings=vecs,
-                documents=[e.model_dump_json() for e in experiences],
-                metadatas=[_metadata(e) for e in experiences],
-            )
+            if keep:
+                self._collection.upsert(
+                    ids=[experiences[i].id for i in keep],
+                    embeddings=vecs[keep],
+                    documents=[experiences[i].model_dump_json() for i in keep],
+                    metadatas=[_metadata(experiences[i]) for i in keep],
+                )
+            if drop:
+                self._collection.delete(ids=drop)
 
     def query(self, vector: np.ndarray, k: int) -> list[tuple[Experience, float]]:
         if k <= 0:
@@ -87,7 +94,6 @@ class ChromaExperienceIndex:
             result = self._collection.query(
                 query_embeddings=query,
                 n_results=k,
-                where={"status": "active"},
                 include=["documents", "distances"],
             )
         docs = (result.get("documents") or [[]])[0]
@@ -109,7 +115,7 @@ class ChromaExperienceIndex:
             return int(self._collection.count())
 
     def ids(self) -> list[str]:
-        """Every id in the collection (any status)."""
+        """Every id in the collection (the active experiences)."""
         with self._lock:
             return list(self._collection.get(include=[])["ids"])
 

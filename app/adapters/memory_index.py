@@ -10,7 +10,7 @@ from app.core.experience import Experience
 
 
 class InMemoryExperienceIndex:
-    """Exact cosine search over normalised vectors; only `active` experiences are returned."""
+    """Exact cosine search over normalised vectors; like the Chroma index it holds only `active` experiences."""
 
     def __init__(self) -> None:
         self._items: dict[str, tuple[Experience, np.ndarray]] = {}
@@ -19,7 +19,10 @@ class InMemoryExperienceIndex:
 
     def upsert(self, experiences: Sequence[Experience], vectors: np.ndarray) -> None:
         for exp, vec in zip(experiences, vectors, strict=True):
-            self._items[exp.id] = (exp, np.asarray(vec, dtype=np.float32))
+            if exp.status == "active":
+                self._items[exp.id] = (exp, np.asarray(vec, dtype=np.float32))
+            else:
+                self._items.pop(exp.id, None)
         self._matrix = None
 
     def delete(self, ids: Sequence[str]) -> None:
@@ -34,7 +37,7 @@ class InMemoryExperienceIndex:
         if k <= 0:
             return []
         if self._matrix is None:
-            self._ids = [i for i, (e, _) in self._items.items() if e.status == "active"]
+            self._ids = list(self._items)
             self._matrix = (
                 np.stack([self._items[i][1] for i in self._ids]) if self._ids else np.zeros((0, len(vector)))
             )

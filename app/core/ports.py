@@ -23,7 +23,10 @@ class Embedder(Protocol):
 
 @runtime_checkable
 class ExperienceIndex(Protocol):
-    """A vector index over experiences. Implementations: in-memory (tests, bench) and Chroma."""
+    """A vector index over the *active* experiences (upserting another status removes it from the index).
+
+    Implementations: in-memory (tests, bench) and Chroma. SQL keeps every experience; the index only what is
+    retrievable, so a query needs no status filter."""
 
     def upsert(self, experiences: Sequence[Experience], vectors: np.ndarray) -> None: ...
 

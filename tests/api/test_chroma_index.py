@@ -36,13 +36,16 @@ def test_matches_in_memory_index_and_persists(tmp_path: Path, embedder: Any) -> 
     assert np.allclose([s for _, s in got], [s for _, s in want], atol=1e-4)
     assert "e3" not in {e.id for e, _ in chroma.query(query, 10)}
     assert got[0][0] == exps[0]
+    assert chroma.count() == 4  # the archived e3 is kept in SQL only, never in the index
 
     chroma.delete(["e0"])
-    assert chroma.count() == 4 and "e0" not in {e.id for e, _ in chroma.query(query, 10)}
+    assert chroma.count() == 3 and "e0" not in {e.id for e, _ in chroma.query(query, 10)}
     reopened = ChromaExperienceIndex(
         make_client(path=tmp_path / "c"), model_name=embedder.model_name, dimension=embedder.dimension
     )
-    assert sorted(reopened.ids()) == ["e1", "e2", "e3", "e4"]
+    assert sorted(reopened.ids()) == ["e1", "e2", "e4"]
+    reopened.upsert([exps[1].model_copy(update={"status": "quarantined"})], vecs[1:2])
+    assert sorted(reopened.ids()) == ["e2", "e4"]
     assert reopened._collection.configuration.get("embedding_function") is None
     reopened.clear()
     assert reopened.count() == 0
