@@ -47,7 +47,10 @@ def serve(
 
 
 @cli.command()
-def worker() -> None:
+def worker(
+    burst: Annotated[bool, typer.Option(help="exit once the queue is empty (for scripts and tests)")] = False,
+    log_level: Annotated[str, typer.Option(help="logging level")] = "info",
+) -> None:
     """Run reflection workers only (the scaled deployment, with a queue at SEVLN_QUEUE_URL)."""
     settings = Settings()
     if not settings.queue_url:
@@ -57,8 +60,12 @@ def worker() -> None:
             err=True,
         )
         raise typer.Exit(code=2)
-    typer.echo("the queue-backed worker (SEVLN_QUEUE_URL) is not part of this build yet", err=True)
-    raise typer.Exit(code=2)
+    import logging
+
+    from app.workers.arq_worker import build_worker
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    build_worker(settings, burst=burst).run()
 
 
 @cli.command()
@@ -108,13 +115,15 @@ def export_openapi(
     typer.echo(f"wrote {out}")
 
 
-def _register_run() -> None:
+def _register_research_commands() -> None:
+    from app.bench.cli import bench_app
     from app.sim.experiment import run_command
 
     cli.command("run")(run_command)
+    cli.add_typer(bench_app, name="bench")
 
 
-_register_run()
+_register_research_commands()
 
 
 def main() -> None:

@@ -38,6 +38,7 @@ from app.core.scene import SceneDescriber
 from app.db.engine import Database, create_engine
 from app.db.migrate import upgrade_head
 from app.settings import Settings
+from app.workers.queue import JobQueue, LocalJobQueue
 from app.workers.reflection import ReflectionWorker
 
 log = logging.getLogger(__name__)
@@ -85,11 +86,6 @@ async def open_resources(
     llm: ChatModel | None = None,
 ) -> Resources:
     """Create and connect everything the service needs (migrating SQL to head first)."""
-    if settings.queue_url or settings.events_url:
-        raise RuntimeError(
-            "SEVLN_QUEUE_URL / SEVLN_EVENTS_URL (the scaled deployment) are not supported by this build yet; "
-            "unset them to run the embedded default"
-        )
     engine = create_engine(settings.sql_url)
     await upgrade_head(engine)
     db = Database(engine)
@@ -107,7 +103,15 @@ async def open_resources(
     agent = build_agent(retriever, embedder, llm)
     bus = EventBus(settings.ws_queue_size)
     events = EventService(bus, metrics)
+    fanout = None
+    if settings.events_url:
+        from app.adapters.redis_events import RedisEventFanout
+
+        fanout = RedisEventFanout(settings.events_url, bus, on_delivered=events.count_dropped)
+        await fanout.start()
+        events.fanout = fanout
     wakeup = asyncio.Event()
+    queue = await open_queue(settings, wakeup)
     return Resources(
         settings=settings,
         engine=engine,
@@ -122,13 +126,24 @@ async def open_resources(
         events=events,
         metrics=metrics,
         sessions=SessionService(
-            db=db, agent=agent, events=events, metrics=metrics, settings=settings, wakeup=wakeup
+            db=db, agent=agent, events=events, metrics=metrics, settings=settings, wakeup=wakeup, queue=queue
         ),
         experiences=ExperienceService(db=db, retriever=retriever, index=index, agent=agent),
         environments=EnvironmentService(db=db),
         jobs=JobService(db=db),
         worker_wakeup=wakeup,
+        queue=queue,
+        fanout=fanout,
     )
+
+
+async def open_queue(settings: Settings, wakeup: asyncio.Event) -> JobQueue:
+    """arq on Redis when SEVLN_QUEUE_URL is set, else the embedded worker's wake-up."""
+    if settings.queue_url:
+        from app.workers.queue import ArqJobQueue
+
+        return await ArqJobQueue.connect(settings.queue_url)
+    return LocalJobQueue(wakeup)
 
 
 def make_worker(resources: Resources) -> ReflectionWorker:
@@ -155,7 +170,13 @@ async def close_resources(resources: Resources, *, owns_llm: bool) -> None:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+    if resources.fanout is not None:
+        with contextlib.suppress(Exception):
+            await resources.fanout.close()
     resources.bus.close()
+    if resources.queue is not None:
+        with contextlib.suppress(Exception):
+            await resources.queue.close()
     if owns_llm and resources.llm is not None:
         aclose = getattr(resources.llm, "aclose", None)
         if aclose is not None:

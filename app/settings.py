@@ -44,6 +44,8 @@ class Settings(BaseSettings):
     job_lease_s: float = Field(default=120.0, gt=0)
     job_max_attempts: int = Field(default=3, ge=1)
     worker_poll_s: float = Field(default=1.0, gt=0)
+    job_retry_backoff_s: float = Field(default=1.0, gt=0)
+    worker_concurrency: int = Field(default=2, ge=1)
 
     ws_queue_size: int = Field(default=256, ge=1)
     max_image_chars: int = Field(default=2_000_000, ge=1)

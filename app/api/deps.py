@@ -20,10 +20,12 @@ from app.settings import Settings
 
 if TYPE_CHECKING:
     from app.adapters.chroma_index import ChromaExperienceIndex
+    from app.adapters.redis_events import RedisEventFanout
     from app.api.environments.service import EnvironmentService
     from app.api.experiences.service import ExperienceService
     from app.api.jobs.service import JobService
     from app.api.sessions.service import SessionService
+    from app.workers.queue import JobQueue
 
 
 @dataclass
@@ -49,6 +51,8 @@ class Resources:
     worker_wakeup: asyncio.Event = field(default_factory=asyncio.Event)
     worker_stop: asyncio.Event = field(default_factory=asyncio.Event)
     worker_task: asyncio.Task[None] | None = None
+    queue: JobQueue | None = None
+    fanout: RedisEventFanout | None = None
 
 
 def get_resources(request: Request) -> Resources:

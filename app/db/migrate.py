@@ -30,9 +30,15 @@ def _upgrade(connection: Connection) -> None:
     command.upgrade(cfg, "head")
 
 
+MIGRATION_LOCK = 0x5E71_0001  # a PostgreSQL advisory lock id of our own
+
+
 async def upgrade_head(engine: AsyncEngine) -> None:
-    """Bring the database to the latest migration."""
+    """Bring the database to the latest migration. On PostgreSQL, processes starting together (several API
+    replicas and workers) take an advisory lock first, so one migrates and the others then find it at head."""
     async with engine.begin() as conn:
+        if conn.dialect.name == "postgresql":
+            await conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({MIGRATION_LOCK})")
         await conn.run_sync(_upgrade)
 
 

@@ -16,7 +16,9 @@ import socket
 import uuid
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any
+from typing import Any, Literal
+
+from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.api.events.service import EventService, Outbox
 from app.api.experiences.service import ExperienceService
@@ -44,6 +46,11 @@ class Lease:
     session_id: str
     attempt: int
     max_attempts: int
+
+
+Outcome = Literal["done", "lost", "released", "retry", "failed"]
+"""done: completed; lost: another worker holds the job now; released: handed back on shutdown;
+retry: failed with attempts left (queued again); failed: failed on its last attempt."""
 
 
 class LeaseLost(Exception):
@@ -103,21 +110,25 @@ class ReflectionWorker:
                     w.cancel()
 
     async def lease(self) -> Lease | None:
+        """Lease the oldest runnable job (the embedded worker's way of finding work)."""
+        return (await self._lease(None))[0]
+
+    async def lease_job(self, job_id: str) -> tuple[Lease | None, float]:
+        """Lease the job a queue delivered: (lease, 0), or (None, seconds until another worker's lease
+        expires), or (None, 0) when the job needs nothing (unknown, done, failed, out of attempts)."""
+        return await self._lease(job_id)
+
+    async def _lease(self, job_id: str | None) -> tuple[Lease | None, float]:
         outbox = Outbox()
+        busy_s = 0.0
         async with self.db.begin() as db:
-            for dead in await jobs_repo.expired_exhausted(db):
-                dead.error = f"the lease expired on all {dead.attempts} attempts (the worker stopped mid-job)"
-                _finish(dead, status="failed", result=None)
-                session = await sessions_repo.get(db, str(dead.session_id), for_update=True)
-                if session is not None:
-                    await self.events.emit(
-                        db,
-                        outbox,
-                        session,
-                        "reflection.failed",
-                        {"job_id": dead.id, "attempts": dead.attempts, "error": dead.error},
-                    )
-            job = await jobs_repo.lease_next(db, worker_id=self.worker_id, lease_s=self.lease_s)
+            await self._fail_exhausted(db, outbox)
+            if job_id is None:
+                job = await jobs_repo.lease_next(db, worker_id=self.worker_id, lease_s=self.lease_s)
+            else:
+                job, busy_s = await jobs_repo.lease_by_id(
+                    db, job_id, worker_id=self.worker_id, lease_s=self.lease_s
+                )
             lease = None
             if job is not None:
                 lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts)
@@ -127,13 +138,40 @@ class ReflectionWorker:
                         db, outbox, session, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
                     )
         self.events.publish(outbox)
-        return lease
+        return lease, busy_s
+
+    async def fail_exhausted(self) -> None:
+        """Mark failed the jobs whose lease expired on their last attempt (their worker died every time)."""
+        outbox = Outbox()
+        async with self.db.begin() as db:
+            await self._fail_exhausted(db, outbox)
+        self.events.publish(outbox)
+
+    async def _fail_exhausted(self, db: AsyncSession, outbox: Outbox) -> None:
+        for dead in await jobs_repo.expired_exhausted(db):
+            dead.error = f"the lease expired on all {dead.attempts} attempts (the worker stopped mid-job)"
+            _finish(dead, status="failed", result=None)
+            session = await sessions_repo.get(db, str(dead.session_id), for_update=True)
+            if session is not None:
+                await self.events.emit(
+                    db,
+                    outbox,
+                    session,
+                    "reflection.failed",
+                    {"job_id": dead.id, "attempts": dead.attempts, "error": dead.error},
+                )
 
     async def run_once(self) -> bool:
         """Lease and run one job; False when there was none."""
         lease = await self.lease()
         if lease is None:
             return False
+        await self.run_leased(lease)
+        return True
+
+    async def run_leased(self, lease: Lease) -> Outcome:
+        """Run a leased job to one of its outcomes (the same path for the embedded and the queue worker)."""
+        outcome: Outcome = "done"
         beat_stop = asyncio.Event()
         heartbeat = asyncio.create_task(self._heartbeat(lease, beat_stop))
         try:
@@ -144,16 +182,21 @@ class ReflectionWorker:
             await self._complete(lease, experience)
         except LeaseLost:
             log.warning("lost the lease of job %s (attempt %s)", lease.job_id, lease.attempt)
+            outcome = "lost"
         except _Stopped:
             await self._release(lease)
+            outcome = "released"
+        except asyncio.CancelledError:
+            await asyncio.shield(self._release(lease))  # cancelled by a queue engine shutting down
+            raise
         except Exception as exc:  # noqa: BLE001 - the failure is recorded on the job
             log.exception("reflection job %s failed", lease.job_id)
-            await self._fail(lease, exc)
+            outcome = "failed" if await self._fail(lease, exc) else "retry"
         finally:
             beat_stop.set()
             with contextlib.suppress(LeaseLost, Exception):
                 await heartbeat
-        return True
+        return outcome
 
     async def _until_stopped(self, work: Any, heartbeat: asyncio.Task[None]) -> Experience | None:
         """Run the reflection; abandon it when the worker stops or the lease is lost."""
@@ -249,7 +292,8 @@ class ReflectionWorker:
         self.events.publish(outbox)
         self.metrics.jobs.labels("reflection", "done").inc()
 
-    async def _fail(self, lease: Lease, exc: BaseException) -> None:
+    async def _fail(self, lease: Lease, exc: BaseException) -> bool:
+        """Record the failure; True when it was the last attempt (the job is failed for good)."""
         outbox = Outbox()
         error = f"{type(exc).__name__}: {exc}"[:2000]
         async with self.db.begin() as db:
@@ -257,7 +301,7 @@ class ReflectionWorker:
                 db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
             )
             if job is None:
-                return
+                return False
             job.error = error
             final = job.attempts >= job.max_attempts
             if final:
@@ -275,6 +319,7 @@ class ReflectionWorker:
                 job.status, job.lease_until, job.leased_by, job.updated_at = "queued", None, None, utcnow()
         self.events.publish(outbox)
         self.metrics.jobs.labels("reflection", "failed" if final else "retried").inc()
+        return final
 
     async def _release(self, lease: Lease) -> None:
         """On shutdown: hand the job back so the next worker need not wait for the lease to expire."""

@@ -1,9 +1,16 @@
-"""Fixtures for driving the real app: a SQLite file and a Chroma store in tmp_path, the shared embedder."""
+"""Fixtures for driving the real app: SQL (a SQLite file in tmp_path, or a fresh PostgreSQL schema per test),
+a Chroma store in tmp_path (or a `chroma run` server), and the shared embedder.
+
+Every test that uses `app_factory` runs twice: on SQLite and on PostgreSQL. The PostgreSQL server is
+`SEVLN_TEST_DATABASE_URL`, else the local one at 127.0.0.1:5432; when it cannot be reached that variant is
+skipped with the reason."""
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator, Callable
+import os
+import uuid
+from collections.abc import AsyncIterator, Callable, Iterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -15,7 +22,11 @@ from fastapi import FastAPI
 from app.main import create_app
 from app.settings import Settings
 
+from .servers import PostgresServer, postgres_server
+
 AppFactory = Callable[..., FastAPI]
+SqlUrlFor = Callable[[Path], "str | None"]
+TEST_DATABASE_URL = os.environ.get("SEVLN_TEST_DATABASE_URL")  # read before _clean_env removes SEVLN_*
 
 
 def make_settings(var_dir: Path, **overrides: Any) -> Settings:
@@ -27,8 +38,6 @@ def make_settings(var_dir: Path, **overrides: Any) -> Settings:
 
 @pytest.fixture(autouse=True)
 def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
-    import os
-
     for name in list(os.environ):
         if name.startswith("SEVLN_") and name != "SEVLN_DATA_DIR":
             monkeypatch.delenv(name)
@@ -39,12 +48,49 @@ def var_dir(tmp_path: Path) -> Path:
     return tmp_path / "var"
 
 
+@pytest.fixture(scope="session")
+def postgres() -> PostgresServer:
+    """The PostgreSQL server for the `postgresql` variant (skips it, with the reason, when unreachable)."""
+    server, why = postgres_server(TEST_DATABASE_URL)
+    if server is None:
+        pytest.skip(why)
+    return server
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def sql_url_for(request: pytest.FixtureRequest) -> Iterator[SqlUrlFor]:
+    """var_dir → the SQL URL of the app using it: None (SQLite under var_dir) or a fresh PostgreSQL schema,
+    one per var_dir, dropped after the test."""
+    if request.param == "sqlite":
+        yield lambda _var_dir: None
+        return
+    server: PostgresServer = request.getfixturevalue("postgres")
+    schemas: dict[Path, str] = {}
+
+    def url_for(var_dir: Path) -> str:
+        if var_dir not in schemas:
+            schemas[var_dir] = server.create_schema(f"t_{uuid.uuid4().hex[:16]}")
+        return server.url_for_schema(schemas[var_dir])
+
+    yield url_for
+    for schema in schemas.values():
+        server.drop_schema(schema)
+
+
 @pytest.fixture
-def app_factory(embedder: Any, var_dir: Path) -> AppFactory:
+def chroma_url() -> str | None:
+    """The Chroma server of the app (None: a PersistentClient under var_dir); test modules may override it."""
+    return None
+
+
+@pytest.fixture
+def app_factory(embedder: Any, var_dir: Path, sql_url_for: SqlUrlFor, chroma_url: str | None) -> AppFactory:
     """create_app with the shared embedder; keyword arguments override settings."""
 
     def factory(**overrides: Any) -> FastAPI:
         overrides.setdefault("var_dir", var_dir)
+        overrides.setdefault("database_url", sql_url_for(overrides["var_dir"]))
+        overrides.setdefault("chroma_url", chroma_url)
         return create_app(make_settings(**overrides), embedder=embedder)
 
     return factory

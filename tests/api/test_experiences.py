@@ -1,15 +1,41 @@
-"""Experience curation: CRUD with history, statuses that hide from retrieval, search, export/import round trip."""
+"""Experience curation: CRUD with history, statuses that hide from retrieval, search, export/import round trip.
+
+Each test runs against a Chroma PersistentClient under var_dir and against a `chroma run` server (HttpClient)."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from .conftest import AppFactory, error_of, running
+from .servers import ChromaServer, chroma_executable
+
+
+@pytest.fixture(scope="module")
+def chroma_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ChromaServer]:
+    if chroma_executable() is None:
+        pytest.skip("the chroma CLI (from the chromadb package) is not installed")
+    server = ChromaServer(tmp_path_factory.mktemp("chroma-server") / "data").start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture(params=["persistent", "server"])
+def chroma_url(request: pytest.FixtureRequest) -> str | None:
+    """None: a PersistentClient under var_dir; else the URL of a `chroma run` server emptied for this test."""
+    if request.param == "persistent":
+        return None
+    server: ChromaServer = request.getfixturevalue("chroma_server")
+    server.reset()
+    return server.url
 
 
 def _body(i: int, landmarks: list[str], **extra: Any) -> dict[str, Any]:
@@ -220,10 +246,14 @@ async def test_reindex_rebuilds_the_vector_index_from_sql(
         made = [await _create(client, i, ["sofa", f"item{i}"]) for i in range(3)]
         await client.patch(f"/v1/experiences/{made[2]['id']}", json={"status": "archived"})
         resources: Any = client._transport.app.state.resources  # type: ignore[attr-defined]
+        settings = resources.settings
         resources.index.clear()
         assert await _search(client, ["sofa", "item0"]) == []
 
     monkeypatch.setenv("SEVLN_VAR_DIR", str(var_dir))
+    for name, value in (("DATABASE_URL", settings.database_url), ("CHROMA_URL", settings.chroma_url)):
+        if value:
+            monkeypatch.setenv(f"SEVLN_{name}", value)
     result = await asyncio.to_thread(CliRunner().invoke, cli, ["reindex"])  # the CLI runs its own event loop
     assert result.exit_code == 0, result.output
     assert "reindexed 3 experiences" in result.output

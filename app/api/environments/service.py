@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+from sqlalchemy.exc import IntegrityError
+
 from app.api.environments.schemas import EnvironmentIn, EnvironmentOut
 from app.api.errors import Invalid, NotFound, sentence
 from app.core.navgraph import NavigationGraph
@@ -38,9 +42,19 @@ class EnvironmentService:
             NavigationGraph.from_wire(nodes, edges)
         except ValueError as exc:
             raise Invalid(sentence(str(exc))) from exc
+        try:
+            return await self._store(environment_id, nodes, edges)
+        except IntegrityError:
+            # Another process created the same id between our read and our insert (PostgreSQL does not
+            # serialise writers as SQLite's BEGIN IMMEDIATE does): it exists now, so this PUT replaces it.
+            return await self._store(environment_id, nodes, edges)
+
+    async def _store(
+        self, environment_id: str, nodes: list[dict[str, Any]], edges: list[list[str]]
+    ) -> tuple[EnvironmentOut, bool]:
         now = utcnow()
         async with self.db.begin() as db:
-            row = await repo.get(db, environment_id)
+            row = await repo.get(db, environment_id, for_update=True)
             created = row is None
             if row is None:
                 row = EnvironmentRow(

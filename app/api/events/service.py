@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 from sqlalchemy.ext.asyncio import AsyncSession
 
@@ -42,12 +42,24 @@ class Outbox:
         self.messages: list[Message] = []
 
 
-class EventService:
-    """Appends events to SQL and publishes them on the bus after the transaction commits."""
+class EventFanout(Protocol):
+    """Carries committed events to the buses of every process (the scaled deployment: Redis pub/sub)."""
 
-    def __init__(self, bus: EventBus, metrics: ServiceMetrics) -> None:
+    def publish(self, messages: list[Message]) -> None: ...
+
+
+class EventService:
+    """Appends events to SQL and publishes them after the transaction commits: on this process's bus, or
+    through a fan-out that delivers them to every process's bus (this one's included)."""
+
+    def __init__(self, bus: EventBus, metrics: ServiceMetrics, fanout: EventFanout | None = None) -> None:
         self.bus = bus
         self.metrics = metrics
+        self.fanout = fanout
+
+    def count_dropped(self, dropped: int) -> None:
+        if dropped > 0:
+            self.metrics.ws_dropped.inc(dropped)
 
     async def emit(
         self, db: AsyncSession, outbox: Outbox, session: SessionRow, type_: str, data: dict[str, Any]
@@ -61,6 +73,10 @@ class EventService:
         """Call after commit; never blocks (slow subscribers are dropped by the bus)."""
         for message in outbox.messages:
             self.metrics.events.labels(message["type"]).inc()
+        if self.fanout is not None:
+            self.fanout.publish(outbox.messages)
+            outbox.messages = []
+            return
         before = self.bus.dropped
         self.bus.publish(outbox.messages)
         if self.bus.dropped > before:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 import uuid
 import weakref
@@ -47,6 +48,9 @@ from app.db.repositories import environments as env_repo
 from app.db.repositories import sessions as repo
 from app.db.repositories.paging import BadCursor, encode_cursor
 from app.settings import Settings
+from app.workers.queue import JobQueue
+
+log = logging.getLogger(__name__)
 
 
 def new_id(prefix: str) -> str:
@@ -86,6 +90,7 @@ class SessionService:
         metrics: ServiceMetrics,
         settings: Settings,
         wakeup: asyncio.Event,
+        queue: JobQueue | None = None,
     ) -> None:
         self.db = db
         self.agent = agent
@@ -93,6 +98,7 @@ class SessionService:
         self.metrics = metrics
         self.settings = settings
         self.wakeup = wakeup
+        self.queue = queue
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
 
     def _lock(self, session_id: str) -> asyncio.Lock:
@@ -368,6 +374,13 @@ class SessionService:
             self.events.publish(outbox)
         if job is not None:
             self.wakeup.set()
+            if self.queue is not None:
+                try:
+                    await self.queue.submit(job.id)
+                except Exception:  # noqa: BLE001 - the job row is committed; the worker's sweep enqueues it
+                    log.warning(
+                        "could not enqueue job %s; the worker sweep will pick it up", job.id, exc_info=True
+                    )
         return FinishOut(
             session_id=session_id,
             status="finished",

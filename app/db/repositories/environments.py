@@ -7,5 +7,5 @@ from sqlalchemy.ext.asyncio import AsyncSession
 from app.db.models import EnvironmentRow
 
 
-async def get(db: AsyncSession, environment_id: str) -> EnvironmentRow | None:
-    return await db.get(EnvironmentRow, environment_id)
+async def get(db: AsyncSession, environment_id: str, *, for_update: bool = False) -> EnvironmentRow | None:
+    return await db.get(EnvironmentRow, environment_id, with_for_update=for_update)

@@ -68,3 +68,41 @@ async def get_fenced(db: AsyncSession, job_id: str, *, worker_id: str, attempt: 
         .with_for_update()
     )
     return (await db.execute(stmt)).scalar_one_or_none()
+
+
+async def lease_by_id(
+    db: AsyncSession, job_id: str, *, worker_id: str, lease_s: float, now: datetime | None = None
+) -> tuple[JobRow | None, float]:
+    """Lease one named job (a queue delivered its id): (job, 0) when leased, (None, seconds) while another
+    worker's lease still holds it, (None, 0) when there is nothing to do (unknown, finished or exhausted)."""
+    now = now or utcnow()
+    job = (await db.execute(select(JobRow).where(JobRow.id == job_id).with_for_update())).scalar_one_or_none()
+    if job is None or job.status not in ("queued", "running") or job.attempts >= job.max_attempts:
+        return None, 0.0
+    if job.status == "running" and job.lease_until is not None and job.lease_until >= now:
+        return None, max((job.lease_until - now).total_seconds(), 0.001)
+    job.status = "running"
+    job.attempts += 1
+    job.leased_by = worker_id
+    job.lease_until = now + timedelta(seconds=lease_s)
+    job.updated_at = now
+    await db.flush()
+    return job, 0.0
+
+
+async def pending_ids(db: AsyncSession, *, now: datetime | None = None, limit: int = 500) -> list[str]:
+    """Jobs a worker should run: queued, or running under an expired lease, with attempts left."""
+    now = now or utcnow()
+    stmt = (
+        select(JobRow.id)
+        .where(
+            or_(
+                JobRow.status == "queued",
+                and_(JobRow.status == "running", JobRow.lease_until < now),
+            ),
+            JobRow.attempts < JobRow.max_attempts,
+        )
+        .order_by(JobRow.created_at, JobRow.id)
+        .limit(limit)
+    )
+    return list((await db.execute(stmt)).scalars().all())

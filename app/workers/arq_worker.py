@@ -1,0 +1,96 @@
+"""`sevln worker`: reflection jobs from the arq queue (SEVLN_QUEUE_URL), run as their own process.
+
+The job function leases the delivered job id in SQL and runs it through `ReflectionWorker.run_leased`, the embedded
+worker's own code path, so the deterministic experience id and the fenced, single-transaction completion are
+the same. A failure with attempts left is retried by arq after an exponential backoff; a job still leased by a
+live worker (a duplicate delivery) is deferred until that lease ends. A sweep re-enqueues queued jobs and jobs
+whose lease expired, so a job whose enqueue was lost (Redis down at finish) or whose worker died still runs.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from app.api.ops.metrics import ServiceMetrics
+from app.core.ports import Embedder
+from app.settings import Settings
+from app.workers.queue import JOB_FUNCTION, QUEUE_NAME, ArqJobQueue, redis_settings
+
+log = logging.getLogger(__name__)
+SWEEP_EVERY_S = 5
+BACKOFF_CAP_S = 60.0
+
+
+def backoff_s(base_s: float, job_try: int) -> float:
+    """Delay before try `job_try + 1`: base, 2·base, 4·base, … capped at a minute."""
+    return float(min(base_s * 2 ** max(job_try - 1, 0), BACKOFF_CAP_S))
+
+
+async def reflect(ctx: dict[str, Any], job_id: str) -> str:
+    """The arq job: lease `job_id` in SQL and run it; raise Retry to run it again later."""
+    from arq import Retry
+
+    worker = ctx["reflection"]
+    settings: Settings = ctx["settings"]
+    lease, busy_s = await worker.lease_job(job_id)
+    if lease is None:
+        if busy_s > 0:
+            raise Retry(defer=busy_s + 0.5)
+        return "nothing to do"
+    outcome = await worker.run_leased(lease)
+    if outcome in ("retry", "released"):
+        raise Retry(defer=backoff_s(settings.job_retry_backoff_s, int(ctx.get("job_try", 1))))
+    return str(outcome)
+
+
+async def sweep(ctx: dict[str, Any]) -> int:
+    """Enqueue every job SQL says should run (arq keeps one entry per job id)."""
+    from app.db.repositories import jobs as jobs_repo
+
+    resources = ctx["resources"]
+    await ctx["reflection"].fail_exhausted()
+    async with resources.db() as db:
+        ids = await jobs_repo.pending_ids(db)
+    for job_id in ids:
+        await ctx["queue"].submit(job_id)
+    return len(ids)
+
+
+def build_worker(
+    settings: Settings, *, burst: bool = False, embedder: Embedder | None = None, handle_signals: bool = True
+) -> Any:
+    """An arq Worker whose startup opens the service's resources (SQL, Chroma, embedder, LLM, events);
+    `embedder` may be injected (tests share one), `handle_signals=False` runs it inside another program."""
+    from arq import Worker, cron, func
+
+    async def startup(ctx: dict[str, Any]) -> None:
+        from app.main import make_worker, open_resources
+
+        resources = await open_resources(settings, ServiceMetrics(), embedder=embedder)
+        ctx["resources"] = resources
+        ctx["settings"] = settings
+        ctx["reflection"] = make_worker(resources)
+        ctx["queue"] = ArqJobQueue(ctx["redis"])
+        log.info("reflection worker %s is ready", ctx["reflection"].worker_id)
+
+    async def shutdown(ctx: dict[str, Any]) -> None:
+        from app.main import close_resources
+
+        resources = ctx.get("resources")
+        if resources is not None:
+            await close_resources(resources, owns_llm=True)
+
+    return Worker(
+        functions=[func(reflect, name=JOB_FUNCTION, max_tries=max(settings.job_max_attempts * 4, 10))],
+        cron_jobs=[cron(sweep, second=set(range(0, 60, SWEEP_EVERY_S)), run_at_startup=True)],
+        redis_settings=redis_settings(str(settings.queue_url)),
+        queue_name=QUEUE_NAME,
+        on_startup=startup,
+        on_shutdown=shutdown,
+        job_timeout=settings.job_lease_s,
+        keep_result=0,
+        max_jobs=settings.worker_concurrency,
+        burst=burst,
+        handle_signals=handle_signals,
+    )
