@@ -28,7 +28,7 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from app.core.experience import Experience  # noqa: E402
+from app.bench.perf import synthetic_experience  # noqa: E402
 from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES  # noqa: E402
 from app.sim.synthetic import SyntheticWorld  # noqa: E402
 
@@ -43,39 +43,7 @@ def free_port() -> int:
 
 def seed_lines(count: int, rng: random.Random) -> bytes:
     """`count` plausible experiences as JSON Lines (random landmark sets, one revised decision each)."""
-    lines = []
-    for i in range(count):
-        lms = rng.sample(TERMS, rng.randint(2, 5))
-        exp = Experience.model_validate(
-            {
-                "id": f"exp_bench_{i:05d}",
-                "landmarks": lms,
-                "instruction": "Walk past the " + ", then the ".join(lms) + " and stop.",
-                "scenes": [
-                    {"step_index": s, "viewpoint_id": f"v{s}", "description": f"a room with a {lm}"}
-                    for s, lm in enumerate(lms)
-                ],
-                "decisions": [
-                    {
-                        "step_index": 0,
-                        "viewpoint_id": "v0",
-                        "thinking": "t",
-                        "planning": "p",
-                        "action": {"type": "move", "viewpoint_id": "v1"},
-                        "chosen_text": f"a {lms[0]}",
-                    }
-                ],
-                "revised": {
-                    "step_index": 0,
-                    "thinking": "the other way",
-                    "planning": "turn around",
-                    "action": {"type": "move", "viewpoint_id": "v2"},
-                    "correct_text": f"a {lms[-1]}",
-                },
-                "outcome": {"ne": rng.uniform(0, 10), "sr": float(rng.random() < 0.5)},
-            }
-        )
-        lines.append(exp.model_dump_json())
+    lines = [synthetic_experience(i, rng, TERMS, prefix="exp_bench").model_dump_json() for i in range(count)]
     return ("\n".join(lines) + "\n").encode()
 
 

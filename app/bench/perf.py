@@ -175,13 +175,16 @@ async def overhead(opts: PerfOptions, world: NavigationWorld, log: Log) -> dict[
     }
 
 
-def _synthetic_experience_json(i: int, rng: random.Random, terms: Sequence[str]) -> tuple[str, str]:
+def synthetic_experience(
+    i: int, rng: random.Random, terms: Sequence[str], *, prefix: str = "exp_perf"
+) -> Any:
+    """A plausible experience (random landmarks, one revised decision) for filling a store in benchmarks."""
     from app.core.experience import Experience
 
     lms = rng.sample(list(terms), rng.randint(2, 5))
-    exp = Experience.model_validate(
+    return Experience.model_validate(
         {
-            "id": f"exp_perf_{i:06d}",
+            "id": f"{prefix}_{i:06d}",
             "landmarks": lms,
             "instruction": "Walk past the " + ", then the ".join(lms) + " and stop.",
             "environment_id": f"scan{i % 90:02d}",
@@ -209,6 +212,10 @@ def _synthetic_experience_json(i: int, rng: random.Random, terms: Sequence[str])
             "outcome": {"ne": round(rng.uniform(0, 10), 2), "sr": float(rng.random() < 0.5)},
         }
     )
+
+
+def _synthetic_experience_json(i: int, rng: random.Random, terms: Sequence[str]) -> tuple[str, str]:
+    exp = synthetic_experience(i, rng, terms)
     return exp.id, exp.model_dump_json()
 
 
@@ -216,9 +223,8 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
     """Latency of one retrieval at each store size in a real Chroma PersistentClient (ChromaExperienceIndex).
 
     Stored vectors are random unit vectors (embedding 100k texts would take longer than the benchmark itself);
-    queries are real: `index` = ChromaExperienceIndex.query(k=2) with a random unit vector (it filters
-    `where status = active` inside Chroma), `unfiltered` = the same collection queried without that metadata
-    filter (what the index would cost if inactive experiences were kept out of the collection instead),
+    queries are real: `index` = ChromaExperienceIndex.query(k=2) with a random unit vector (the index holds only
+    active experiences, so it queries without a metadata filter), `unfiltered` = the raw collection query,
     `retriever` = ExperienceRetriever.retrieve_sync(k=2), i.e. a fresh (uncached) MiniLM embedding of a
     landmark query plus the index query.
     """
