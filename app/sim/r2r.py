@@ -15,14 +15,18 @@ import math
 import re
 import threading
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from app.core.geometry import TWO_PI, wrap_angle
 from app.core.navgraph import NavigationGraph, Position
 from app.core.observation import Candidate, Observation, SeenObject, View
 from app.sim.world import Episode
+
+_T = TypeVar("_T")
+
 
 SECTORS = 8
 SECTOR_DEG = 360.0 / SECTORS
@@ -120,13 +124,17 @@ class R2RTextWorld:
 
     def graph(self, scan: str) -> NavigationGraph:
         """Included viewpoints and unobstructed edges between them; positions from pose[3], pose[7], pose[11]."""
-        cached = self._graphs.get(scan)
+        return self._cached(self._graphs, scan, self._load_graph)
+
+    def _cached(self, store: dict[str, _T], scan: str, load: Callable[[str], _T]) -> _T:
+        """Load a scan's data once, even when several threads ask for it at the same time."""
+        cached = store.get(scan)
         if cached is None:
             with self._lock:
-                cached = self._graphs.get(scan)
+                cached = store.get(scan)
                 if cached is None:
-                    cached = self._load_graph(scan)
-                    self._graphs[scan] = cached
+                    cached = load(scan)
+                    store[scan] = cached
         return cached
 
     def _load_graph(self, scan: str) -> NavigationGraph:
@@ -148,14 +156,7 @@ class R2RTextWorld:
         return NavigationGraph(positions, sorted(edges))
 
     def _perception(self, scan: str) -> _Perception:
-        cached = self._perceptions.get(scan)
-        if cached is None:
-            with self._lock:
-                cached = self._perceptions.get(scan)
-                if cached is None:
-                    cached = self._load_perception(scan)
-                    self._perceptions[scan] = cached
-        return cached
+        return self._cached(self._perceptions, scan, self._load_perception)
 
     def _load_perception(self, scan: str) -> _Perception:
         self._check_scan(scan)
