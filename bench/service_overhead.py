@@ -14,11 +14,8 @@ import argparse
 import json
 import os
 import random
-import socket
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -29,16 +26,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from app.bench.perf import synthetic_experience  # noqa: E402
+from app.bench.server import EmbeddedServer  # noqa: E402
 from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES  # noqa: E402
 from app.sim.synthetic import SyntheticWorld  # noqa: E402
 
 TERMS = " ".join(ROOMS + OBJECTS + STRUCTURES).split()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def seed_lines(count: int, rng: random.Random) -> bytes:
@@ -62,95 +54,58 @@ def summary(values: list[float]) -> dict[str, float]:
     }
 
 
-def wait_ready(client: httpx.Client, proc: subprocess.Popen[bytes], timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"the server exited with code {proc.returncode}")
-        try:
-            if client.get("/readyz").status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.25)
-    raise RuntimeError("the server did not become ready")
-
-
 def run(args: argparse.Namespace) -> dict[str, Any]:
     rng = random.Random(args.seed)
     world = SyntheticWorld(seed=args.seed, houses=4)
     episodes = world.episodes("synthetic:test")[: args.episodes]
-    port = free_port()
-    with tempfile.TemporaryDirectory(prefix="sevln-bench-") as tmp:
-        env = {**os.environ, "SEVLN_VAR_DIR": tmp, "SEVLN_API_KEYS": "", "SEVLN_WORKER_POLL_S": "0.5"}
-        for name in ("SEVLN_DATABASE_URL", "SEVLN_CHROMA_URL", "SEVLN_CHROMA_PATH", "SEVLN_LLM_BASE_URL"):
-            env.pop(name, None)
-        cmd = [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--factory",
-            "app.main:create_app",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-            "--no-access-log",
-        ]
-        proc = subprocess.Popen(cmd, cwd=REPO, env=env)
-        try:
-            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
-                wait_ready(client, proc)
-                imported = client.post(
-                    "/v1/experiences/import",
-                    content=seed_lines(args.experiences, rng),
-                    headers={"content-type": "application/x-ndjson"},
-                    timeout=900,
-                ).json()
-                server, rtt, policy = [], [], []
-                for scan in sorted({e.scan for e in episodes}):
-                    client.put(
-                        f"/v1/environments/{scan}", json=world.environment_wire(scan)
-                    ).raise_for_status()
-                for episode in episodes:
-                    session = client.post(
-                        "/v1/sessions",
-                        json={
-                            "instruction": episode.instruction,
-                            "environment_id": episode.scan,
-                            "config": {"shots": args.shots},
-                        },
-                    ).json()
-                    vp, heading = episode.start, episode.heading
-                    for index in range(100):
-                        obs = world.observe(episode.scan, vp, heading).model_dump(mode="json")
-                        t0 = time.perf_counter()
-                        resp = client.post(
-                            f"/v1/sessions/{session['id']}/steps",
-                            json={"step_index": index, "observation": obs},
-                        )
-                        elapsed = (time.perf_counter() - t0) * 1000.0
-                        resp.raise_for_status()
-                        step = resp.json()
-                        timing = step["server_timing"]
-                        server.append(timing["total_ms"] - timing["policy_ms"])
-                        rtt.append(elapsed - timing["policy_ms"])
-                        policy.append(timing["policy_ms"])
-                        if step["action"]["type"] == "move":
-                            nxt = step["action"]["viewpoint_id"]
-                            heading = world.heading_after_move(episode.scan, vp, nxt)
-                            vp = nxt
-                        if step["done"]:
-                            break
-                    client.post(
-                        f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path}
-                    ).raise_for_status()
-                indexed = client.get("/readyz").json()["checks"]["experiences_indexed"]
-        finally:
-            proc.terminate()
-            proc.wait(timeout=30)
+    # Torch's default thread count, as `sevln serve` runs (torch_threads=0 leaves it alone).
+    with (
+        EmbeddedServer(worker_poll_s=0.5, torch_threads=0) as embedded,
+        httpx.Client(base_url=embedded.url, timeout=60) as client,
+    ):
+        imported = client.post(
+            "/v1/experiences/import",
+            content=seed_lines(args.experiences, rng),
+            headers={"content-type": "application/x-ndjson"},
+            timeout=900,
+        ).json()
+        server, rtt, policy = [], [], []
+        for scan in sorted({e.scan for e in episodes}):
+            client.put(f"/v1/environments/{scan}", json=world.environment_wire(scan)).raise_for_status()
+        for episode in episodes:
+            session = client.post(
+                "/v1/sessions",
+                json={
+                    "instruction": episode.instruction,
+                    "environment_id": episode.scan,
+                    "config": {"shots": args.shots},
+                },
+            ).json()
+            vp, heading = episode.start, episode.heading
+            for index in range(100):
+                obs = world.observe(episode.scan, vp, heading).model_dump(mode="json")
+                t0 = time.perf_counter()
+                resp = client.post(
+                    f"/v1/sessions/{session['id']}/steps",
+                    json={"step_index": index, "observation": obs},
+                )
+                elapsed = (time.perf_counter() - t0) * 1000.0
+                resp.raise_for_status()
+                step = resp.json()
+                timing = step["server_timing"]
+                server.append(timing["total_ms"] - timing["policy_ms"])
+                rtt.append(elapsed - timing["policy_ms"])
+                policy.append(timing["policy_ms"])
+                if step["action"]["type"] == "move":
+                    nxt = step["action"]["viewpoint_id"]
+                    heading = world.heading_after_move(episode.scan, vp, nxt)
+                    vp = nxt
+                if step["done"]:
+                    break
+            client.post(
+                f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path}
+            ).raise_for_status()
+        indexed = client.get("/readyz").json()["checks"]["experiences_indexed"]
     return {
         "experiences_imported": imported,
         "experiences_indexed": indexed,
