@@ -16,38 +16,13 @@ from app.core.decision import Action, Decision
 from app.core.episode import AgentConfig, EpisodeState, Feedback
 from app.core.experience import experience_id
 from app.core.policy import DecisionContext
-from app.core.ports import ChatMessage, ChatModel, LLMError, LLMTimeout
+from app.core.ports import ChatModel, LLMError, LLMTimeout
 from app.core.prompts import S_REF
 from app.core.retrieval import ExperienceRetriever
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.synthetic import SyntheticWorld
 from app.sim.world import Episode
-
-
-class ScriptedLLM:
-    """Stands in for a hosted LLM: answers from a script (text, or an exception to raise), records each call."""
-
-    def __init__(self, script: Sequence[str | Exception], *, model: str = "scripted") -> None:
-        self.model = model
-        self.supports_vision = False
-        self.script = list(script)
-        self.calls: list[dict[str, Any]] = []
-
-    async def complete(
-        self,
-        messages: Sequence[ChatMessage],
-        *,
-        json_schema: dict[str, Any] | None = None,
-        max_tokens: int = 512,
-        temperature: float = 0.0,
-    ) -> str:
-        self.calls.append({"messages": list(messages), "schema": json_schema, "max_tokens": max_tokens})
-        if not self.script:
-            raise AssertionError("the LLM was called more often than scripted")
-        item = self.script.pop(0)
-        if isinstance(item, Exception):
-            raise item
-        return item
+from tests.scripted_llm import ScriptedLLM
 
 
 class ScriptedPolicy:

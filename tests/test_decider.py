@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
 from typing import Any
 
 import pytest
@@ -20,40 +19,21 @@ from app.core.landmarks import LandmarkMatcher
 from app.core.observation import Candidate, Observation, View
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext, Policy
-from app.core.ports import ChatMessage, ChatModel, LLMError, LLMTimeout
+from app.core.ports import ChatModel, LLMError, LLMTimeout
 from app.core.prompting import PromptGenerator, option_letters, prompt_size
 from app.core.topological_map import VerbalTopologicalMap
-
-
-class ScriptedLLM:
-    """Stands for a hosted LLM: answers from a script (text, or an exception to raise) and records each call."""
-
-    def __init__(self, script: Sequence[str | Exception], *, model: str = "scripted", vision: bool = False) -> None:
-        self.model = model
-        self.supports_vision = vision
-        self.script = list(script)
-        self.calls: list[dict[str, Any]] = []
-
-    async def complete(
-        self,
-        messages: Sequence[ChatMessage],
-        *,
-        json_schema: dict[str, Any] | None = None,
-        max_tokens: int = 512,
-        temperature: float = 0.0,
-    ) -> str:
-        self.calls.append({"messages": list(messages), "schema": json_schema, "max_tokens": max_tokens})
-        item = self.script.pop(0)
-        if isinstance(item, Exception):
-            raise item
-        return item
+from tests.scripted_llm import ScriptedLLM
 
 
 def _context(*, cot: bool = True, step_index: int = 0, visited_vp2: bool = False) -> DecisionContext:
     vmap = VerbalTopologicalMap()
     if visited_vp2:
-        first = Observation(viewpoint_id="vp2", heading=0.0, description="a narrow landing",
-                            candidates=[Candidate(viewpoint_id="vp0", heading=3.1, distance=2.0)])
+        first = Observation(
+            viewpoint_id="vp2",
+            heading=0.0,
+            description="a narrow landing",
+            candidates=[Candidate(viewpoint_id="vp0", heading=3.1, distance=2.0)],
+        )
         vmap.observe(first, scene_description(first))
     obs = Observation(
         viewpoint_id="vp0",
@@ -62,7 +42,9 @@ def _context(*, cot: bool = True, step_index: int = 0, visited_vp2: bool = False
         views=[View(heading=0.4, text="a bathroom with a tub")],
         candidates=[
             Candidate(viewpoint_id="vp1", heading=0.03, distance=3.2, text="a doorway to the kitchen"),
-            Candidate(viewpoint_id="vp2", heading=-1.6, elevation=0.3, distance=0.8, text="a staircase going up"),
+            Candidate(
+                viewpoint_id="vp2", heading=-1.6, elevation=0.3, distance=0.8, text="a staircase going up"
+            ),
             Candidate(viewpoint_id="vp3", heading=3.0, distance=1.5, text="a sofa in a living room"),
         ],
     )
@@ -71,11 +53,16 @@ def _context(*, cot: bool = True, step_index: int = 0, visited_vp2: bool = False
         id="exp_1",
         landmarks=["kitchen", "refrigerator"],
         instruction="Go to the kitchen and stop by the fridge.",
-        decisions=[DecisionRecord(step_index=1, viewpoint_id="x1", thinking="t", planning="p",
-                                  action=Action.stop())],
-        revised=RevisedDecision(step_index=1, thinking="The fridge was not in view yet.",
-                                planning="Walk further into the kitchen.", action=Action.move("x2"),
-                                reason="it stopped at the kitchen door"),
+        decisions=[
+            DecisionRecord(step_index=1, viewpoint_id="x1", thinking="t", planning="p", action=Action.stop())
+        ],
+        revised=RevisedDecision(
+            step_index=1,
+            thinking="The fridge was not in view yet.",
+            planning="Walk further into the kitchen.",
+            action=Action.move("x2"),
+            reason="it stopped at the kitchen door",
+        ),
     )
     return DecisionContext(
         step_index=step_index,
@@ -93,8 +80,9 @@ def _decider(llm: ScriptedLLM, **kw: Any) -> MultiStepDecider:
     return MultiStepDecider(llm, PromptGenerator(), **kw)
 
 
-GOOD = json.dumps({"thinking": "The doorway ahead leads to the kitchen.", "planning": "Enter the kitchen.",
-                   "action": "B"})
+GOOD = json.dumps(
+    {"thinking": "The doorway ahead leads to the kitchen.", "planning": "Enter the kitchen.", "action": "B"}
+)
 
 
 # -- the prompt -----------------------------------------------------------------------------------------------
@@ -132,7 +120,9 @@ def test_prompt_attaches_images_with_labels() -> None:
     ctx = _context()
     obs = ctx.observation
     cands = [obs.candidates[0].model_copy(update={"image": "iVBORw0KGgoAAA"}), *obs.candidates[1:]]
-    ctx.observation = obs.model_copy(update={"candidates": cands, "views": [View(heading=0.0, image="/9j/4AAQ")]})
+    ctx.observation = obs.model_copy(
+        update={"candidates": cands, "views": [View(heading=0.0, image="/9j/4AAQ")]}
+    )
     with_images = PromptGenerator().build(ctx)[1]
     assert [p.data for p in with_images.images] == ["/9j/4AAQ", "iVBORw0KGgoAAA"]
     assert "image 1 = the view to the front; image 2 = option B" in with_images.text
@@ -166,9 +156,16 @@ async def test_fenced_json_with_prose_around() -> None:
 
 @pytest.mark.parametrize(
     ("answer", "expected"),
-    [("D", Action.move("vp3")), ("vp3", Action.move("vp3")), ("VP1", Action.move("vp1")),
-     ("stop", Action.stop()), ("STOP", Action.stop()), ("A", Action.stop()), ("B. go front", Action.move("vp1")),
-     ("Option C", Action.move("vp2"))],
+    [
+        ("D", Action.move("vp3")),
+        ("vp3", Action.move("vp3")),
+        ("VP1", Action.move("vp1")),
+        ("stop", Action.stop()),
+        ("STOP", Action.stop()),
+        ("A", Action.stop()),
+        ("B. go front", Action.move("vp1")),
+        ("Option C", Action.move("vp2")),
+    ],
 )
 async def test_letter_viewpoint_and_stop_answers(answer: str, expected: Action) -> None:
     text = json.dumps({"thinking": "t", "planning": "p", "action": answer})
@@ -273,7 +270,10 @@ async def test_images_only_reach_a_vision_model() -> None:
         ('noise {not json} then {"a": {"b": 2}}', {"a": {"b": 2}}),
         ('{"thinking": "I walked and walked and', {"thinking": "I walked and walked and"}),
         ('{"a": 1, "b": [1, 2', {"a": 1, "b": [1, 2]}),
-        ('{ "thinking": ");\n```\nline two", "action": "B"}', {"thinking": ");\n```\nline two", "action": "B"}),
+        (
+            '{ "thinking": ");\n```\nline two", "action": "B"}',
+            {"thinking": ");\n```\nline two", "action": "B"},
+        ),
     ],
 )
 def test_parse_json_object_tolerates(text: str, expected: dict[str, Any]) -> None:
