@@ -89,10 +89,13 @@ async def open_resources(
     engine = create_engine(settings.sql_url)
     await upgrade_head(engine)
     db = Database(engine)
+    owns_embedder = embedder is None
     if embedder is None:
-        from app.adapters.embedder import SentenceTransformerEmbedder
+        from app.adapters.embedder import open_embedder
 
-        embedder = await asyncio.to_thread(SentenceTransformerEmbedder, settings.embedding_model_path)
+        embedder = await asyncio.to_thread(
+            open_embedder, settings.embedding_model_path, settings.embedder_workers
+        )
     await asyncio.to_thread(embedder.embed, ["warm up the embedding model"])
     chroma = await asyncio.to_thread(make_client, path=settings.chroma_dir, url=settings.chroma_url)
     index = await asyncio.to_thread(
@@ -134,6 +137,7 @@ async def open_resources(
         worker_wakeup=wakeup,
         queue=queue,
         fanout=fanout,
+        owns_embedder=owns_embedder,
     )
 
 
@@ -182,6 +186,9 @@ async def close_resources(resources: Resources, *, owns_llm: bool) -> None:
         if aclose is not None:
             await aclose()
     await resources.engine.dispose()
+    close = getattr(resources.embedder, "close", None)
+    if resources.owns_embedder and close is not None:
+        await asyncio.to_thread(close)
 
 
 def create_app(

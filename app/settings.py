@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from functools import cached_property
 from pathlib import Path
 from typing import Literal
@@ -36,6 +37,9 @@ class Settings(BaseSettings):
     llm_vision: bool = False
 
     embedding_model_path: Path | None = None
+    # Worker processes that run the embedding model; None = auto (one per CPU, at most 4; none on one CPU),
+    # 0 = in the server process. See app.adapters.embedder.ProcessPoolEmbedder for why.
+    embedder_processes: int | None = Field(default=None, ge=0, le=64)
 
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
@@ -76,6 +80,14 @@ class Settings(BaseSettings):
     @property
     def chroma_dir(self) -> Path:
         return self.chroma_path or self.var_dir / "chroma"
+
+    @property
+    def embedder_workers(self) -> int:
+        """How many embedding worker processes to start (resolves `embedder_processes=None`)."""
+        if self.embedder_processes is not None:
+            return self.embedder_processes
+        cpus = os.cpu_count() or 1
+        return 0 if cpus < 2 else min(cpus, 4)
 
     @property
     def llm_configured(self) -> bool:

@@ -133,7 +133,9 @@ class OpenAIChatModel:
         if json_schema is None:
             return await self._call(body, "none", probing=False)
         if self._resolved is not None:
-            return await self._call(with_format(body, self._resolved, json_schema), self._resolved, probing=False)
+            return await self._call(
+                with_format(body, self._resolved, json_schema), self._resolved, probing=False
+            )
         rejected: list[str] = []
         for i, mode in enumerate(AUTO_ORDER):
             last = i == len(AUTO_ORDER) - 1
@@ -217,7 +219,8 @@ class OpenAIChatModel:
             raise _FormRejected(resp.status_code, detail)
         if resp.status_code in RETRY_STATUS:
             raise _Retryable(
-                f"HTTP {resp.status_code}: {detail}", retry_after=parse_retry_after(resp.headers.get("retry-after"))
+                f"HTTP {resp.status_code}: {detail}",
+                retry_after=parse_retry_after(resp.headers.get("retry-after")),
             )
         raise LLMError(f"the LLM at {self.url} refused the request with HTTP {resp.status_code}: {detail}")
 

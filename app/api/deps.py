@@ -53,6 +53,7 @@ class Resources:
     worker_task: asyncio.Task[None] | None = None
     queue: JobQueue | None = None
     fanout: RedisEventFanout | None = None
+    owns_embedder: bool = False
 
 
 def get_resources(request: Request) -> Resources:

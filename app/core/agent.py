@@ -223,4 +223,3 @@ class NavigationAgent:
                 method="metrics_only",
             )
         return None
-

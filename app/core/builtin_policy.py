@@ -285,7 +285,9 @@ class BuiltinPolicy:
                 match = float(vec @ here_vec)
                 if match < p.scene_match:
                     continue
-                trust = gate * p.w_experience * max(sim, 0.0) * (match - p.scene_match) / (1.0 - p.scene_match)
+                trust = (
+                    gate * p.w_experience * max(sim, 0.0) * (match - p.scene_match) / (1.0 - p.scene_match)
+                )
                 if trust <= 0.0:
                     continue
                 guides.append(_Guide(item[1], item[2], item[3], item[4], item[5], trust, match))

@@ -62,7 +62,9 @@ def _object_at(text: str, start: int) -> dict[str, Any] | None:
     raw = text[start : end + 1] if end is not None else _close_truncated(text[start:])
     for attempt in (raw, _TRAILING_COMMA.sub(r"\1", raw)):
         try:
-            value = json.loads(attempt, strict=False)  # raw newlines inside strings (llama.cpp grammars allow them)
+            value = json.loads(
+                attempt, strict=False
+            )  # raw newlines inside strings (llama.cpp grammars allow them)
         except ValueError:
             pass
         else:
@@ -131,7 +133,9 @@ def _close_truncated(text: str) -> str:
 # =============================================================================================================
 # the decider
 # =============================================================================================================
-_LABEL = re.compile(r"^\s*\**\s*(thinking|thought|planning|new planning|plan|action)\s*\**\s*[:：]\s*(.*)$", re.I)
+_LABEL = re.compile(
+    r"^\s*\**\s*(thinking|thought|planning|new planning|plan|action)\s*\**\s*[:：]\s*(.*)$", re.I
+)
 _LETTER = re.compile(r"^\(?([A-Z]{1,2})\)?(?:[.:)\s]|$)")
 _OPTION_WORD = re.compile(r"^(?:option|answer|choice)\s+", re.I)
 
@@ -202,13 +206,17 @@ class MultiStepDecider:
                     ChatMessage(
                         "user",
                         REPAIR_USER.substitute(
-                            problem=problem, form=COT_FORM if ctx.cot else NO_COT_FORM, letters=", ".join(letters)
+                            problem=problem,
+                            form=COT_FORM if ctx.cot else NO_COT_FORM,
+                            letters=", ".join(letters),
                         ),
                     ),
                 ]
         rounds = self.repair_rounds + 1
         return self._fallback(
-            ctx, f"the LLM gave no usable answer in {rounds} attempt{'s' if rounds != 1 else ''}: {problem}", llm_ms
+            ctx,
+            f"the LLM gave no usable answer in {rounds} attempt{'s' if rounds != 1 else ''}: {problem}",
+            llm_ms,
         )
 
     def _fallback(self, ctx: DecisionContext, why: str, llm_ms: float) -> Decision:
@@ -231,7 +239,9 @@ def fallback_action(ctx: DecisionContext) -> tuple[Action, str]:
     ]
     if not unvisited:
         return Action.stop(), "stop, since every candidate has been visited already"
-    _, best = min(unvisited, key=lambda ic: (ic[1].distance if ic[1].distance is not None else float("inf"), ic[0]))
+    _, best = min(
+        unvisited, key=lambda ic: (ic[1].distance if ic[1].distance is not None else float("inf"), ic[0])
+    )
     return Action.move(best.viewpoint_id), f"move to the nearest unvisited candidate {best.viewpoint_id}"
 
 
@@ -256,7 +266,9 @@ def interpret_answer(text: str, options: dict[str, str | None], *, cot: bool) ->
     planning = _text_field(data, "planning", "new_planning", "new planning", "plan")
     if not thinking:
         return None, 'the "thinking" field is missing or empty.'
-    return _Answer(_clip(thinking, _FIELD_CHARS), _clip(planning or "No planning was given.", _FIELD_CHARS), action), ""
+    return _Answer(
+        _clip(thinking, _FIELD_CHARS), _clip(planning or "No planning was given.", _FIELD_CHARS), action
+    ), ""
 
 
 def resolve_action(raw: Any, options: dict[str, str | None]) -> Action | None:
@@ -292,8 +304,14 @@ def resolve_action(raw: Any, options: dict[str, str | None]) -> Action | None:
 def _labelled_fields(text: str) -> dict[str, Any]:
     """MapGPT-style "Thought: … / New Planning: … / Action: B" lines, for servers that ignore JSON mode."""
     out: dict[str, Any] = {}
-    key_of = {"thought": "thinking", "thinking": "thinking", "planning": "planning", "new planning": "planning",
-              "plan": "planning", "action": "action"}
+    key_of = {
+        "thought": "thinking",
+        "thinking": "thinking",
+        "planning": "planning",
+        "new planning": "planning",
+        "plan": "planning",
+        "action": "action",
+    }
     for line in text.splitlines():
         m = _LABEL.match(line)
         if m:

@@ -11,6 +11,9 @@ from app.core.experience import Experience, landmark_query_text
 from app.core.ports import Embedder, ExperienceIndex
 
 MAX_SHOTS = 10
+# Similarities closer than this are a tie (float noise between batchings of the same text), broken by id,
+# so the same store answers the same query the same way in every process.
+TIE_DECIMALS = 5
 
 
 class ExperienceRetriever:
@@ -31,8 +34,10 @@ class ExperienceRetriever:
             raise ValueError(f"shots must be between 0 and {MAX_SHOTS}, got {k}")
         if k == 0:
             return []
-        hits = self.index.query(self.query_vector(landmarks, instruction), k)
-        return [(exp, sim) for exp, sim in hits if exp.status == "active"][:k]
+        hits = self.index.query(self.query_vector(landmarks, instruction), 2 * k + 8)
+        active = [(exp, sim) for exp, sim in hits if exp.status == "active"]
+        active.sort(key=lambda hit: (-round(hit[1], TIE_DECIMALS), hit[0].id))
+        return active[:k]
 
     async def retrieve(
         self, landmarks: Sequence[str], instruction: str, k: int

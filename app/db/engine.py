@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from contextlib import AbstractAsyncContextManager
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from pathlib import Path
 from typing import Any
 
@@ -48,16 +50,29 @@ def create_engine(url: str) -> AsyncEngine:
 
 class Database:
     """Two doors to one engine: `db()` opens a read session (a WAL snapshot that never waits for writers),
-    `db.begin()` a write transaction (BEGIN IMMEDIATE on SQLite, so writers queue instead of failing)."""
+    `db.begin()` a write transaction (BEGIN IMMEDIATE on SQLite, so writers queue instead of failing).
+
+    SQLite has one writer at a time. Within a process, writers take turns on an asyncio lock: a waiting
+    writer is woken the moment the lock is free, where SQLite's own busy handler would sleep 1 to 100 ms
+    between retries (under 8 concurrent robots that sleeping was most of a step's service time). Other
+    processes sharing the file still queue on busy_timeout."""
 
     def __init__(self, engine: AsyncEngine) -> None:
         self.engine = engine
         self._read = async_sessionmaker(engine, expire_on_commit=False, autoflush=False)
         writer = engine.execution_options(**{WRITE_OPTION: True})
         self._write = async_sessionmaker(writer, expire_on_commit=False, autoflush=False)
+        self._writer_turn = asyncio.Lock() if engine.dialect.name == "sqlite" else None
 
     def __call__(self) -> AsyncSession:
         return self._read()
 
     def begin(self) -> AbstractAsyncContextManager[AsyncSession]:
-        return self._write.begin()
+        if self._writer_turn is None:
+            return self._write.begin()
+        return self._serialised_begin(self._writer_turn)
+
+    @asynccontextmanager
+    async def _serialised_begin(self, turn: asyncio.Lock) -> AsyncIterator[AsyncSession]:
+        async with turn, self._write.begin() as session:
+            yield session

@@ -1,0 +1,120 @@
+"""The embedders: the pool of worker processes gives the in-process vectors, survives a dead worker, and
+concurrent callers never encode the same text twice."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from app.adapters.embedder import CachedEmbedder, ProcessPoolEmbedder
+from app.settings import Settings
+
+TEXTS = ["a kitchen with a wooden table", "the stairs going up", "a bedroom with a large bed", "a hallway"]
+
+
+@pytest.fixture(scope="module")
+def pool():
+    emb = ProcessPoolEmbedder(processes=2)
+    yield emb
+    emb.close()
+
+
+def test_pool_vectors_equal_in_process_ones(pool, embedder):
+    got = pool.embed(TEXTS)
+    want = embedder.embed(TEXTS)
+    assert got.shape == (4, embedder.dimension)
+    assert pool.model_name == embedder.model_name
+    assert np.allclose(got, want, atol=1e-5)
+    assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
+
+
+def test_pool_has_the_processes_asked_for(pool):
+    pids = pool.worker_pids()
+    assert len(pids) == 2
+    assert os.getpid() not in pids
+
+
+def test_a_killed_worker_process_is_replaced(pool):
+    victim = pool.worker_pids()[0]
+    os.kill(victim, signal.SIGKILL)
+    time.sleep(0.5)
+    vec = pool.embed(["a text no one embedded before the worker died"])
+    assert vec.shape == (1, pool.dimension)
+    assert victim not in pool.worker_pids()
+    assert len(pool.worker_pids()) == 2
+
+
+class _SlowCountingEmbedder(CachedEmbedder):
+    """Counts what reaches the model; each encode takes 100 ms so concurrent callers overlap."""
+
+    model_name = "counting"
+    dimension = 3
+
+    def __init__(self) -> None:
+        super().__init__(cache_size=100)
+        self.encoded: list[str] = []
+
+    def _encode(self, texts: list[str]) -> np.ndarray:
+        self.encoded.extend(texts)
+        time.sleep(0.1)
+        return np.array([[len(t), 1.0, 0.0] for t in texts], dtype=np.float32)
+
+
+def test_concurrent_callers_share_one_encoding_of_a_text():
+    emb = _SlowCountingEmbedder()
+    results: list[np.ndarray] = []
+    threads = [
+        threading.Thread(target=lambda i=i: results.append(emb.embed(["same text", f"own {i}"])))
+        for i in range(6)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert emb.encoded.count("same text") == 1
+    assert sorted(t for t in emb.encoded if t.startswith("own")) == [f"own {i}" for i in range(6)]
+    assert all(r[0, 0] == len("same text") for r in results)
+
+
+def test_a_failed_encoding_reaches_every_waiter_and_is_not_cached():
+    class Failing(_SlowCountingEmbedder):
+        fail = True
+
+        def _encode(self, texts: list[str]) -> np.ndarray:
+            if self.fail:
+                time.sleep(0.1)
+                raise RuntimeError("model crashed")
+            return super()._encode(texts)
+
+    emb = Failing()
+    errors: list[BaseException] = []
+
+    def call() -> None:
+        try:
+            emb.embed(["x"])
+        except RuntimeError as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=call) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(errors) == 3
+    emb.fail = False
+    assert emb.embed(["x"])[0, 0] == 1.0
+
+
+def test_embedder_processes_default_follows_the_cpu_count(monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert Settings(embedder_processes=None).embedder_workers == 0
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert Settings(embedder_processes=None).embedder_workers == 2
+    monkeypatch.setattr(os, "cpu_count", lambda: 32)
+    assert Settings(embedder_processes=None).embedder_workers == 4
+    assert Settings(embedder_processes=0).embedder_workers == 0
