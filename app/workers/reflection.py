@@ -132,7 +132,7 @@ class ReflectionWorker:
             lease = None
             if job is not None:
                 lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts)
-                session = await sessions_repo.get(db, lease.session_id, for_update=True)
+                session = await sessions_repo.get(db, lease.session_id, for_update=True, with_state=False)
                 if session is not None:
                     await self.events.emit(
                         db, outbox, session, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
@@ -151,7 +151,7 @@ class ReflectionWorker:
         for dead in await jobs_repo.expired_exhausted(db):
             dead.error = f"the lease expired on all {dead.attempts} attempts (the worker stopped mid-job)"
             _finish(dead, status="failed", result=None)
-            session = await sessions_repo.get(db, str(dead.session_id), for_update=True)
+            session = await sessions_repo.get(db, str(dead.session_id), for_update=True, with_state=False)
             if session is not None:
                 await self.events.emit(
                     db,
@@ -262,7 +262,7 @@ class ReflectionWorker:
             )
             if job is None:
                 raise LeaseLost(lease.job_id)
-            session = await sessions_repo.get(db, lease.session_id, for_update=True)
+            session = await sessions_repo.get(db, lease.session_id, for_update=True, with_state=False)
             ids = [experience.id] if experience is not None else []
             created = False
             if experience is not None:
@@ -306,7 +306,7 @@ class ReflectionWorker:
             final = job.attempts >= job.max_attempts
             if final:
                 _finish(job, status="failed", result=None)
-                session = await sessions_repo.get(db, lease.session_id, for_update=True)
+                session = await sessions_repo.get(db, lease.session_id, for_update=True, with_state=False)
                 if session is not None:
                     await self.events.emit(
                         db,

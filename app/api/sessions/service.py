@@ -108,8 +108,10 @@ class SessionService:
             self._locks[session_id] = lock
         return lock
 
-    async def _load(self, db: AsyncSession, session_id: str, *, for_update: bool = False) -> SessionRow:
-        row = await repo.get(db, session_id, for_update=for_update)
+    async def _load(
+        self, db: AsyncSession, session_id: str, *, for_update: bool = False, with_state: bool = True
+    ) -> SessionRow:
+        row = await repo.get(db, session_id, for_update=for_update, with_state=with_state)
         if row is None:
             raise NotFound(f"There is no session {session_id}.")
         return row
@@ -246,7 +248,7 @@ class SessionService:
         outbox = Outbox()
         try:
             async with self.db.begin() as db:
-                row = await self._load(db, session_id, for_update=True)
+                row = await self._load(db, session_id, for_update=True, with_state=False)
                 if row.step_count != body.step_index:
                     raise _Raced()
                 now = utcnow()
@@ -332,7 +334,7 @@ class SessionService:
                     metrics = await asyncio.to_thread(self.agent.evaluate, state, graph, body.reference_path)
             outbox = Outbox()
             async with self.db.begin() as db:
-                row = await self._load(db, session_id, for_update=True)
+                row = await self._load(db, session_id, for_update=True, with_state=False)
                 if row.status == "finished":
                     raise AlreadyFinished(f"Session {session_id} is already finished.")
                 now = utcnow()

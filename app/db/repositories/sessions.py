@@ -6,13 +6,20 @@ from collections.abc import Sequence
 
 from sqlalchemy import select
 from sqlalchemy.ext.asyncio import AsyncSession
+from sqlalchemy.orm import defer
 
 from app.db.models import SessionRow, StepRow
 from app.db.repositories.paging import after_cursor
 
 
-async def get(db: AsyncSession, session_id: str, *, for_update: bool = False) -> SessionRow | None:
+async def get(
+    db: AsyncSession, session_id: str, *, for_update: bool = False, with_state: bool = True
+) -> SessionRow | None:
+    """The session row; `with_state=False` leaves the episode state (tens of kB of JSON) unread, for
+    transactions that only bump counters or replace the state."""
     stmt = select(SessionRow).where(SessionRow.id == session_id)
+    if not with_state:
+        stmt = stmt.options(defer(SessionRow.state))
     if for_update:
         stmt = stmt.with_for_update()
     return (await db.execute(stmt)).scalar_one_or_none()
