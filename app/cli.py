@@ -62,10 +62,10 @@ def worker(
         raise typer.Exit(code=2)
     import logging
 
-    from app.workers.arq_worker import build_worker
+    from app.workers.arq_worker import supervise
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    build_worker(settings, burst=burst).run()
+    asyncio.run(supervise(settings, burst=burst))
 
 
 @cli.command()

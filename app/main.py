@@ -160,6 +160,7 @@ def make_worker(resources: Resources) -> ReflectionWorker:
         metrics=resources.metrics,
         lease_s=s.job_lease_s,
         poll_s=s.worker_poll_s,
+        retry_backoff_s=s.job_retry_backoff_s,
     )
 
 

@@ -15,18 +15,27 @@ TEXT = {"a": "start hall", "b": "corridor", "c": "kitchen door", "d": "kitchen",
 def _state(moves: list[tuple[str, str | None]]) -> EpisodeState:
     steps = []
     for i, (here, target) in enumerate(moves):
-        cands = [CandidateRecord(viewpoint_id=n, direction="front", text=TEXT[n]) for n in GRAPH.neighbours(here)]
+        cands = [
+            CandidateRecord(viewpoint_id=n, direction="front", text=TEXT[n]) for n in GRAPH.neighbours(here)
+        ]
         action = Action.move(target) if target else Action.stop()
         decision = Decision(step_index=i, viewpoint_id=here, thinking="t", planning="p", action=action)
-        steps.append(StepRecord(step_index=i, viewpoint_id=here, description=TEXT[here], candidates=cands,
-                                decision=decision))
+        steps.append(
+            StepRecord(
+                step_index=i, viewpoint_id=here, description=TEXT[here], candidates=cands, decision=decision
+            )
+        )
     return EpisodeState(instruction="Walk to the kitchen.", landmarks=["kitchen"], steps=steps)
 
 
 def _fix(moves):
     exp = ExperienceCorrector().from_ground_truth(
-        _state(moves), graph=GRAPH, reference_path=["a", "b", "c", "d"], metrics={"sr": 0.0},
-        session_id="s1", environment_id="env",
+        _state(moves),
+        graph=GRAPH,
+        reference_path=["a", "b", "c", "d"],
+        metrics={"sr": 0.0},
+        session_id="s1",
+        environment_id="env",
     )
     return exp
 
@@ -62,13 +71,17 @@ def test_success_has_no_revision():
 def test_feedback_failure_revises_the_final_stop():
     state = _state([("a", "b"), ("b", None)])
     exp = ExperienceCorrector().from_feedback(
-        state, feedback=Feedback(success=False, comment="one room short"), session_id="s2", environment_id=None
+        state,
+        feedback=Feedback(success=False, comment="one room short"),
+        session_id="s2",
+        environment_id=None,
     )
     assert exp is not None and exp.revised is not None
     assert exp.revised.step_index == 1 and exp.revised.action.type == "move"
     assert exp.revised.action.viewpoint_id in {"c", "x"}
     assert "one room short" in exp.revised.reason
     assert exp.outcome == {"sr": 0.0}
-    ok = ExperienceCorrector().from_feedback(state, feedback=Feedback(success=True), session_id="s3",
-                                             environment_id=None)
+    ok = ExperienceCorrector().from_feedback(
+        state, feedback=Feedback(success=True), session_id="s3", environment_id=None
+    )
     assert ok is not None and ok.revised is None and ok.outcome == {"sr": 1.0}

@@ -9,7 +9,9 @@ def test_vocabulary_is_large_and_has_multiword_terms():
 
 def test_matcher_folds_plurals_prefers_longest_match_and_keeps_order():
     m = LandmarkMatcher()
-    got = m.extract("Walk past the sofas into the living room, then stop by the dining tables near the windows.")
+    got = m.extract(
+        "Walk past the sofas into the living room, then stop by the dining tables near the windows."
+    )
     assert got == ["sofa", "living room", "dining table", "window"]
     assert m.extract("Go past the bookshelves and the benches") == ["bookshelf", "bench"]
     assert m.extract("nothing to see") == []

@@ -22,17 +22,27 @@ from starlette.routing import Route
 from app.adapters.openai_chat import OpenAIChatModel, chat_completions_url, image_url, parse_retry_after
 from app.core.ports import ChatMessage, ChatModel, ImagePart, LLMError, LLMTimeout
 
-SCHEMA = {"title": "decision", "type": "object", "properties": {"action": {"type": "string", "enum": ["A", "B"]}},
-          "required": ["action"], "additionalProperties": False}
+SCHEMA = {
+    "title": "decision",
+    "type": "object",
+    "properties": {"action": {"type": "string", "enum": ["A", "B"]}},
+    "required": ["action"],
+    "additionalProperties": False,
+}
 USER = [ChatMessage("user", "Pick one.")]
 
 
 def _ok(content: str = '{"action": "B"}') -> JSONResponse:
-    return JSONResponse({
-        "id": "x", "object": "chat.completion",
-        "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
-        "usage": {"prompt_tokens": 11, "completion_tokens": 5, "total_tokens": 16},
-    })
+    return JSONResponse(
+        {
+            "id": "x",
+            "object": "chat.completion",
+            "choices": [
+                {"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}
+            ],
+            "usage": {"prompt_tokens": 11, "completion_tokens": 5, "total_tokens": 16},
+        }
+    )
 
 
 def _error(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -71,12 +81,15 @@ class Recorder:
             return _ok()
         if scenario == "plain_only":  # rejects every response_format
             if fmt is not None:
-                return _error(422 if fmt == "json_object" and "schema" not in body["response_format"] else 400,
-                              "response_format is not supported")
+                return _error(
+                    422 if fmt == "json_object" and "schema" not in body["response_format"] else 400,
+                    "response_format is not supported",
+                )
             return _ok("Action: B")
         if scenario == "empty":
-            return JSONResponse({"choices": [{"message": {"role": "assistant", "content": None,
-                                                          "refusal": "I cannot help"}}]})
+            return JSONResponse(
+                {"choices": [{"message": {"role": "assistant", "content": None, "refusal": "I cannot help"}}]}
+            )
         return _error(404, "unknown scenario")
 
 
@@ -89,9 +102,13 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def server() -> Iterator[tuple[str, Recorder]]:
     recorder = Recorder()
-    app = Starlette(routes=[Route("/{scenario}/{key}/v1/chat/completions", recorder.handle, methods=["POST"])])
+    app = Starlette(
+        routes=[Route("/{scenario}/{key}/v1/chat/completions", recorder.handle, methods=["POST"])]
+    )
     port = _free_port()
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", timeout_graceful_shutdown=1)
+    config = uvicorn.Config(
+        app, host="127.0.0.1", port=port, log_level="warning", timeout_graceful_shutdown=1
+    )
     srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, daemon=True)
     thread.start()
@@ -105,7 +122,9 @@ def server() -> Iterator[tuple[str, Recorder]]:
     thread.join(timeout=5)
 
 
-def _client(server: tuple[str, Recorder], scenario: str, **kw: Any) -> tuple[OpenAIChatModel, list[dict[str, Any]]]:
+def _client(
+    server: tuple[str, Recorder], scenario: str, **kw: Any
+) -> tuple[OpenAIChatModel, list[dict[str, Any]]]:
     base, recorder = server
     key = uuid.uuid4().hex
     kw.setdefault("backoff_s", 0.01)
@@ -198,8 +217,10 @@ async def test_auto_mode_falls_back_from_500_to_json_object_schema(server: tuple
         assert llm.resolved_schema_mode == "json_object_schema"
         await llm.complete(USER, json_schema=SCHEMA)
     forms = [r["body"]["response_format"] for r in seen]
-    assert forms[0] == {"type": "json_schema",
-                        "json_schema": {"name": "decision", "schema": SCHEMA, "strict": True}}
+    assert forms[0] == {
+        "type": "json_schema",
+        "json_schema": {"name": "decision", "schema": SCHEMA, "strict": True},
+    }
     # The 500 was a rejected form, not retried; the second call goes straight to the form that worked.
     assert forms[1:] == [{"type": "json_object", "schema": SCHEMA}] * 2
     assert llm.usage is not None and llm.usage.schema_mode == "json_object_schema"
@@ -212,15 +233,22 @@ async def test_auto_mode_reaches_plain_when_every_form_is_rejected(server: tuple
         assert llm.resolved_schema_mode == "none"
     types = [(r["body"].get("response_format") or {}).get("type") for r in seen]
     assert types == ["json_schema", "json_object", "json_object", None]
-    assert "schema" in seen[1]["body"]["response_format"] and "schema" not in seen[2]["body"]["response_format"]
+    assert (
+        "schema" in seen[1]["body"]["response_format"] and "schema" not in seen[2]["body"]["response_format"]
+    )
 
 
 @pytest.mark.parametrize(
     ("mode", "expected"),
-    [("json_schema", {"type": "json_schema", "json_schema": {"name": "decision", "schema": SCHEMA, "strict": True}}),
-     ("json_object_schema", {"type": "json_object", "schema": SCHEMA}),
-     ("json_object", {"type": "json_object"}),
-     ("none", None)],
+    [
+        (
+            "json_schema",
+            {"type": "json_schema", "json_schema": {"name": "decision", "schema": SCHEMA, "strict": True}},
+        ),
+        ("json_object_schema", {"type": "json_object", "schema": SCHEMA}),
+        ("json_object", {"type": "json_object"}),
+        ("none", None),
+    ],
 )
 async def test_fixed_schema_modes(server: tuple[str, Recorder], mode: Any, expected: Any) -> None:
     llm, seen = _client(server, "ok", schema_mode=mode)
@@ -230,7 +258,9 @@ async def test_fixed_schema_modes(server: tuple[str, Recorder], mode: Any, expec
 
 
 async def test_images_as_content_parts_only_for_vision(server: tuple[str, Recorder]) -> None:
-    msg = ChatMessage("user", "What is here?", [ImagePart("/9j/4AAQSkZJRg"), ImagePart("https://x.org/a.png")])
+    msg = ChatMessage(
+        "user", "What is here?", [ImagePart("/9j/4AAQSkZJRg"), ImagePart("https://x.org/a.png")]
+    )
     seeing, seen = _client(server, "ok", supports_vision=True)
     async with seeing:
         await seeing.complete([ChatMessage("system", "You see."), msg])
@@ -272,11 +302,17 @@ async def test_mock_transport_reuses_one_client() -> None:
 def test_helpers() -> None:
     assert chat_completions_url("http://h:8000") == "http://h:8000/v1/chat/completions"
     assert chat_completions_url("http://h:8000/v1/") == "http://h:8000/v1/chat/completions"
-    assert chat_completions_url("https://g.com/v1beta/openai/") == "https://g.com/v1beta/openai/chat/completions"
+    assert (
+        chat_completions_url("https://g.com/v1beta/openai/") == "https://g.com/v1beta/openai/chat/completions"
+    )
     assert chat_completions_url("http://h/v1/chat/completions") == "http://h/v1/chat/completions"
     assert image_url(ImagePart("iVBORw0KGgoX")) == "data:image/png;base64,iVBORw0KGgoX"
     assert image_url(ImagePart("data:image/gif;base64,R0l")) == "data:image/gif;base64,R0l"
-    assert parse_retry_after("2.5") == 2.5 and parse_retry_after(None) is None and parse_retry_after("soon") is None
+    assert (
+        parse_retry_after("2.5") == 2.5
+        and parse_retry_after(None) is None
+        and parse_retry_after("soon") is None
+    )
     assert parse_retry_after("Wed, 21 Oct 2015 07:28:00 GMT") == 0.0
     with pytest.raises(ValueError):
         OpenAIChatModel("http://h", "m", max_retries=-1)

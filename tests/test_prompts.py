@@ -61,7 +61,9 @@ def test_decision_schema_accepts_listed_letters_only() -> None:
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"thinking": "t", "planning": "p", "action": "D"}, schema)
     with pytest.raises(jsonschema.ValidationError):
-        jsonschema.validate({"thinking": "x" * (prompts.THINKING_MAX + 1), "planning": "p", "action": "A"}, schema)
+        jsonschema.validate(
+            {"thinking": "x" * (prompts.THINKING_MAX + 1), "planning": "p", "action": "A"}, schema
+        )
     no_cot = decision_schema(["A", "B"], cot=False)
     assert list(no_cot["properties"]) == ["action"]
     jsonschema.validate({"action": "A"}, no_cot)
@@ -94,7 +96,13 @@ def test_option_letters_run_past_z() -> None:
 
 def test_system_prompts_state_inputs_outputs_and_format() -> None:
     for text in (prompts.S_R_COT, prompts.S_R_NO_COT):
-        for section in ("'Instruction'", "'Map'", "'Past experience'", "'Action options'", "Option A is always stop"):
+        for section in (
+            "'Instruction'",
+            "'Map'",
+            "'Past experience'",
+            "'Action options'",
+            "Option A is always stop",
+        ):
             assert section in text
     assert '"thinking"' in prompts.S_R_COT and '"planning"' in prompts.S_R_COT
     assert '"thinking"' not in prompts.S_R_NO_COT and '"action"' in prompts.S_R_NO_COT
@@ -105,8 +113,10 @@ def test_system_prompts_state_inputs_outputs_and_format() -> None:
 
 def test_user_templates_render_every_field() -> None:
     refl = render_reflection_user(
-        instruction="  Go up the stairs. ", map_text="Trajectory: Place 0 -> Place 1",
-        decisions="Step 0: moved to vp1", outcome=describe_outcome({"ne": 6.2, "sr": 0.0}),
+        instruction="  Go up the stairs. ",
+        map_text="Trajectory: Place 0 -> Place 1",
+        decisions="Step 0: moved to vp1",
+        outcome=describe_outcome({"ne": 6.2, "sr": 0.0}),
     )
     assert "Instruction: Go up the stairs." in refl and "Place 0 -> Place 1" in refl
     assert "Step 0: moved to vp1" in refl and "ne=6.20" in refl and "did not stop at the goal" in refl

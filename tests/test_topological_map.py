@@ -7,7 +7,10 @@ from app.core.topological_map import VerbalTopologicalMap
 
 def _obs(vp: str, cands: list[tuple[str, float, str]], heading: float = 0.0) -> Observation:
     return Observation(
-        viewpoint_id=vp, heading=heading, position=(0.0, 0.0, 1.5), description=f"room at {vp}",
+        viewpoint_id=vp,
+        heading=heading,
+        position=(0.0, 0.0, 1.5),
+        description=f"room at {vp}",
         candidates=[Candidate(viewpoint_id=c, heading=h, distance=2.0, text=t) for c, h, t in cands],
     )
 

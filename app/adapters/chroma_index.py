@@ -9,7 +9,8 @@ Chroma turns the HNSW search into a scan (368 ms instead of ~2 ms at 100k record
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -18,6 +19,7 @@ import numpy as np
 
 from app.adapters.embedder import collection_safe
 from app.core.experience import Experience
+from app.core.ports import StoreUnavailable
 
 COLLECTION_PREFIX = "sevln-exp-"
 
@@ -25,6 +27,17 @@ COLLECTION_PREFIX = "sevln-exp-"
 def collection_name(model_name: str) -> str:
     """The collection for vectors of `model_name` (3–63 chars, as Chroma requires)."""
     return f"{COLLECTION_PREFIX}{collection_safe(model_name)}"[:63]
+
+
+@contextmanager
+def reachable() -> Iterator[None]:
+    """Turn a Chroma server that cannot be reached (refused, reset, timed out) into StoreUnavailable."""
+    import httpx
+
+    try:
+        yield
+    except (httpx.TransportError, ConnectionError) as exc:
+        raise StoreUnavailable(f"the Chroma server cannot be reached ({type(exc).__name__}: {exc})") from exc
 
 
 def make_client(*, path: Path | None = None, url: str | None = None) -> Any:
@@ -75,7 +88,7 @@ class ChromaExperienceIndex:
             )
         keep = [i for i, e in enumerate(experiences) if e.status == "active"]
         drop = [e.id for e in experiences if e.status != "active"]
-        with self._lock:
+        with self._lock, reachable():
             if keep:
                 self._collection.upsert(
                     ids=[experiences[i].id for i in keep],
@@ -90,7 +103,7 @@ class ChromaExperienceIndex:
         if k <= 0:
             return []
         query = np.asarray(vector, dtype=np.float32).reshape(1, -1)
-        with self._lock:
+        with self._lock, reachable():
             result = self._collection.query(
                 query_embeddings=query,
                 n_results=k,
@@ -107,21 +120,21 @@ class ChromaExperienceIndex:
     def delete(self, ids: Sequence[str]) -> None:
         if not ids:
             return
-        with self._lock:
+        with self._lock, reachable():
             self._collection.delete(ids=list(ids))
 
     def count(self) -> int:
-        with self._lock:
+        with self._lock, reachable():
             return int(self._collection.count())
 
     def ids(self) -> list[str]:
         """Every id in the collection (the active experiences)."""
-        with self._lock:
+        with self._lock, reachable():
             return list(self._collection.get(include=[])["ids"])
 
     def clear(self) -> None:
         """Drop and recreate the collection (for a full reindex)."""
-        with self._lock:
+        with self._lock, reachable():
             self.client.delete_collection(self.name)
             self._collection = self._open()
 

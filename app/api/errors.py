@@ -9,6 +9,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.core.ports import StoreUnavailable
+
 
 class ServiceError(Exception):
     """Base of every error the API reports; subclasses set the status and the code."""
@@ -128,6 +130,15 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
         return error_response(exc.status_code, exc.code, exc.detail, exc.headers)
+
+    @app.exception_handler(StoreUnavailable)
+    async def _store_unavailable(_request: Request, exc: StoreUnavailable) -> JSONResponse:
+        return error_response(
+            503,
+            "Unavailable",
+            sentence(f"{exc}; nothing was changed, retry shortly"),
+            {"Retry-After": "2"},
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -55,6 +55,10 @@ class ChatMessage:
     images: list[ImagePart] = field(default_factory=list)
 
 
+class StoreUnavailable(RuntimeError):
+    """A shared store (the Chroma server, Redis) cannot be reached right now; the caller degrades or retries."""
+
+
 class LLMError(RuntimeError):
     """The LLM could not be reached or answered with an error after retries."""
 

@@ -5,11 +5,16 @@ worker's own code path, so the deterministic experience id and the fenced, singl
 the same. A failure with attempts left is retried by arq after an exponential backoff; a job still leased by a
 live worker (a duplicate delivery) is deferred until that lease ends. A sweep re-enqueues queued jobs and jobs
 whose lease expired, so a job whose enqueue was lost (Redis down at finish) or whose worker died still runs.
+`supervise` keeps the process alive through a Redis outage (at start-up too): arq's worker exits when its
+connection drops, so it is rebuilt, with a growing pause, until Redis answers again.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
+import signal
 from typing import Any
 
 from app.api.ops.metrics import ServiceMetrics
@@ -19,6 +24,7 @@ from app.workers.queue import JOB_FUNCTION, QUEUE_NAME, ArqJobQueue, redis_setti
 
 log = logging.getLogger(__name__)
 SWEEP_EVERY_S = 5
+REDIS_RETRY_CAP_S = 10.0
 BACKOFF_CAP_S = 60.0
 
 
@@ -77,7 +83,7 @@ def build_worker(
     async def shutdown(ctx: dict[str, Any]) -> None:
         from app.main import close_resources
 
-        resources = ctx.get("resources")
+        resources = ctx.pop("resources", None)
         if resources is not None:
             await close_resources(resources, owns_llm=True)
 
@@ -94,3 +100,68 @@ def build_worker(
         burst=burst,
         handle_signals=handle_signals,
     )
+
+
+def is_redis_outage(exc: BaseException) -> bool:
+    """Redis refused, dropped or timed out a connection (as opposed to a bug in a job)."""
+    import redis.exceptions
+
+    return isinstance(exc, (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, OSError))
+
+
+async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedder | None = None) -> None:
+    """Run the arq worker until SIGINT/SIGTERM (or, with `burst`, until the queue is empty), rebuilding it
+    whenever Redis goes away. The embedding model is loaded once and shared by every rebuilt worker."""
+    from app.adapters.embedder import open_embedder
+
+    owned = embedder is None
+    model: Any = embedder
+    if model is None:
+        model = await asyncio.to_thread(
+            open_embedder, settings.embedding_model_path, settings.embedder_workers
+        )
+    stopping = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stopping.set)
+    pause = 1.0
+    try:
+        while not stopping.is_set():
+            worker = build_worker(settings, burst=burst, embedder=model, handle_signals=False)
+            main = asyncio.create_task(worker.main(), name="arq-worker")
+            stop = asyncio.create_task(stopping.wait())
+            await asyncio.wait([main, stop], return_when=asyncio.FIRST_COMPLETED)
+            stop.cancel()
+            if not main.done():
+                main.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await main
+            failure = None if main.cancelled() else main.exception()
+            await _close(worker)
+            if failure is None:
+                if burst:
+                    return
+                continue
+            if not is_redis_outage(failure):
+                raise failure
+            log.warning("Redis is unreachable (%s); the worker retries in %.0f s", failure, pause)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stopping.wait(), timeout=pause)
+            pause = min(pause * 2, REDIS_RETRY_CAP_S)
+    finally:
+        if owned:
+            close = getattr(model, "close", None)
+            if close is not None:
+                await asyncio.to_thread(close)
+
+
+async def _close(worker: Any) -> None:
+    """Close an arq worker whose Redis may be gone, still releasing the service resources it opened."""
+    try:
+        await worker.close()
+    except Exception:  # noqa: BLE001 - Redis gone: arq's own cleanup fails before on_shutdown
+        log.debug("arq worker close failed", exc_info=True)
+    if worker.ctx.get("resources") is not None and worker.on_shutdown is not None:
+        with contextlib.suppress(Exception):
+            await worker.on_shutdown(worker.ctx)

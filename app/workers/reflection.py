@@ -27,6 +27,7 @@ from app.core.agent import NavigationAgent
 from app.core.episode import EpisodeState, Feedback
 from app.core.experience import Experience
 from app.core.navgraph import NavigationGraph
+from app.core.ports import StoreUnavailable
 from app.db.engine import Database
 from app.db.models import JobRow, utcnow
 from app.db.repositories import environments as env_repo
@@ -34,6 +35,8 @@ from app.db.repositories import jobs as jobs_repo
 from app.db.repositories import sessions as sessions_repo
 
 log = logging.getLogger(__name__)
+RETRY_CAP_S = 60.0
+STORE_RETRY_CAP_S = 10.0  # a store coming back is noticed within this long
 
 
 def worker_name() -> str:
@@ -74,6 +77,7 @@ class ReflectionWorker:
         metrics: ServiceMetrics,
         lease_s: float,
         poll_s: float,
+        retry_backoff_s: float = 1.0,
         worker_id: str | None = None,
     ) -> None:
         self.db = db
@@ -83,6 +87,7 @@ class ReflectionWorker:
         self.metrics = metrics
         self.lease_s = lease_s
         self.poll_s = poll_s
+        self.retry_backoff_s = retry_backoff_s
         self.worker_id = worker_id or worker_name()
         self.actor = f"worker:{self.worker_id}"
         self._stop = asyncio.Event()
@@ -293,9 +298,15 @@ class ReflectionWorker:
         self.metrics.jobs.labels("reflection", "done").inc()
 
     async def _fail(self, lease: Lease, exc: BaseException) -> bool:
-        """Record the failure; True when it was the last attempt (the job is failed for good)."""
+        """Record the failure; True when it was the last attempt (the job is failed for good).
+
+        A job that failed because a shared store was unreachable (StoreUnavailable) keeps its attempts: the
+        attempt is added back to `max_attempts` (attempts stays the monotonic fencing token), so a store
+        outage of any length delays experience writes but never loses one. Every retry waits
+        `retry_backoff_s · 2^(attempt−1)` (at most STORE_RETRY_CAP_S / RETRY_CAP_S) before a worker takes it."""
         outbox = Outbox()
         error = f"{type(exc).__name__}: {exc}"[:2000]
+        store_down = _store_down(exc)
         async with self.db.begin() as db:
             job = await jobs_repo.get_fenced(
                 db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
@@ -303,6 +314,8 @@ class ReflectionWorker:
             if job is None:
                 return False
             job.error = error
+            if store_down:
+                job.max_attempts += 1
             final = job.attempts >= job.max_attempts
             if final:
                 _finish(job, status="failed", result=None)
@@ -316,7 +329,11 @@ class ReflectionWorker:
                         {"job_id": job.id, "attempts": job.attempts, "error": error},
                     )
             else:
-                job.status, job.lease_until, job.leased_by, job.updated_at = "queued", None, None, utcnow()
+                cap = STORE_RETRY_CAP_S if store_down else RETRY_CAP_S
+                delay = min(self.retry_backoff_s * 2 ** max(job.attempts - 1, 0), cap)
+                now = utcnow()
+                job.status, job.leased_by, job.updated_at = "queued", None, now
+                job.lease_until = now + timedelta(seconds=delay)
         self.events.publish(outbox)
         self.metrics.jobs.labels("reflection", "failed" if final else "retried").inc()
         return final
@@ -335,6 +352,15 @@ class ReflectionWorker:
                         None,
                         utcnow(),
                     )
+
+
+def _store_down(exc: BaseException | None) -> bool:
+    """True when `exc`, or what caused it, says a shared store cannot be reached."""
+    while exc is not None:
+        if isinstance(exc, StoreUnavailable):
+            return True
+        exc = exc.__cause__
+    return False
 
 
 def _finish(job: JobRow, *, status: str, result: dict | None) -> None:

@@ -97,6 +97,34 @@ async def test_failing_job_records_error_and_attempts(
         assert await _count(client, ExperienceRow) == 0
 
 
+async def test_store_outage_retries_with_backoff_and_keeps_the_attempts(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Three failures with the store unreachable, on a job allowed two attempts: it still completes, each retry
+    waited its backoff (0.2, 0.4, 0.8 s), and the experience is written once."""
+    from app.core.ports import StoreUnavailable
+
+    async with running(app_factory(job_max_attempts=2, job_retry_backoff_s=0.2)) as client:
+        agent = _resources(client).agent
+        real = agent.reflect
+        calls: list[float] = []
+
+        async def flaky(*args: Any, **kwargs: Any) -> Any:
+            calls.append(asyncio.get_running_loop().time())
+            if len(calls) <= 3:
+                raise StoreUnavailable("the Chroma server cannot be reached (ConnectError: refused)")
+            return await real(*args, **kwargs)
+
+        monkeypatch.setattr(agent, "reflect", flaky)
+        _, fin = await _finished_episode(client)
+        job = await wait_job(client, fin["reflection_job"]["id"])
+        assert job["status"] == "done", job
+        assert job["attempts"] == 4 and job["max_attempts"] == 5
+        gaps = [b - a for a, b in zip(calls, calls[1:], strict=False)]
+        assert all(gap >= want * 0.9 for gap, want in zip(gaps, (0.2, 0.4, 0.8), strict=True)), gaps
+        assert await _count(client, ExperienceRow) == 1
+
+
 async def test_dead_worker_lease_expires_and_job_completes_exactly_once(app_factory: AppFactory) -> None:
     """A worker that leased the job and died (no heartbeat, no release): the next app re-leases it after expiry."""
     async with running(app_factory(embedded_worker=False)) as client:

@@ -51,6 +51,9 @@ from app.settings import Settings
 from app.workers.queue import JobQueue
 
 log = logging.getLogger(__name__)
+# A queue that does not take a job id this fast is treated as down: finish answers anyway (the job row is
+# committed) and the worker's sweep enqueues the job when the queue is back.
+QUEUE_SUBMIT_TIMEOUT_S = 2.0
 
 
 def new_id(prefix: str) -> str:
@@ -378,7 +381,7 @@ class SessionService:
             self.wakeup.set()
             if self.queue is not None:
                 try:
-                    await self.queue.submit(job.id)
+                    await asyncio.wait_for(self.queue.submit(job.id), timeout=QUEUE_SUBMIT_TIMEOUT_S)
                 except Exception:  # noqa: BLE001 - the job row is committed; the worker's sweep enqueues it
                     log.warning(
                         "could not enqueue job %s; the worker sweep will pick it up", job.id, exc_info=True

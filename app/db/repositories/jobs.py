@@ -17,13 +17,14 @@ async def get(db: AsyncSession, job_id: str) -> JobRow | None:
 async def lease_next(
     db: AsyncSession, *, worker_id: str, lease_s: float, now: datetime | None = None
 ) -> JobRow | None:
-    """Take the oldest queued job, or a running one whose lease expired; bump attempts (the fencing token)."""
+    """Take the oldest queued job (whose retry delay has passed), or a running one whose lease expired; bump
+    attempts (the fencing token). A queued job's `lease_until` is the earliest time it may run again."""
     now = now or utcnow()
     stmt = (
         select(JobRow)
         .where(
             or_(
-                JobRow.status == "queued",
+                and_(JobRow.status == "queued", or_(JobRow.lease_until.is_(None), JobRow.lease_until <= now)),
                 and_(JobRow.status == "running", JobRow.lease_until < now),
             ),
             JobRow.attempts < JobRow.max_attempts,
@@ -79,7 +80,8 @@ async def lease_by_id(
     job = (await db.execute(select(JobRow).where(JobRow.id == job_id).with_for_update())).scalar_one_or_none()
     if job is None or job.status not in ("queued", "running") or job.attempts >= job.max_attempts:
         return None, 0.0
-    if job.status == "running" and job.lease_until is not None and job.lease_until >= now:
+    if job.lease_until is not None and job.lease_until >= now:
+        # running: another worker's lease holds it; queued: its retry delay has not passed yet
         return None, max((job.lease_until - now).total_seconds(), 0.001)
     job.status = "running"
     job.attempts += 1
