@@ -133,7 +133,7 @@ async def open_resources(
         ),
         experiences=ExperienceService(db=db, retriever=retriever, index=index, agent=agent),
         environments=EnvironmentService(db=db),
-        jobs=JobService(db=db),
+        jobs=JobService(db=db, bus=bus),
         worker_wakeup=wakeup,
         queue=queue,
         fanout=fanout,

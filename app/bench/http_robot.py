@@ -30,6 +30,7 @@ from app.sim.runner import evaluate_episode
 from app.sim.world import Episode, NavigationWorld
 
 STEP_RETRIES = 3
+LONG_POLL_S = 10.0  # GET /v1/jobs/{id}?wait_s: how long one request may wait on the server
 RETRY_STATUS = frozenset({502, 503, 504})
 SEARCH_K = 50
 OBSERVATION_CACHE = 20_000
@@ -228,11 +229,14 @@ class HttpBackend:
         raise BenchError("unreachable")  # pragma: no cover - the loop returns or raises
 
     async def _wait_job(self, job_id: str, timeout_s: float) -> dict[str, Any]:
-        """Poll GET /v1/jobs/{id}: every 10 ms for the first second (a job takes tens of ms), then back off."""
+        """GET /v1/jobs/{id}?wait_s=…: the server answers when the job is done (a long poll). A server that
+        answers at once anyway is polled every 10 ms for the first second (a job takes tens of ms), then less."""
         started = time.monotonic()
         delay = 0.01
         while True:
-            job = _check(await self.client.get(f"/v1/jobs/{job_id}"), 200)
+            wait_s = max(0.0, min(LONG_POLL_S, timeout_s - (time.monotonic() - started)))
+            resp = await self.client.get(f"/v1/jobs/{job_id}", params={"wait_s": round(wait_s, 3)})
+            job = _check(resp, 200)
             if job.get("status") in ("done", "failed"):
                 return job
             waited = time.monotonic() - started

@@ -205,3 +205,26 @@ async def test_rerun_of_a_completed_reflection_does_not_duplicate(client: httpx.
     assert await _count(client, ExperienceRow) == 1
     types = [e.type for e in await _events(client, sid)]
     assert types.count("reflection.done") == 2 and types.count("experience.created") == 1
+
+
+async def test_job_long_poll_answers_when_the_job_is_done(client: httpx.AsyncClient) -> None:
+    _, fin = await _finished_episode(client)
+    job_id = fin["reflection_job"]["id"]
+    t0 = asyncio.get_running_loop().time()
+    job = (await client.get(f"/v1/jobs/{job_id}", params={"wait_s": 10})).json()
+    assert job["status"] == "done" and job["result"]["experience_ids"]
+    assert asyncio.get_running_loop().time() - t0 < 5.0
+    for bad in (-1, 31, "soon"):
+        resp = await client.get(f"/v1/jobs/{job_id}", params={"wait_s": bad})
+        assert resp.status_code == 422 and resp.json()["error"] == "ValidationError", resp.text
+
+
+async def test_job_long_poll_gives_up_after_wait_s(app_factory: AppFactory) -> None:
+    async with running(app_factory(embedded_worker=False)) as client:
+        _, fin = await _finished_episode(client)
+        job_id = fin["reflection_job"]["id"]
+        t0 = asyncio.get_running_loop().time()
+        job = (await client.get(f"/v1/jobs/{job_id}", params={"wait_s": 0.6})).json()
+        took = asyncio.get_running_loop().time() - t0
+        assert job["status"] == "queued" and 0.55 <= took < 3.0, (job, took)
+        assert (await client.get("/v1/jobs/job_nope", params={"wait_s": 1})).status_code == 404

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
 
 from app.api.auth import ReaderCaller
 from app.api.jobs.schemas import JobOut
@@ -20,6 +20,19 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 
 @router.get("/{job_id}")
-async def get_job(job_id: str, service: JobsDep, _caller: ReaderCaller) -> JobOut:
+async def get_job(
+    job_id: str,
+    service: JobsDep,
+    _caller: ReaderCaller,
+    wait_s: Annotated[
+        float,
+        Query(
+            ge=0,
+            le=30,
+            description="Long poll: answer as soon as the job is done or failed, or after this many seconds "
+            "(0, the default, answers at once).",
+        ),
+    ] = 0.0,
+) -> JobOut:
     """A background job: status, attempts, result (`experience_ids`) and the last error."""
-    return await service.get(job_id)
+    return await service.get(job_id, wait_s)
