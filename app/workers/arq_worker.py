@@ -25,6 +25,9 @@ from app.workers.queue import JOB_FUNCTION, QUEUE_NAME, ArqJobQueue, redis_setti
 log = logging.getLogger(__name__)
 SWEEP_EVERY_S = 5
 REDIS_RETRY_CAP_S = 10.0
+# arq takes at most `max_jobs` jobs per poll and then sleeps `poll_delay` (default 0.5 s): with 2 jobs of
+# ~0.1 s each, a worker would sit idle 80% of the time under load (~4 reflections/s at most).
+POLL_DELAY_S = 0.05
 BACKOFF_CAP_S = 60.0
 
 
@@ -97,6 +100,7 @@ def build_worker(
         job_timeout=settings.job_lease_s,
         keep_result=0,
         max_jobs=settings.worker_concurrency,
+        poll_delay=POLL_DELAY_S,
         burst=burst,
         handle_signals=handle_signals,
     )

@@ -230,3 +230,34 @@ async def test_environment_put_get_and_invalid_graph(client: httpx.AsyncClient) 
     nan = json.dumps(house.environment()).replace("1.5", "NaN", 1)
     resp = await client.put("/v1/environments/h2", content=nan, headers={"content-type": "application/json"})
     assert resp.status_code == 422
+
+
+async def test_steps_alternating_between_two_api_processes_stay_consistent(
+    app_factory, var_dir, sql_url_for
+) -> None:
+    """Two app instances on one database (two API processes behind a balancer). Each keeps the state of the
+    steps it decided in memory; a step decided by the other must never be answered from that stale copy."""
+    from .conftest import running
+
+    url = sql_url_for(var_dir) or f"sqlite+aiosqlite:///{(var_dir / 'sevln.db').resolve()}"
+    app_a = app_factory(database_url=url, chroma_path=var_dir / "chroma-a")
+    app_b = app_factory(database_url=url, chroma_path=var_dir / "chroma-b")
+    async with running(app_a) as a, running(app_b) as b:
+        sid = await _start(a)
+        first = (await a.post(f"/v1/sessions/{sid}/steps", json=_step(0))).json()
+        nxt = first["action"]["viewpoint_id"]
+        body1 = _step(1, nxt, house.heading_after("hall0", nxt))
+        second = await b.post(f"/v1/sessions/{sid}/steps", json=body1)  # B decides step 1
+        assert second.status_code == 200
+        replay = await a.post(f"/v1/sessions/{sid}/steps", json=body1)  # A's memory says step 1 is next
+        assert replay.status_code == 200 and replay.json() == second.json()
+        stale = await a.post(f"/v1/sessions/{sid}/steps", json=_step(0))
+        assert stale.status_code == 409 and error_of(stale) == "StepOutOfOrder"
+        fin = await b.post(f"/v1/sessions/{sid}/finish", json={})
+        assert fin.status_code == 202
+        after = await a.post(f"/v1/sessions/{sid}/steps", json=_step(2))
+        assert after.status_code == 409 and error_of(after) == "SessionNotActive"
+        resources = a._transport.app.state.resources  # type: ignore[attr-defined]
+        async with resources.db() as db:
+            rows = (await db.execute(select(StepRow.step_index).where(StepRow.session_id == sid))).all()
+        assert sorted(r[0] for r in rows) == [0, 1]

@@ -36,10 +36,15 @@ def to_message(row: EventRow) -> Message:
 
 
 class Outbox:
-    """Events written in one transaction, published once it commits."""
+    """Events written in one transaction, published once it commits. Rows are turned into messages only
+    then, when the commit's flush has given them their global ids (no flush per event)."""
 
     def __init__(self) -> None:
-        self.messages: list[Message] = []
+        self.rows: list[EventRow] = []
+
+    @property
+    def messages(self) -> list[Message]:
+        return [to_message(row) for row in self.rows]
 
 
 class EventFanout(Protocol):
@@ -66,19 +71,18 @@ class EventService:
     ) -> None:
         if type_ not in EVENT_TYPES:
             raise ValueError(f"unknown event type {type_}")
-        row = await events_repo.append(db, session, type_, data)
-        outbox.messages.append(to_message(row))
+        outbox.rows.append(events_repo.append(db, session, type_, data))
 
     def publish(self, outbox: Outbox) -> None:
         """Call after commit; never blocks (slow subscribers are dropped by the bus)."""
-        for message in outbox.messages:
+        messages = outbox.messages
+        outbox.rows = []
+        for message in messages:
             self.metrics.events.labels(message["type"]).inc()
         if self.fanout is not None:
-            self.fanout.publish(outbox.messages)
-            outbox.messages = []
+            self.fanout.publish(messages)
             return
         before = self.bus.dropped
-        self.bus.publish(outbox.messages)
+        self.bus.publish(messages)
         if self.bus.dropped > before:
             self.metrics.ws_dropped.inc(self.bus.dropped - before)
-        outbox.messages = []

@@ -7,6 +7,7 @@ import logging
 import time
 import uuid
 import weakref
+from collections import OrderedDict
 from typing import Any
 
 from sqlalchemy.exc import IntegrityError
@@ -54,6 +55,7 @@ log = logging.getLogger(__name__)
 # A queue that does not take a job id this fast is treated as down: finish answers anyway (the job row is
 # committed) and the worker's sweep enqueues the job when the queue is back.
 QUEUE_SUBMIT_TIMEOUT_S = 2.0
+STATE_CACHE_SIZE = 512  # sessions whose latest state stays in memory (~40 kB each on R2R)
 
 
 def new_id(prefix: str) -> str:
@@ -103,6 +105,7 @@ class SessionService:
         self.wakeup = wakeup
         self.queue = queue
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
+        self._states = _StateCache(STATE_CACHE_SIZE)
 
     def _lock(self, session_id: str) -> asyncio.Lock:
         lock = self._locks.get(session_id)
@@ -221,20 +224,12 @@ class SessionService:
     async def step(self, session_id: str, body: StepIn) -> StepOut:
         started = time.perf_counter()
         async with self._lock(session_id):
-            async with self.db() as db:
-                row = await self._load(db, session_id)
-                if row.step_count > 0 and body.step_index == row.step_count - 1:
-                    stored = await repo.get_step(db, session_id, body.step_index)
-                    if stored is not None:
-                        return StepOut.model_validate(stored.response)
-                if body.step_index != row.step_count:
-                    raise StepOutOfOrder(
-                        f"step_index {body.step_index} is out of order: {row.step_count} steps are decided, "
-                        f"so the next step_index is {row.step_count}."
-                    )
-                if row.status != "active":
-                    raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
-                state = EpisodeState.model_validate(row.state)
+            found: EpisodeState | StepOut | None = self._states.get(session_id, body.step_index)
+            if found is None:
+                found = await self._state_for_step(session_id, body)
+            if isinstance(found, StepOut):
+                return found
+            state = found
             self._check_observation(body.observation)
             try:
                 result = await self.agent.step(state, body.observation, body.step_index)
@@ -246,6 +241,23 @@ class SessionService:
                 ) from exc
             return await self._store_step(session_id, body, result, started)
 
+    async def _state_for_step(self, session_id: str, body: StepIn) -> EpisodeState | StepOut:
+        """The state to decide `body` from, read from SQL; or the stored answer when the step is a replay."""
+        async with self.db() as db:
+            row = await self._load(db, session_id)
+            if row.step_count > 0 and body.step_index == row.step_count - 1:
+                stored = await repo.get_step(db, session_id, body.step_index)
+                if stored is not None:
+                    return StepOut.model_validate(stored.response)
+            if body.step_index != row.step_count:
+                raise StepOutOfOrder(
+                    f"step_index {body.step_index} is out of order: {row.step_count} steps are decided, "
+                    f"so the next step_index is {row.step_count}."
+                )
+            if row.status != "active":
+                raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
+            return EpisodeState.model_validate(row.state)
+
     async def _store_step(self, session_id: str, body: StepIn, result: Any, started: float) -> StepOut:
         decision = result.decision
         outbox = Outbox()
@@ -254,6 +266,9 @@ class SessionService:
                 row = await self._load(db, session_id, for_update=True, with_state=False)
                 if row.step_count != body.step_index:
                     raise _Raced()
+                if row.status != "active":  # finished by another request since the state was read
+                    self._states.drop(session_id)
+                    raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
                 now = utcnow()
                 response = StepOut(
                     step_index=body.step_index,
@@ -303,6 +318,7 @@ class SessionService:
                 )
         except (_Raced, IntegrityError):
             # Another process stored this step first: return what it stored (same index) or refuse.
+            self._states.drop(session_id)
             async with self.db() as db:
                 stored = await repo.get_step(db, session_id, body.step_index)
             if stored is None:
@@ -311,6 +327,10 @@ class SessionService:
                 ) from None
             return StepOut.model_validate(stored.response)
         self.events.publish(outbox)
+        if result.done:
+            self._states.drop(session_id)
+        else:
+            self._states.put(session_id, body.step_index + 1, result.state)
         self.metrics.steps.labels(result.state.config.policy).inc()
         overhead = max(0.0, response.server_timing.total_ms - result.timing.total_ms) / 1000.0
         self.metrics.step_overhead.observe(overhead)
@@ -319,6 +339,7 @@ class SessionService:
     # -- finish -------------------------------------------------------------------------------------------
     async def finish(self, session_id: str, body: FinishIn) -> FinishOut:
         async with self._lock(session_id):
+            self._states.drop(session_id)
             async with self.db() as db:
                 row = await self._load(db, session_id)
                 if row.status == "finished":
@@ -392,6 +413,32 @@ class SessionService:
             metrics=metrics,
             reflection_job=JobRef(id=job.id, status=job.status) if job else None,
         )
+
+
+class _StateCache:
+    """The episode state after each session's last step decided here, so the next step skips reading and
+    validating it from SQL. An entry is only a shortcut: the write transaction still checks step_count and
+    status (another API process may have moved the session on), and a mismatch drops it."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: OrderedDict[str, tuple[int, EpisodeState]] = OrderedDict()
+
+    def get(self, session_id: str, step_index: int) -> EpisodeState | None:
+        item = self._items.get(session_id)
+        if item is None or item[0] != step_index:
+            return None
+        self._items.move_to_end(session_id)
+        return item[1]
+
+    def put(self, session_id: str, next_index: int, state: EpisodeState) -> None:
+        self._items[session_id] = (next_index, state)
+        self._items.move_to_end(session_id)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+
+    def drop(self, session_id: str) -> None:
+        self._items.pop(session_id, None)
 
 
 class _Raced(Exception):

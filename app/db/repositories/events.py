@@ -11,12 +11,12 @@ from sqlalchemy.ext.asyncio import AsyncSession
 from app.db.models import EventRow, SessionRow, utcnow
 
 
-async def append(db: AsyncSession, session: SessionRow, type_: str, data: dict[str, Any]) -> EventRow:
-    """Add the next event of `session` (the caller holds its row lock / the SQLite write lock)."""
+def append(db: AsyncSession, session: SessionRow, type_: str, data: dict[str, Any]) -> EventRow:
+    """Add the next event of `session` (the caller holds its row lock / the SQLite write lock). The row is
+    written by the transaction's next flush (at the latest its commit), which also assigns its global id."""
     session.last_seq += 1
     row = EventRow(session_id=session.id, seq=session.last_seq, type=type_, ts=utcnow(), data=data)
     db.add(row)
-    await db.flush()
     return row
 
 
