@@ -118,3 +118,33 @@ def test_embedder_processes_default_follows_the_cpu_count(monkeypatch):
     monkeypatch.setattr(os, "cpu_count", lambda: 32)
     assert Settings(embedder_processes=None).embedder_workers == 4
     assert Settings(embedder_processes=0).embedder_workers == 0
+
+
+def test_pool_processes_exit_when_their_parent_is_killed(tmp_path):
+    """A server killed with SIGKILL cannot close its pool; the pool's processes must not linger (600 MB each)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "from app.adapters.embedder import ProcessPoolEmbedder\n"
+        "import time\n"
+        "if __name__ == '__main__':\n"
+        "    e = ProcessPoolEmbedder(processes=1)\n"
+        "    print(*e.worker_pids(), flush=True)\n"
+        "    time.sleep(600)\n"
+    )
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=os.getcwd())
+    assert parent.stdout is not None
+    (child,) = (int(p) for p in parent.stdout.readline().split())
+    parent.kill()
+    parent.wait(timeout=10)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.2)
+    os.kill(child, signal.SIGKILL)
+    raise AssertionError(f"pool process {child} outlived its killed parent")

@@ -7,6 +7,7 @@ import multiprocessing
 import os
 import re
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -133,9 +134,17 @@ class SentenceTransformerEmbedder(CachedEmbedder):
 _worker_model: Any = None
 
 
+def _exit_with_parent(parent: int) -> None:
+    """A pool process outlives a parent killed with SIGKILL (nothing closes the pool): leave when orphaned."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(0)
+
+
 def _worker_start(model_path: str | None, torch_threads: int) -> None:
     """Initializer of a pool process: one torch thread, so N processes use N cores without oversubscribing."""
     global _worker_model
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(torch_threads)
     import torch
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextvars
+import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -115,12 +116,9 @@ def make_llm(endpoint: LLMEndpoint) -> ChatModel:
     )
 
 
-def make_index(embedder: Embedder, store_dir: Path | None) -> ExperienceIndex:
-    """In-memory (fresh store) or a Chroma PersistentClient under store_dir/chroma (kept store)."""
-    if store_dir is None:
-        from app.adapters.memory_index import InMemoryExperienceIndex
-
-        return InMemoryExperienceIndex()
+def make_index(embedder: Embedder, store_dir: Path) -> ExperienceIndex:
+    """A Chroma PersistentClient under store_dir/chroma: the index the service uses, so in-process and HTTP
+    runs differ only by the service layer (an in-memory index would hide Chroma's ~20 ms per episode)."""
     from app.adapters.chroma_index import ChromaExperienceIndex, make_client
 
     client = make_client(path=store_dir / "chroma")
@@ -155,16 +153,31 @@ class InProcessBackend:
 
     mode = "in-process"
 
-    def __init__(self, world: NavigationWorld, agent: BenchAgent, *, llm: ChatModel | None = None) -> None:
+    def __init__(
+        self,
+        world: NavigationWorld,
+        agent: BenchAgent,
+        *,
+        llm: ChatModel | None = None,
+        scratch: tempfile.TemporaryDirectory[str] | None = None,
+    ) -> None:
         self.world = world
         self.agent = agent
         self.llm = llm
+        self.scratch = scratch
 
     @classmethod
     def create(cls, world: NavigationWorld, cfg: BenchConfig, embedder: Embedder) -> InProcessBackend:
+        """A fresh store lives in a temporary folder removed at the end; a kept one in cfg.store_dir."""
         llm = make_llm(cfg.llm) if cfg.llm is not None else None
-        store = None if cfg.fresh_store else cfg.store_dir
-        return cls(world, build_agent(embedder, make_index(embedder, store), llm), llm=llm)
+        scratch = None
+        if cfg.fresh_store or cfg.store_dir is None:
+            scratch = tempfile.TemporaryDirectory(prefix="sevln-bench-store-")
+            store = Path(scratch.name)
+        else:
+            store = cfg.store_dir
+        agent = build_agent(embedder, make_index(embedder, store), llm)
+        return cls(world, agent, llm=llm, scratch=scratch)
 
     async def prepare(self, cfg: BenchConfig) -> None:
         if cfg.fresh_store and self.agent.retriever.index.count() > 0:
@@ -180,6 +193,9 @@ class InProcessBackend:
         aclose: Any = getattr(self.llm, "aclose", None)
         if aclose is not None:
             await aclose()
+        if self.scratch is not None:
+            self.scratch.cleanup()
+            self.scratch = None
 
     async def run_episode(self, index: int, episode: Episode, cfg: BenchConfig, before: int) -> EpisodeRecord:
         """One episode through EpisodeRunner (reflection stores the experience before the next one starts)."""
