@@ -64,6 +64,26 @@ def _check(resp: httpx.Response, *expected: int) -> dict[str, Any]:
     return data if isinstance(data, dict) else {"items": data}
 
 
+class ObservationEncoder:
+    """A world's observations as contract JSON bytes, encoded once per (scan, viewpoint, heading)."""
+
+    def __init__(self, world: NavigationWorld, size: int = OBSERVATION_CACHE) -> None:
+        self.world = world
+        self.size = size
+        self._items: dict[tuple[str, str, float], bytes] = {}
+
+    def encode(self, scan: str, viewpoint_id: str, heading: float) -> bytes:
+        key = (scan, viewpoint_id, heading)
+        data = self._items.get(key)
+        if data is None:
+            obs = self.world.observe(scan, viewpoint_id, heading).model_dump(mode="json")
+            data = json.dumps(obs, separators=(",", ":")).encode()
+            if len(self._items) >= self.size:
+                self._items.pop(next(iter(self._items)))
+            self._items[key] = data
+        return data
+
+
 class HttpBackend:
     """Plays episodes over HTTP against one service; tracks the experience store size client-side."""
 
@@ -78,7 +98,7 @@ class HttpBackend:
         self._origins: dict[str, Origin] = {}
         self._session_paths: dict[str, str | None] = {}
         self._created: set[str] = set()
-        self._observations: dict[tuple[str, str, float], bytes] = {}
+        self._observations = ObservationEncoder(world)
         self.initial_store = 0
 
     # -- store --------------------------------------------------------------------------------------------
@@ -200,15 +220,7 @@ class HttpBackend:
 
     def observation_json(self, scan: str, viewpoint_id: str, heading: float) -> bytes:
         """The world's observation as contract JSON, encoded once per (scan, viewpoint, heading)."""
-        key = (scan, viewpoint_id, heading)
-        data = self._observations.get(key)
-        if data is None:
-            obs = self.world.observe(scan, viewpoint_id, heading).model_dump(mode="json")
-            data = json.dumps(obs, separators=(",", ":")).encode()
-            if len(self._observations) >= OBSERVATION_CACHE:
-                self._observations.pop(next(iter(self._observations)))
-            self._observations[key] = data
-        return data
+        return self._observations.encode(scan, viewpoint_id, heading)
 
     async def _post_step(self, session_id: str, index: int, observation: bytes) -> dict[str, Any]:
         """POST one step; on a dropped connection or 502/503/504, re-send the same index (idempotent)."""

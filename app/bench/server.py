@@ -29,6 +29,24 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def uvicorn_command(port: int) -> list[str]:
+    """What `sevln serve` runs, as a child process on 127.0.0.1:`port`."""
+    return [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "--factory",
+        "app.main:create_app",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+        "--no-access-log",
+    ]
+
+
 class EmbeddedServer:
     """A uvicorn subprocess with SQLite and Chroma under its own var dir (a temporary one unless given).
 
@@ -93,20 +111,7 @@ class EmbeddedServer:
             var_dir = self.var_dir.resolve()
             var_dir.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
-        cmd = [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--factory",
-            "app.main:create_app",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.port),
-            "--log-level",
-            "warning",
-            "--no-access-log",
-        ]
+        cmd = uvicorn_command(self.port)
         log_path = self.log_path or var_dir / "server.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
         log = log_path.open("ab")
