@@ -60,9 +60,21 @@ def llama_url() -> Iterator[str]:
     port = _free_port()
     with tempfile.TemporaryFile() as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "llama_cpp.server", "--model", str(_gguf_path()), "--host", "127.0.0.1",
-             "--port", str(port), "--n_ctx", "4096"],
-            stdout=log, stderr=subprocess.STDOUT,
+            [
+                sys.executable,
+                "-m",
+                "llama_cpp.server",
+                "--model",
+                str(_gguf_path()),
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--n_ctx",
+                "4096",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
         )
         try:
             yield _wait_ready(f"http://127.0.0.1:{port}", proc, log)
@@ -92,8 +104,11 @@ def _wait_ready(url: str, proc: subprocess.Popen[bytes], log: IO[bytes]) -> str:
             pytest.fail("llama_cpp.server did not answer /v1/models within 90 s")
         time.sleep(0.25)
     # A fresh server's first completion is slow (tens of seconds on a busy 2-core machine): pay it here.
-    warm = httpx.post(f"{url}/v1/chat/completions", timeout=300.0,
-                      json={"messages": [{"role": "user", "content": "Hello"}], "max_tokens": 1})
+    warm = httpx.post(
+        f"{url}/v1/chat/completions",
+        timeout=300.0,
+        json={"messages": [{"role": "user", "content": "Hello"}], "max_tokens": 1},
+    )
     assert warm.status_code == 200, warm.text
     return url
 
@@ -104,7 +119,9 @@ def _context() -> DecisionContext:
         heading=0.0,
         description="a hallway with a wooden floor and an arched door",
         candidates=[
-            Candidate(viewpoint_id="vp1", heading=0.05, distance=2.1, text="a doorway into a kitchen with a fridge"),
+            Candidate(
+                viewpoint_id="vp1", heading=0.05, distance=2.1, text="a doorway into a kitchen with a fridge"
+            ),
             Candidate(viewpoint_id="vp2", heading=-1.5, distance=1.4, text="a staircase going up"),
             Candidate(viewpoint_id="vp3", heading=2.9, distance=3.0, text="a living room with a grey sofa"),
         ],
@@ -112,8 +129,13 @@ def _context() -> DecisionContext:
     vmap = VerbalTopologicalMap()
     vmap.observe(obs, scene_description(obs))
     return DecisionContext(
-        step_index=0, instruction="Walk straight into the kitchen and stop next to the fridge.",
-        landmarks=["kitchen", "fridge"], observation=obs, map=vmap, experiences=[], max_steps=10,
+        step_index=0,
+        instruction="Walk straight into the kitchen and stop next to the fridge.",
+        landmarks=["kitchen", "fridge"],
+        observation=obs,
+        map=vmap,
+        experiences=[],
+        max_steps=10,
     )
 
 
@@ -153,7 +175,10 @@ async def test_no_cot_decision_over_llama_cpp_server(llama_url: str) -> None:
     async with OpenAIChatModel(llama_url, "smollm2", timeout=180.0, schema_mode="json_object_schema") as llm:
         decision = await MultiStepDecider(llm, PromptGenerator()).decide(ctx)
     assert not decision.fallback, decision.thinking
-    assert decision.action in {Action.stop(), *(Action.move(c.viewpoint_id) for c in ctx.observation.candidates)}
+    assert decision.action in {
+        Action.stop(),
+        *(Action.move(c.viewpoint_id) for c in ctx.observation.candidates),
+    }
     assert decision.thinking.startswith("Not requested")
 
 
@@ -168,3 +193,30 @@ async def test_landmark_extractor_over_llama_cpp_server(llama_url: str) -> None:
     assert extractor.last_error is None
     assert all(term in matcher.vocabulary for term in found)
     assert len(found) == len(set(found))
+
+
+def test_bench_llm_policy_end_to_end_over_http_against_llama_cpp(llama_url: str, tmp_path) -> None:
+    """`sevln bench --policy llm` as a researcher runs it: the harness starts the embedded server, which talks
+    to the llama.cpp server; two synthetic episodes (3 steps at most) with reflection through the LLM corrector."""
+    import json
+
+    out = tmp_path / "bench"
+    cmd = [
+        sys.executable, "-m", "app.cli", "bench", "run", "--dataset", "synthetic:test", "--limit", "2",
+        "--max-steps", "3", "--policy", "llm", "--llm-base-url", f"{llama_url}/v1", "--llm-model", "smollm2",
+        "--job-timeout-s", "600", "--quiet", "--out", str(out),
+    ]  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SEVLN_")}
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1500)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    assert report["config"]["policy"] == "llm"
+    episodes = report["episodes"]
+    assert len(episodes) == 2
+    for ep in episodes:
+        assert 1 <= ep["steps"] <= 3
+        assert ep["trajectory"][0] == ep["reference_path"][0]
+        assert ep["job_status"] == "done", ep
+        assert all(t["llm_ms"] > 0 for t in ep["step_timings"]), ep["step_timings"]
+    assert report["summary"]["episodes"] == 2
+    print(f"\nbench --policy llm over llama.cpp: {report['summary']['wall_s']:.1f} s for 2 episodes")
