@@ -1,6 +1,6 @@
 """Quick in-process evaluation of the built-in policy on an R2R split (used for tuning on val_seen/train).
 
-    python bench/eval_builtin.py --split r2r:val_seen --limit 300 [--reflection] [--param w_turn=0.6 ...]
+python bench/eval_builtin.py --split r2r:val_seen --limit 300 [--reflection] [--param w_turn=0.6 ...]
 """
 
 from __future__ import annotations
@@ -52,7 +52,13 @@ def main() -> None:
     reports = asyncio.run(EpisodeRunner(world, agent, cfg).run(episodes))
     dt = time.perf_counter() - t0
     s = summary(reports)
-    print(args.split, "reflection" if args.reflection else "no-reflection", overrides, {k: round(v, 2) for k, v in s.items()}, f"{dt / len(reports) * 1000:.0f} ms/episode")
+    print(
+        args.split,
+        "reflection" if args.reflection else "no-reflection",
+        overrides,
+        {k: round(v, 2) for k, v in s.items()},
+        f"{dt / len(reports) * 1000:.0f} ms/episode",
+    )
 
 
 if __name__ == "__main__":

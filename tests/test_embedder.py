@@ -134,7 +134,9 @@ def test_pool_processes_exit_when_their_parent_is_killed(tmp_path):
         "    print(*e.worker_pids(), flush=True)\n"
         "    time.sleep(600)\n"
     )
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=os.getcwd())
+    parent = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=os.getcwd()
+    )
     assert parent.stdout is not None
     (child,) = (int(p) for p in parent.stdout.readline().split())
     parent.kill()
