@@ -474,8 +474,9 @@ def perf_markdown(result: dict[str, Any]) -> str:
             )
         lines += [
             "",
-            "index = ChromaExperienceIndex.query (Chroma `where status = active`); unfiltered = the same "
-            "collection without the metadata filter; with embedding = ExperienceRetriever.retrieve_sync "
+            "index = ChromaExperienceIndex.query (the collection holds active experiences only, so no "
+            "metadata filter); unfiltered = the raw collection query; with embedding = "
+            "ExperienceRetriever.retrieve_sync "
             "(uncached MiniLM query embedding + index query). Target: under 20 ms p50 at 100k.",
             "",
         ]

@@ -25,6 +25,7 @@ from app.workers.queue import JOB_FUNCTION, QUEUE_NAME, ArqJobQueue, redis_setti
 log = logging.getLogger(__name__)
 SWEEP_EVERY_S = 5
 REDIS_RETRY_CAP_S = 10.0
+HEALTHY_RUN_S = 30.0
 # arq takes at most `max_jobs` jobs per poll and then sleeps `poll_delay` (default 0.5 s): with 2 jobs of
 # ~0.1 s each, a worker would sit idle 80% of the time under load (~4 reflections/s at most).
 POLL_DELAY_S = 0.05
@@ -133,6 +134,7 @@ async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedd
     try:
         while not stopping.is_set():
             worker = build_worker(settings, burst=burst, embedder=model, handle_signals=False)
+            started = loop.time()
             main = asyncio.create_task(worker.main(), name="arq-worker")
             stop = asyncio.create_task(stopping.wait())
             await asyncio.wait([main, stop], return_when=asyncio.FIRST_COMPLETED)
@@ -149,6 +151,8 @@ async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedd
                 continue
             if not is_redis_outage(failure):
                 raise failure
+            if loop.time() - started > HEALTHY_RUN_S:
+                pause = 1.0  # a new outage after a healthy spell starts from the short pause again
             log.warning("Redis is unreachable (%s); the worker retries in %.0f s", failure, pause)
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stopping.wait(), timeout=pause)
