@@ -150,3 +150,21 @@ def test_pool_processes_exit_when_their_parent_is_killed(tmp_path):
         time.sleep(0.2)
     os.kill(child, signal.SIGKILL)
     raise AssertionError(f"pool process {child} outlived its killed parent")
+
+
+def test_open_embedder_falls_back_in_process_when_workers_cannot_spawn():
+    """Spawned workers re-import the parent's main module; a program read from stdin has none on disk."""
+    import subprocess
+    import sys
+
+    program = (
+        "from app.adapters.embedder import open_embedder\n"
+        "e = open_embedder(None, 2)\n"
+        "print('RESULT', type(e).__name__, e.embed(['a door']).shape)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-"], input=program, capture_output=True, text=True, timeout=300, cwd=os.getcwd()
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "RESULT SentenceTransformerEmbedder (1, 384)" in done.stdout
+    assert "embedding in this process" in done.stderr

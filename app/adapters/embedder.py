@@ -3,6 +3,7 @@ calling process, or in a pool of worker processes so model inference never compe
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import re
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 
 DEFAULT_MODEL = "all-MiniLM-L6-v2"
+log = logging.getLogger(__name__)
 
 
 def default_model_path() -> Path:
@@ -226,7 +228,13 @@ class ProcessPoolEmbedder(CachedEmbedder):
 
 
 def open_embedder(model_path: str | Path | None, processes: int) -> CachedEmbedder:
-    """`processes` ≥ 1: a ProcessPoolEmbedder with that many workers; 0: the model in this process."""
+    """`processes` ≥ 1: a ProcessPoolEmbedder with that many workers; 0: the model in this process.
+
+    Spawned workers re-import the parent's main module, which fails when there is none on disk (a script fed
+    on standard input); the model then runs in this process, with a warning."""
     if processes >= 1:
-        return ProcessPoolEmbedder(model_path, processes=processes)
+        try:
+            return ProcessPoolEmbedder(model_path, processes=processes)
+        except (BrokenProcessPool, OSError) as exc:
+            log.warning("embedding worker processes failed to start (%s); embedding in this process", exc)
     return SentenceTransformerEmbedder(model_path)
