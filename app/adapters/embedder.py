@@ -143,10 +143,11 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(0)
 
 
-def _worker_start(model_path: str | None, torch_threads: int) -> None:
-    """Initializer of a pool process: one torch thread, so N processes use N cores without oversubscribing."""
+def _worker_start(model_path: str | None, torch_threads: int, parent: int) -> None:
+    """Initializer of a pool process: one torch thread, so N processes use N cores without oversubscribing.
+    `parent` is the pool owner's pid, passed in: by the time this runs it may already be gone."""
     global _worker_model
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(torch_threads)
     import torch
 
@@ -198,7 +199,7 @@ class ProcessPoolEmbedder(CachedEmbedder):
             self.processes,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_start,
-            initargs=(self._model_path, self._torch_threads),
+            initargs=(self._model_path, self._torch_threads, os.getpid()),
         )
         # Start every process now (each loads the model), not lazily on the first requests.
         for fut in [pool.submit(_worker_describe) for _ in range(self.processes)]:
