@@ -155,16 +155,20 @@ class ReflectionWorker:
     async def _fail_exhausted(self, db: AsyncSession, outbox: Outbox) -> None:
         for dead in await jobs_repo.expired_exhausted(db):
             dead.error = f"the lease expired on all {dead.attempts} attempts (the worker stopped mid-job)"
-            _finish(dead, status="failed", result=None)
-            session = await sessions_repo.get(db, str(dead.session_id), for_update=True, with_state=False)
-            if session is not None:
-                await self.events.emit(
-                    db,
-                    outbox,
-                    session,
-                    "reflection.failed",
-                    {"job_id": dead.id, "attempts": dead.attempts, "error": dead.error},
-                )
+            await self._fail_for_good(db, outbox, dead)
+
+    async def _fail_for_good(self, db: AsyncSession, outbox: Outbox, job: JobRow) -> None:
+        """Mark `job` failed (its `error` already set) and tell its session's stream."""
+        _finish(job, status="failed", result=None)
+        session = await sessions_repo.get(db, str(job.session_id), for_update=True, with_state=False)
+        if session is not None:
+            await self.events.emit(
+                db,
+                outbox,
+                session,
+                "reflection.failed",
+                {"job_id": job.id, "attempts": job.attempts, "error": job.error},
+            )
 
     async def run_once(self) -> bool:
         """Lease and run one job; False when there was none."""
@@ -318,16 +322,7 @@ class ReflectionWorker:
                 job.max_attempts += 1
             final = job.attempts >= job.max_attempts
             if final:
-                _finish(job, status="failed", result=None)
-                session = await sessions_repo.get(db, lease.session_id, for_update=True, with_state=False)
-                if session is not None:
-                    await self.events.emit(
-                        db,
-                        outbox,
-                        session,
-                        "reflection.failed",
-                        {"job_id": job.id, "attempts": job.attempts, "error": error},
-                    )
+                await self._fail_for_good(db, outbox, job)
             else:
                 cap = STORE_RETRY_CAP_S if store_down else RETRY_CAP_S
                 delay = min(self.retry_backoff_s * 2 ** max(job.attempts - 1, 0), cap)

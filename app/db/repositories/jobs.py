@@ -36,13 +36,18 @@ async def lease_next(
     job = (await db.execute(stmt)).scalar_one_or_none()
     if job is None:
         return None
+    await _take(db, job, worker_id=worker_id, lease_s=lease_s, now=now)
+    return job
+
+
+async def _take(db: AsyncSession, job: JobRow, *, worker_id: str, lease_s: float, now: datetime) -> None:
+    """Lease `job` to `worker_id`: running, the next attempt (the fencing token), a fresh lease."""
     job.status = "running"
     job.attempts += 1
     job.leased_by = worker_id
     job.lease_until = now + timedelta(seconds=lease_s)
     job.updated_at = now
     await db.flush()
-    return job
 
 
 async def expired_exhausted(db: AsyncSession, *, now: datetime | None = None) -> list[JobRow]:
@@ -83,12 +88,7 @@ async def lease_by_id(
     if job.lease_until is not None and job.lease_until >= now:
         # running: another worker's lease holds it; queued: its retry delay has not passed yet
         return None, max((job.lease_until - now).total_seconds(), 0.001)
-    job.status = "running"
-    job.attempts += 1
-    job.leased_by = worker_id
-    job.lease_until = now + timedelta(seconds=lease_s)
-    job.updated_at = now
-    await db.flush()
+    await _take(db, job, worker_id=worker_id, lease_s=lease_s, now=now)
     return job, 0.0
 
 
