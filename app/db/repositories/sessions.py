@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from sqlalchemy import select
+from sqlalchemy import Select, bindparam, select
 from sqlalchemy.ext.asyncio import AsyncSession
 from sqlalchemy.orm import defer
 
@@ -12,17 +12,24 @@ from app.db.models import SessionRow, StepRow
 from app.db.repositories.paging import after_cursor
 
 
+def _by_id(*, for_update: bool, with_state: bool) -> Select[SessionRow]:
+    stmt = select(SessionRow).where(SessionRow.id == bindparam("session_id"))
+    if not with_state:
+        stmt = stmt.options(defer(SessionRow.state))
+    return stmt.with_for_update() if for_update else stmt
+
+
+# Built once: constructing the statement cost more than running it (every step reads its session row).
+_GET = {(u, w): _by_id(for_update=u, with_state=w) for u in (False, True) for w in (False, True)}
+
+
 async def get(
     db: AsyncSession, session_id: str, *, for_update: bool = False, with_state: bool = True
 ) -> SessionRow | None:
     """The session row; `with_state=False` leaves the episode state (tens of kB of JSON) unread, for
     transactions that only bump counters or replace the state."""
-    stmt = select(SessionRow).where(SessionRow.id == session_id)
-    if not with_state:
-        stmt = stmt.options(defer(SessionRow.state))
-    if for_update:
-        stmt = stmt.with_for_update()
-    return (await db.execute(stmt)).scalar_one_or_none()
+    stmt = _GET[(for_update, with_state)]
+    return (await db.execute(stmt, {"session_id": session_id})).scalar_one_or_none()
 
 
 async def page(
