@@ -20,17 +20,16 @@ from typing import Any, Literal
 
 from sqlalchemy.ext.asyncio import AsyncSession
 
+from app.api.environments.graphs import EnvironmentGraphs
 from app.api.events.service import EventService, Outbox
 from app.api.experiences.service import ExperienceService
 from app.api.ops.metrics import ServiceMetrics
 from app.core.agent import NavigationAgent
 from app.core.episode import EpisodeState, Feedback
 from app.core.experience import Experience
-from app.core.navgraph import NavigationGraph
 from app.core.ports import StoreUnavailable
 from app.db.engine import Database
 from app.db.models import JobRow, utcnow
-from app.db.repositories import environments as env_repo
 from app.db.repositories import jobs as jobs_repo
 from app.db.repositories import sessions as sessions_repo
 
@@ -79,8 +78,10 @@ class ReflectionWorker:
         poll_s: float,
         retry_backoff_s: float = 1.0,
         worker_id: str | None = None,
+        graphs: EnvironmentGraphs | None = None,
     ) -> None:
         self.db = db
+        self.graphs = graphs or EnvironmentGraphs()
         self.agent = agent
         self.experiences = experiences
         self.events = events
@@ -115,7 +116,11 @@ class ReflectionWorker:
                     w.cancel()
 
     async def lease(self) -> Lease | None:
-        """Lease the oldest runnable job (the embedded worker's way of finding work)."""
+        """Lease the oldest runnable job (the embedded worker's way of finding work); fail the jobs that ran
+        out of attempts on the way. A read comes first, so an idle poll takes no write lock."""
+        async with self.db() as db:
+            if not await jobs_repo.any_due(db):
+                return None
         return (await self._lease(None))[0]
 
     async def lease_job(self, job_id: str) -> tuple[Lease | None, float]:
@@ -127,8 +132,8 @@ class ReflectionWorker:
         outbox = Outbox()
         busy_s = 0.0
         async with self.db.begin() as db:
-            await self._fail_exhausted(db, outbox)
             if job_id is None:
+                await self._fail_exhausted(db, outbox)  # a queue worker's sweep does this instead
                 job = await jobs_repo.lease_next(db, worker_id=self.worker_id, lease_s=self.lease_s)
             else:
                 job, busy_s = await jobs_repo.lease_by_id(
@@ -245,9 +250,8 @@ class ReflectionWorker:
             session = await sessions_repo.get(db, lease.session_id)
             if session is None:
                 raise RuntimeError(f"session {lease.session_id} no longer exists")
-            env = await env_repo.get(db, session.environment_id) if session.environment_id else None
+            graph = await self.graphs.get(db, session.environment_id) if session.environment_id else None
         state = EpisodeState.model_validate(session.state)
-        graph = NavigationGraph.from_wire(env.nodes, env.edges) if env is not None else None
         reference = list(session.reference_path) if session.reference_path else None
         if graph is not None and reference and any(vp not in graph for vp in reference):
             graph = None  # the environment was replaced since finish; fall back to the stored metrics

@@ -97,6 +97,21 @@ async def test_failing_job_records_error_and_attempts(
         assert await _count(client, ExperienceRow) == 0
 
 
+async def test_an_idle_worker_poll_takes_no_write_lock(client: httpx.AsyncClient) -> None:
+    """With nothing to do, leasing is a read: it answers while another transaction holds the write lock
+    (it used to queue behind every step's write, five times a second)."""
+    from app.main import make_worker
+
+    resources = _resources(client)
+    worker = make_worker(resources)
+    async with resources.db.begin() as db:
+        await db.execute(select(func.count()).select_from(JobRow))
+        assert await asyncio.wait_for(worker.lease(), timeout=5) is None
+    sid, fin = await _finished_episode(client)
+    job = await wait_job(client, fin["reflection_job"]["id"])
+    assert job["status"] == "done" and job["attempts"] == 1
+
+
 async def test_store_outage_retries_with_backoff_and_keeps_the_attempts(
     app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -40,6 +40,24 @@ async def lease_next(
     return job
 
 
+async def any_due(db: AsyncSession, *, now: datetime | None = None) -> bool:
+    """Whether a worker has anything to do: a queued job whose retry delay has passed, or a running one whose
+    lease expired (to take over, or to fail when it is out of attempts). A read, so idle polls never take the
+    write lock."""
+    now = now or utcnow()
+    stmt = (
+        select(JobRow.id)
+        .where(
+            or_(
+                and_(JobRow.status == "queued", or_(JobRow.lease_until.is_(None), JobRow.lease_until <= now)),
+                and_(JobRow.status == "running", JobRow.lease_until < now),
+            )
+        )
+        .limit(1)
+    )
+    return (await db.execute(stmt)).first() is not None
+
+
 async def _take(db: AsyncSession, job: JobRow, *, worker_id: str, lease_s: float, now: datetime) -> None:
     """Lease `job` to `worker_id`: running, the next attempt (the fencing token), a fresh lease."""
     job.status = "running"
