@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse
 from app.adapters.chroma_index import ChromaExperienceIndex, make_client
 from app.api.deps import Resources
 from app.api.environments.endpoints import router as environments_router
+from app.api.environments.graphs import EnvironmentGraphs
 from app.api.environments.service import EnvironmentService
 from app.api.errors import install_error_handlers
 from app.api.events.bus import EventBus
@@ -115,6 +116,7 @@ async def open_resources(
         events.fanout = fanout
     wakeup = asyncio.Event()
     queue = await open_queue(settings, wakeup)
+    graphs = EnvironmentGraphs()
     return Resources(
         settings=settings,
         engine=engine,
@@ -129,13 +131,21 @@ async def open_resources(
         events=events,
         metrics=metrics,
         sessions=SessionService(
-            db=db, agent=agent, events=events, metrics=metrics, settings=settings, wakeup=wakeup, queue=queue
+            db=db,
+            agent=agent,
+            events=events,
+            metrics=metrics,
+            settings=settings,
+            wakeup=wakeup,
+            queue=queue,
+            graphs=graphs,
         ),
         experiences=ExperienceService(db=db, retriever=retriever, index=index, agent=agent),
         environments=EnvironmentService(db=db),
         jobs=JobService(db=db, bus=bus),
         worker_wakeup=wakeup,
         queue=queue,
+        graphs=graphs,
         fanout=fanout,
         owns_embedder=owns_embedder,
     )
@@ -161,6 +171,7 @@ def make_worker(resources: Resources) -> ReflectionWorker:
         lease_s=s.job_lease_s,
         poll_s=s.worker_poll_s,
         retry_backoff_s=s.job_retry_backoff_s,
+        graphs=resources.graphs,
     )
 
 

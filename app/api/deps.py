@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 from fastapi import Depends, Request
 from sqlalchemy.ext.asyncio import AsyncEngine
 
+from app.api.environments.graphs import EnvironmentGraphs
 from app.api.events.bus import EventBus
 from app.api.events.service import EventService
 from app.api.ops.metrics import ServiceMetrics
@@ -52,6 +53,7 @@ class Resources:
     worker_stop: asyncio.Event = field(default_factory=asyncio.Event)
     worker_task: asyncio.Task[None] | None = None
     queue: JobQueue | None = None
+    graphs: EnvironmentGraphs = field(default_factory=EnvironmentGraphs)
     fanout: RedisEventFanout | None = None
     owns_embedder: bool = False
 

@@ -139,6 +139,22 @@ async def test_finish_with_unknown_reference_viewpoint_is_rejected(client: httpx
     assert (await client.get(f"/v1/sessions/{sid}")).json()["status"] == "active"
 
 
+async def test_finish_scores_against_the_environment_as_it_is_now(client: httpx.AsyncClient) -> None:
+    """Graphs are cached per environment version: a PUT that replaces the graph is used by the next finish."""
+    first = await _start(client)
+    await client.post(f"/v1/sessions/{first}/steps", json=_step(0))
+    resp = await client.post(f"/v1/sessions/{first}/finish", json={"reference_path": house.REFERENCE})
+    assert resp.status_code == 202 and resp.json()["metrics"] is not None
+    second = await _start(client)  # _start PUTs the same graph again: a new version, same distances
+    wire = house.environment()
+    wire["nodes"] = [n for n in wire["nodes"] if n["id"] != "kitchen"]
+    wire["edges"] = [e for e in wire["edges"] if "kitchen" not in e]
+    assert (await client.put("/v1/environments/house", json=wire)).status_code == 200
+    await client.post(f"/v1/sessions/{second}/steps", json=_step(0))
+    resp = await client.post(f"/v1/sessions/{second}/finish", json={"reference_path": house.REFERENCE})
+    assert resp.status_code == 422 and "kitchen" in resp.json()["detail"]
+
+
 async def test_validation_errors_are_422_with_a_sentence(client: httpx.AsyncClient) -> None:
     empty = await client.post("/v1/sessions", json={"instruction": "   "})
     assert empty.status_code == 422 and error_of(empty) == "ValidationError"

@@ -15,6 +15,7 @@ from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.api.auth import Principal
 from app.api.common import Page, wire_action
+from app.api.environments.graphs import EnvironmentGraphs
 from app.api.errors import (
     AlreadyFinished,
     Invalid,
@@ -40,12 +41,10 @@ from app.api.sessions.schemas import (
 )
 from app.core.agent import EpisodeStopped, InvalidDecision, NavigationAgent
 from app.core.episode import EpisodeState
-from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
 from app.core.topological_map import VerbalTopologicalMap
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, StepRow, utcnow
-from app.db.repositories import environments as env_repo
 from app.db.repositories import sessions as repo
 from app.db.repositories.paging import BadCursor, encode_cursor
 from app.settings import Settings
@@ -96,8 +95,10 @@ class SessionService:
         settings: Settings,
         wakeup: asyncio.Event,
         queue: JobQueue | None = None,
+        graphs: EnvironmentGraphs | None = None,
     ) -> None:
         self.db = db
+        self.graphs = graphs or EnvironmentGraphs()
         self.agent = agent
         self.events = events
         self.metrics = metrics
@@ -344,15 +345,15 @@ class SessionService:
                 row = await self._load(db, session_id)
                 if row.status == "finished":
                     raise AlreadyFinished(f"Session {session_id} is already finished.")
-                env = await env_repo.get(db, row.environment_id) if row.environment_id else None
+                graph = await self.graphs.get(db, row.environment_id) if row.environment_id else None
             state = EpisodeState.model_validate(row.state)
             metrics = body.metrics
-            if body.reference_path and env is not None:
-                graph = NavigationGraph.from_wire(env.nodes, env.edges)
+            if body.reference_path and graph is not None:
                 unknown = [vp for vp in body.reference_path if vp not in graph]
                 if unknown:
                     raise Invalid(
-                        f"reference_path names viewpoints not in environment {env.id}: {', '.join(unknown[:5])}."
+                        f"reference_path names viewpoints not in environment {row.environment_id}: "
+                        f"{', '.join(unknown[:5])}."
                     )
                 if state.steps:
                     metrics = await asyncio.to_thread(self.agent.evaluate, state, graph, body.reference_path)
