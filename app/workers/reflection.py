@@ -14,7 +14,7 @@ import logging
 import os
 import socket
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any, Literal
 
@@ -29,7 +29,7 @@ from app.core.episode import EpisodeState, Feedback
 from app.core.experience import Experience
 from app.core.ports import StoreUnavailable
 from app.db.engine import Database
-from app.db.models import JobRow, utcnow
+from app.db.models import JobRow, SessionRow, utcnow
 from app.db.repositories import jobs as jobs_repo
 from app.db.repositories import sessions as sessions_repo
 
@@ -48,6 +48,8 @@ class Lease:
     session_id: str
     attempt: int
     max_attempts: int
+    inputs: dict[str, Any] | None = field(default=None, compare=False, repr=False)
+    """What agent.reflect needs, read in the leasing transaction (None: read it when the job runs)."""
 
 
 Outcome = Literal["done", "lost", "released", "retry", "failed"]
@@ -99,9 +101,11 @@ class ReflectionWorker:
         Shutdown is cooperative: a running reflection is abandoned (its lease handed back) but no database
         transaction is ever cancelled half-way, which would leave SQLite's write lock held."""
         self._stop = stop
+        woken = False
         while not stop.is_set():
             try:
-                worked = await self.run_once()
+                worked = await self.run_once(check_first=not woken)
+                woken = False
             except Exception:  # noqa: BLE001 - a broken database must not kill the worker loop
                 log.exception("reflection worker iteration failed")
                 worked = False
@@ -114,13 +118,16 @@ class ReflectionWorker:
             finally:
                 for w in waits:
                     w.cancel()
+            woken = wakeup.is_set()  # a finish queued a job: lease at once, without the read check
 
-    async def lease(self) -> Lease | None:
+    async def lease(self, *, check_first: bool = True) -> Lease | None:
         """Lease the oldest runnable job (the embedded worker's way of finding work); fail the jobs that ran
-        out of attempts on the way. A read comes first, so an idle poll takes no write lock."""
-        async with self.db() as db:
-            if not await jobs_repo.any_due(db):
-                return None
+        out of attempts on the way. With `check_first` a read comes first, so an idle poll takes no write
+        lock."""
+        if check_first:
+            async with self.db() as db:
+                if not await jobs_repo.any_due(db):
+                    return None
         return (await self._lease(None))[0]
 
     async def lease_job(self, job_id: str) -> tuple[Lease | None, float]:
@@ -141,8 +148,14 @@ class ReflectionWorker:
                 )
             lease = None
             if job is not None:
-                lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts)
-                session = await sessions_repo.get(db, lease.session_id, for_update=True, with_state=False)
+                session = await sessions_repo.get(db, str(job.session_id), for_update=True)
+                inputs = None
+                if session is not None:
+                    with contextlib.suppress(
+                        Exception
+                    ):  # read again in run_leased, where a failure is recorded
+                        inputs = await self._inputs_of(db, session)
+                lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts, inputs)
                 if session is not None:
                     await self.events.emit(
                         db, outbox, session, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
@@ -175,9 +188,9 @@ class ReflectionWorker:
                 {"job_id": job.id, "attempts": job.attempts, "error": job.error},
             )
 
-    async def run_once(self) -> bool:
+    async def run_once(self, *, check_first: bool = True) -> bool:
         """Lease and run one job; False when there was none."""
-        lease = await self.lease()
+        lease = await self.lease(check_first=check_first)
         if lease is None:
             return False
         await self.run_leased(lease)
@@ -189,7 +202,7 @@ class ReflectionWorker:
         beat_stop = asyncio.Event()
         heartbeat = asyncio.create_task(self._heartbeat(lease, beat_stop))
         try:
-            inputs = await self._inputs(lease)
+            inputs = lease.inputs if lease.inputs is not None else await self._inputs(lease)
             experience = await self._until_stopped(self.agent.reflect(**inputs), heartbeat)
             beat_stop.set()
             await heartbeat  # raises LeaseLost if the lease went to another worker meanwhile
@@ -250,7 +263,11 @@ class ReflectionWorker:
             session = await sessions_repo.get(db, lease.session_id)
             if session is None:
                 raise RuntimeError(f"session {lease.session_id} no longer exists")
-            graph = await self.graphs.get(db, session.environment_id) if session.environment_id else None
+            return await self._inputs_of(db, session)
+
+    async def _inputs_of(self, db: AsyncSession, session: SessionRow) -> dict[str, Any]:
+        """agent.reflect's arguments from a session row read with its state."""
+        graph = await self.graphs.get(db, session.environment_id) if session.environment_id else None
         state = EpisodeState.model_validate(session.state)
         reference = list(session.reference_path) if session.reference_path else None
         if graph is not None and reference and any(vp not in graph for vp in reference):

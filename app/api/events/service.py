@@ -8,8 +8,9 @@ from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.api.events.bus import EventBus, Message
 from app.api.ops.metrics import ServiceMetrics
-from app.db.models import EventRow, SessionRow
+from app.db.models import EventRow
 from app.db.repositories import events as events_repo
+from app.db.repositories.events import Sequenced
 
 EVENT_TYPES = (
     "session.created",
@@ -67,7 +68,7 @@ class EventService:
             self.metrics.ws_dropped.inc(dropped)
 
     async def emit(
-        self, db: AsyncSession, outbox: Outbox, session: SessionRow, type_: str, data: dict[str, Any]
+        self, db: AsyncSession, outbox: Outbox, session: Sequenced, type_: str, data: dict[str, Any]
     ) -> None:
         if type_ not in EVENT_TYPES:
             raise ValueError(f"unknown event type {type_}")

@@ -45,6 +45,7 @@ from app.core.observation import Observation
 from app.core.topological_map import VerbalTopologicalMap
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, StepRow, utcnow
+from app.db.repositories import events as events_repo
 from app.db.repositories import sessions as repo
 from app.db.repositories.paging import BadCursor, encode_cursor
 from app.settings import Settings
@@ -262,47 +263,56 @@ class SessionService:
     async def _store_step(self, session_id: str, body: StepIn, result: Any, started: float) -> StepOut:
         decision = result.decision
         outbox = Outbox()
+        now = utcnow()
+        response = StepOut(
+            step_index=body.step_index,
+            thinking=decision.thinking,
+            planning=decision.planning,
+            action=wire_action(decision.action),
+            done=result.done,
+            server_timing=ServerTiming(
+                total_ms=0.0,
+                llm_ms=result.timing.llm_ms,
+                retrieval_ms=result.timing.retrieval_ms,
+                policy_ms=result.timing.total_ms,
+            ),
+            fallback=decision.fallback,
+        )
+        step_data = {
+            "step_index": body.step_index,
+            "viewpoint_id": decision.viewpoint_id,
+            "thinking": decision.thinking,
+            "planning": decision.planning,
+            "action": decision.action.wire(),
+            "done": result.done,
+        }
         try:
             async with self.db.begin() as db:
-                row = await self._load(db, session_id, for_update=True, with_state=False)
-                if row.step_count != body.step_index:
-                    raise _Raced()
-                if row.status != "active":  # finished by another request since the state was read
-                    self._states.drop(session_id)
-                    raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
-                now = utcnow()
-                response = StepOut(
+                # One statement checks and advances the session (step_count and status as the state was
+                # read), reserving the numbers of this step's events.
+                last_seq = await repo.advance(
+                    db,
+                    session_id,
                     step_index=body.step_index,
-                    thinking=decision.thinking,
-                    planning=decision.planning,
-                    action=wire_action(decision.action),
-                    done=result.done,
-                    server_timing=ServerTiming(
-                        total_ms=0.0,
-                        llm_ms=result.timing.llm_ms,
-                        retrieval_ms=result.timing.retrieval_ms,
-                        policy_ms=result.timing.total_ms,
-                    ),
-                    fallback=decision.fallback,
+                    state=result.state.model_dump(mode="json"),
+                    now=now,
+                    events=2 if result.done else 1,
+                    stop=result.done,
                 )
-                row.state = result.state.model_dump(mode="json")
-                row.step_count = body.step_index + 1
-                row.updated_at = now
-                step_data = {
-                    "step_index": body.step_index,
-                    "viewpoint_id": decision.viewpoint_id,
-                    "thinking": decision.thinking,
-                    "planning": decision.planning,
-                    "action": decision.action.wire(),
-                    "done": result.done,
-                }
-                await self.events.emit(db, outbox, row, "step.decided", step_data)
+                if last_seq is None:
+                    row = await self._load(db, session_id, with_state=False)
+                    if row.status != "active":  # finished by another request since the state was read
+                        self._states.drop(session_id)
+                        raise SessionNotActive(
+                            f"Session {session_id} is {row.status}; it accepts no more steps."
+                        )
+                    raise _Raced()
+                seq = events_repo.Reserved(session_id, last_seq - (2 if result.done else 1))
+                await self.events.emit(db, outbox, seq, "step.decided", step_data)
                 if result.done:
-                    row.status = "stopped"
-                    row.stopped_at = now
                     reason = "stop" if decision.action.type == "stop" else "max_steps"
                     await self.events.emit(
-                        db, outbox, row, "session.stopped", {"reason": reason, "steps": row.step_count}
+                        db, outbox, seq, "session.stopped", {"reason": reason, "steps": body.step_index + 1}
                     )
                 response.server_timing.total_ms = round((time.perf_counter() - started) * 1000.0, 3)
                 db.add(

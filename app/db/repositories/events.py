@@ -3,15 +3,31 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 from sqlalchemy import func, select
 from sqlalchemy.ext.asyncio import AsyncSession
 
-from app.db.models import EventRow, SessionRow, utcnow
+from app.db.models import EventRow, utcnow
 
 
-def append(db: AsyncSession, session: SessionRow, type_: str, data: dict[str, Any]) -> EventRow:
+class Sequenced(Protocol):
+    """What numbers a session's events: its id and the last `seq` used (a SessionRow, or a reservation)."""
+
+    id: str
+    last_seq: int
+
+
+@dataclass
+class Reserved:
+    """Event numbers reserved by an UPDATE of the session row: the next event gets `last_seq + 1`."""
+
+    id: str
+    last_seq: int
+
+
+def append(db: AsyncSession, session: Sequenced, type_: str, data: dict[str, Any]) -> EventRow:
     """Add the next event of `session` (the caller holds its row lock / the SQLite write lock). The row is
     written by the transaction's next flush (at the latest its commit), which also assigns its global id."""
     session.last_seq += 1
