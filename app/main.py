@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -160,6 +161,13 @@ async def open_queue(settings: Settings, wakeup: asyncio.Event) -> JobQueue:
     return LocalJobQueue(wakeup)
 
 
+def freeze_startup_objects() -> None:
+    """Everything loaded at startup lives as long as the process: keep it out of the cyclic collector's full
+    passes, which otherwise walked it every few seconds (~160 ms each in the benchmark server)."""
+    gc.collect()
+    gc.freeze()
+
+
 def make_worker(resources: Resources) -> ReflectionWorker:
     s = resources.settings
     return ReflectionWorker(
@@ -219,6 +227,7 @@ def create_app(
             resources.worker_task = asyncio.create_task(
                 worker.run_forever(resources.worker_wakeup, resources.worker_stop), name="reflection-worker"
             )
+        freeze_startup_objects()
         try:
             yield
         finally:

@@ -75,9 +75,10 @@ def build_worker(
     from arq import Worker, cron, func
 
     async def startup(ctx: dict[str, Any]) -> None:
-        from app.main import make_worker, open_resources
+        from app.main import freeze_startup_objects, make_worker, open_resources
 
         resources = await open_resources(settings, ServiceMetrics(), embedder=embedder)
+        freeze_startup_objects()
         ctx["resources"] = resources
         ctx["settings"] = settings
         ctx["reflection"] = make_worker(resources)

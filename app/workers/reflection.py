@@ -128,19 +128,20 @@ class ReflectionWorker:
             async with self.db() as db:
                 if not await jobs_repo.any_due(db):
                     return None
-        return (await self._lease(None))[0]
+        return (await self._lease(None, fail_exhausted=check_first))[0]
 
     async def lease_job(self, job_id: str) -> tuple[Lease | None, float]:
         """Lease the job a queue delivered: (lease, 0), or (None, seconds until another worker's lease
         expires), or (None, 0) when the job needs nothing (unknown, done, failed, out of attempts)."""
         return await self._lease(job_id)
 
-    async def _lease(self, job_id: str | None) -> tuple[Lease | None, float]:
+    async def _lease(self, job_id: str | None, *, fail_exhausted: bool = True) -> tuple[Lease | None, float]:
         outbox = Outbox()
         busy_s = 0.0
         async with self.db.begin() as db:
+            if job_id is None and fail_exhausted:  # polls do this; a queue worker's sweep does it instead
+                await self._fail_exhausted(db, outbox)
             if job_id is None:
-                await self._fail_exhausted(db, outbox)  # a queue worker's sweep does this instead
                 job = await jobs_repo.lease_next(db, worker_id=self.worker_id, lease_s=self.lease_s)
             else:
                 job, busy_s = await jobs_repo.lease_by_id(

@@ -338,10 +338,7 @@ class SessionService:
                 ) from None
             return StepOut.model_validate(stored.response)
         self.events.publish(outbox)
-        if result.done:
-            self._states.drop(session_id)
-        else:
-            self._states.put(session_id, body.step_index + 1, result.state)
+        self._states.put(session_id, body.step_index + 1, result.state)  # a stopped one is kept for finish
         self.metrics.steps.labels(result.state.config.policy).inc()
         overhead = max(0.0, response.server_timing.total_ms - result.timing.total_ms) / 1000.0
         self.metrics.step_overhead.observe(overhead)
@@ -350,28 +347,33 @@ class SessionService:
     # -- finish -------------------------------------------------------------------------------------------
     async def finish(self, session_id: str, body: FinishIn) -> FinishOut:
         async with self._lock(session_id):
+            cached = self._states.latest(session_id)
             self._states.drop(session_id)
-            async with self.db() as db:
-                row = await self._load(db, session_id)
-                if row.status == "finished":
-                    raise AlreadyFinished(f"Session {session_id} is already finished.")
-                graph = await self.graphs.get(db, row.environment_id) if row.environment_id else None
-            state = EpisodeState.model_validate(row.state)
-            metrics = body.metrics
-            if body.reference_path and graph is not None:
-                unknown = [vp for vp in body.reference_path if vp not in graph]
-                if unknown:
-                    raise Invalid(
-                        f"reference_path names viewpoints not in environment {row.environment_id}: "
-                        f"{', '.join(unknown[:5])}."
-                    )
-                if state.steps:
-                    metrics = await asyncio.to_thread(self.agent.evaluate, state, graph, body.reference_path)
             outbox = Outbox()
+            # One transaction reads, scores and closes the episode (scoring is a fraction of a millisecond
+            # on a cached graph), so no step stored by another process in between can be missed.
             async with self.db.begin() as db:
                 row = await self._load(db, session_id, for_update=True, with_state=False)
                 if row.status == "finished":
                     raise AlreadyFinished(f"Session {session_id} is already finished.")
+                if cached is not None and cached[0] == row.step_count:
+                    state = cached[1]
+                else:
+                    await db.refresh(row, ["state"])
+                    state = EpisodeState.model_validate(row.state)
+                graph = await self.graphs.get(db, row.environment_id) if row.environment_id else None
+                metrics = body.metrics
+                if body.reference_path and graph is not None:
+                    unknown = [vp for vp in body.reference_path if vp not in graph]
+                    if unknown:
+                        raise Invalid(
+                            f"reference_path names viewpoints not in environment {row.environment_id}: "
+                            f"{', '.join(unknown[:5])}."
+                        )
+                    if state.steps:
+                        metrics = await asyncio.to_thread(
+                            self.agent.evaluate, state, graph, body.reference_path
+                        )
                 now = utcnow()
                 if row.status == "active":
                     row.stopped_at = now
@@ -427,9 +429,9 @@ class SessionService:
 
 
 class _StateCache:
-    """The episode state after each session's last step decided here, so the next step skips reading and
-    validating it from SQL. An entry is only a shortcut: the write transaction still checks step_count and
-    status (another API process may have moved the session on), and a mismatch drops it."""
+    """The episode state after each session's last step decided here, so the next step (and finish) skip
+    reading and validating it from SQL. An entry is only a shortcut: the write transaction still checks
+    step_count and status (another API process may have moved the session on), and a mismatch drops it."""
 
     def __init__(self, size: int) -> None:
         self.size = size
@@ -437,8 +439,8 @@ class _StateCache:
 
     def get(self, session_id: str, step_index: int) -> EpisodeState | None:
         item = self._items.get(session_id)
-        if item is None or item[0] != step_index:
-            return None
+        if item is None or item[0] != step_index or item[1].status != "active":
+            return None  # SQL answers replays, and steps after a stop
         self._items.move_to_end(session_id)
         return item[1]
 
@@ -447,6 +449,10 @@ class _StateCache:
         self._items.move_to_end(session_id)
         while len(self._items) > self.size:
             self._items.popitem(last=False)
+
+    def latest(self, session_id: str) -> tuple[int, EpisodeState] | None:
+        """(steps decided, state) of the session's last step decided here, whatever its status."""
+        return self._items.get(session_id)
 
     def drop(self, session_id: str) -> None:
         self._items.pop(session_id, None)
