@@ -121,9 +121,8 @@ class ReflectionWorker:
             woken = wakeup.is_set()  # a finish queued a job: lease at once, without the read check
 
     async def lease(self, *, check_first: bool = True) -> Lease | None:
-        """Lease the oldest runnable job (the embedded worker's way of finding work); fail the jobs that ran
-        out of attempts on the way. With `check_first` a read comes first, so an idle poll takes no write
-        lock."""
+        """Lease the oldest runnable job (the embedded worker's way of finding work). A poll (`check_first`)
+        reads first, so an idle one takes no write lock, and fails the jobs that ran out of attempts."""
         if check_first:
             async with self.db() as db:
                 if not await jobs_repo.any_due(db):
@@ -152,9 +151,8 @@ class ReflectionWorker:
                 session = await sessions_repo.get(db, str(job.session_id), for_update=True)
                 inputs = None
                 if session is not None:
-                    with contextlib.suppress(
-                        Exception
-                    ):  # read again in run_leased, where a failure is recorded
+                    # a failure here is met again in run_leased, which records it on the job
+                    with contextlib.suppress(Exception):
                         inputs = await self._inputs_of(db, session)
                 lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts, inputs)
                 if session is not None:
