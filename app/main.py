@@ -162,8 +162,8 @@ async def open_queue(settings: Settings, wakeup: asyncio.Event) -> JobQueue:
 
 
 def freeze_startup_objects() -> None:
-    """Everything loaded at startup lives as long as the process: keep it out of the cyclic collector's full
-    passes, which otherwise walked it every few seconds (~160 ms each in the benchmark server)."""
+    """Everything loaded at startup (~570k objects in the service) lives as long as the process: keep it out
+    of the cyclic collector's full passes, which would otherwise walk all of it every time."""
     gc.collect()
     gc.freeze()
 
