@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 import numpy as np
 import pytest
 
@@ -48,6 +50,19 @@ def test_top_n_by_landmark_similarity(retriever: ExperienceRetriever) -> None:
     assert garage_sim < sims[0] - 0.2
     # k limits the count: only the best one
     assert [e.id for e, _ in retriever.retrieve_sync(["kitchen", "sofa"], "x", 1)] == ["kitchen"]
+
+
+def test_equally_similar_experiences_are_ranked_oldest_first_whatever_their_ids(
+    retriever: ExperienceRetriever,
+) -> None:
+    """Two stores that grew in the same order rank ties alike although their ids differ (HTTP vs in-process)."""
+    old = _exp("zz_first", ["kitchen", "sofa"], "Go to the kitchen.")
+    new = _exp("aa_second", ["kitchen", "sofa"], "Go to the kitchen.")
+    new.created_at = old.created_at + timedelta(seconds=1)
+    retriever.add([new, old])
+    top = retriever.retrieve_sync(["kitchen", "sofa"], "Go to the kitchen.", 2)
+    assert [e.id for e, _ in top] == ["zz_first", "aa_second"]
+    assert round(top[0][1], 5) == round(top[1][1], 5)
 
 
 def test_similarity_is_the_cosine_of_query_and_key(retriever: ExperienceRetriever, embedder) -> None:

@@ -11,8 +11,9 @@ from app.core.experience import Experience, landmark_query_text
 from app.core.ports import Embedder, ExperienceIndex
 
 MAX_SHOTS = 10
-# Similarities closer than this are a tie (float noise between batchings of the same text), broken by id,
-# so the same store answers the same query the same way in every process.
+# Similarities closer than this are a tie (float noise between batchings of the same text), broken by creation
+# time, then id: the same store answers the same query the same way in every process, and two stores that
+# grew in the same order (a run over HTTP and its in-process twin, whose ids differ) pick the same experience.
 TIE_DECIMALS = 5
 
 
@@ -36,7 +37,7 @@ class ExperienceRetriever:
             return []
         hits = self.index.query(self.query_vector(landmarks, instruction), 2 * k + 8)
         active = [(exp, sim) for exp, sim in hits if exp.status == "active"]
-        active.sort(key=lambda hit: (-round(hit[1], TIE_DECIMALS), hit[0].id))
+        active.sort(key=lambda hit: (-round(hit[1], TIE_DECIMALS), hit[0].created_at.timestamp(), hit[0].id))
         return active[:k]
 
     async def retrieve(
