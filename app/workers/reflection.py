@@ -138,9 +138,9 @@ class ReflectionWorker:
         outbox = Outbox()
         busy_s = 0.0
         async with self.db.begin() as db:
-            if job_id is None and fail_exhausted:  # polls do this; a queue worker's sweep does it instead
-                await self._fail_exhausted(db, outbox)
             if job_id is None:
+                if fail_exhausted:  # polls do this; a queue worker's sweep does it instead
+                    await self._fail_exhausted(db, outbox)
                 job = await jobs_repo.lease_next(db, worker_id=self.worker_id, lease_s=self.lease_s)
             else:
                 job, busy_s = await jobs_repo.lease_by_id(

@@ -286,6 +286,7 @@ class SessionService:
             "action": decision.action.wire(),
             "done": result.done,
         }
+        events = 2 if result.done else 1  # step.decided, and session.stopped when the episode ends
         try:
             async with self.db.begin() as db:
                 # One statement checks and advances the session (step_count and status as the state was
@@ -296,7 +297,7 @@ class SessionService:
                     step_index=body.step_index,
                     state=result.state.model_dump(mode="json"),
                     now=now,
-                    events=2 if result.done else 1,
+                    events=events,
                     stop=result.done,
                 )
                 if last_seq is None:
@@ -307,7 +308,7 @@ class SessionService:
                             f"Session {session_id} is {row.status}; it accepts no more steps."
                         )
                     raise _Raced()
-                seq = events_repo.Reserved(session_id, last_seq - (2 if result.done else 1))
+                seq = events_repo.Reserved(session_id, last_seq - events)
                 await self.events.emit(db, outbox, seq, "step.decided", step_data)
                 if result.done:
                     reason = "stop" if decision.action.type == "stop" else "max_steps"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from datetime import datetime, timedelta
 
-from sqlalchemy import and_, or_, select
+from sqlalchemy import ColumnElement, and_, or_, select
 from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.db.models import JobRow, utcnow
@@ -12,6 +12,15 @@ from app.db.models import JobRow, utcnow
 
 async def get(db: AsyncSession, job_id: str) -> JobRow | None:
     return await db.get(JobRow, job_id)
+
+
+def _due(now: datetime) -> ColumnElement[bool]:
+    """A queued job whose retry delay has passed (a queued job's `lease_until` is its not-before), or a
+    running one whose lease expired."""
+    return or_(
+        and_(JobRow.status == "queued", or_(JobRow.lease_until.is_(None), JobRow.lease_until <= now)),
+        and_(JobRow.status == "running", JobRow.lease_until < now),
+    )
 
 
 async def lease_next(
@@ -23,10 +32,7 @@ async def lease_next(
     stmt = (
         select(JobRow)
         .where(
-            or_(
-                and_(JobRow.status == "queued", or_(JobRow.lease_until.is_(None), JobRow.lease_until <= now)),
-                and_(JobRow.status == "running", JobRow.lease_until < now),
-            ),
+            _due(now),
             JobRow.attempts < JobRow.max_attempts,
         )
         .order_by(JobRow.created_at, JobRow.id)
@@ -45,16 +51,7 @@ async def any_due(db: AsyncSession, *, now: datetime | None = None) -> bool:
     lease expired (to take over, or to fail when it is out of attempts). A read, so idle polls never take the
     write lock."""
     now = now or utcnow()
-    stmt = (
-        select(JobRow.id)
-        .where(
-            or_(
-                and_(JobRow.status == "queued", or_(JobRow.lease_until.is_(None), JobRow.lease_until <= now)),
-                and_(JobRow.status == "running", JobRow.lease_until < now),
-            )
-        )
-        .limit(1)
-    )
+    stmt = select(JobRow.id).where(_due(now)).limit(1)
     return (await db.execute(stmt)).first() is not None
 
 
