@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import httpx
+from httpx_aiohttp import AiohttpTransport
 
 from app.bench.config import BenchConfig
 from app.bench.http_robot import HttpBackend
@@ -88,11 +89,19 @@ def set_torch_threads(threads: int) -> None:
 
 
 def http_client(base_url: str, *, api_key: str | None, concurrency: int) -> httpx.AsyncClient:
+    """The robots' client: httpx's API over aiohttp's connection handling, which costs about half as much CPU
+    per request on loopback as httpcore's (0.28 vs 0.55 ms per GET here); the harness is the robot, so its
+    client's cost is part of every HTTP episode it times."""
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
     limits = httpx.Limits(
         max_connections=max(concurrency * 2, 10), max_keepalive_connections=max(concurrency, 10)
     )
-    return httpx.AsyncClient(base_url=base_url, headers=headers, timeout=httpx.Timeout(300.0), limits=limits)
+    return httpx.AsyncClient(
+        base_url=base_url,
+        headers=headers,
+        timeout=httpx.Timeout(300.0),
+        transport=AiohttpTransport(limits=limits),
+    )
 
 
 @asynccontextmanager
