@@ -224,6 +224,8 @@ def create_app(
         app.state.resources = resources
         if settings.embedded_worker:
             worker = make_worker(resources)
+            if not settings.queue_url:  # no queue to deliver job ids: the idle worker takes them from finish
+                resources.sessions.handoff = worker
             resources.worker_task = asyncio.create_task(
                 worker.run_forever(resources.worker_wakeup, resources.worker_stop), name="reflection-worker"
             )

@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from datetime import datetime
 from typing import Any, Protocol
+
+from app.db.models import JobRow
 
 log = logging.getLogger(__name__)
 QUEUE_NAME = "sevln:reflection"
@@ -26,6 +29,17 @@ class JobQueue(Protocol):
     async def submit(self, job_id: str) -> None: ...
 
     async def close(self) -> None: ...
+
+
+class JobHandoff(Protocol):
+    """An idle in-process worker that takes a new job straight from the transaction creating it
+    (ReflectionWorker: reserve, then lease_new inside the transaction, then hand_over after it)."""
+
+    def reserve(self) -> bool: ...
+
+    def lease_new(self, job: JobRow, now: datetime) -> None: ...
+
+    def hand_over(self, job: JobRow | None, inputs: dict[str, Any] | None = None) -> None: ...
 
 
 class LocalJobQueue:

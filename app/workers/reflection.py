@@ -15,7 +15,7 @@ import os
 import socket
 import uuid
 from dataclasses import dataclass, field
-from datetime import timedelta
+from datetime import datetime, timedelta
 from typing import Any, Literal
 
 from sqlalchemy.ext.asyncio import AsyncSession
@@ -27,6 +27,7 @@ from app.api.ops.metrics import ServiceMetrics
 from app.core.agent import NavigationAgent
 from app.core.episode import EpisodeState, Feedback
 from app.core.experience import Experience
+from app.core.navgraph import NavigationGraph
 from app.core.ports import StoreUnavailable
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, utcnow
@@ -94,31 +95,79 @@ class ReflectionWorker:
         self.worker_id = worker_id or worker_name()
         self.actor = f"worker:{self.worker_id}"
         self._stop = asyncio.Event()
+        self._wakeup: asyncio.Event | None = None
+        self._running = False
+        self._waiting = False
+        self._reserved = False
+        self._handed: Lease | None = None
+        self._pending_release: asyncio.Future[None] | None = None
 
     async def run_forever(self, wakeup: asyncio.Event, stop: asyncio.Event) -> None:
         """Process jobs until `stop` is set; sleep until woken (a finish) or the poll interval passes.
 
         Shutdown is cooperative: a running reflection is abandoned (its lease handed back) but no database
         transaction is ever cancelled half-way, which would leave SQLite's write lock held."""
-        self._stop = stop
+        self._stop, self._wakeup = stop, wakeup
+        self._running = True
         woken = False
-        while not stop.is_set():
-            try:
-                worked = await self.run_once(check_first=not woken)
-                woken = False
-            except Exception:  # noqa: BLE001 - a broken database must not kill the worker loop
-                log.exception("reflection worker iteration failed")
-                worked = False
-            if worked or stop.is_set():
-                continue
-            wakeup.clear()
-            waits = [asyncio.ensure_future(wakeup.wait()), asyncio.ensure_future(stop.wait())]
-            try:
-                await asyncio.wait(waits, timeout=self.poll_s, return_when=asyncio.FIRST_COMPLETED)
-            finally:
-                for w in waits:
-                    w.cancel()
-            woken = wakeup.is_set()  # a finish queued a job: lease at once, without the read check
+        try:
+            while not stop.is_set():
+                handed, self._handed = self._handed, None
+                try:
+                    if handed is not None:
+                        await self.run_leased(handed)
+                        worked = True
+                    else:
+                        worked = await self.run_once(check_first=not woken)
+                    woken = False
+                except Exception:  # noqa: BLE001 - a broken database must not kill the worker loop
+                    log.exception("reflection worker iteration failed")
+                    worked = False
+                if worked or stop.is_set() or self._handed is not None:
+                    continue
+                wakeup.clear()
+                waits = [asyncio.ensure_future(wakeup.wait()), asyncio.ensure_future(stop.wait())]
+                self._waiting = True
+                try:
+                    await asyncio.wait(waits, timeout=self.poll_s, return_when=asyncio.FIRST_COMPLETED)
+                finally:
+                    self._waiting = False
+                    for w in waits:
+                        w.cancel()
+                woken = wakeup.is_set()  # a finish queued a job: lease at once, without the read check
+        finally:
+            self._running = False
+            handed, self._handed = self._handed, None
+            if handed is not None:  # stopped before running it: queue it again for the next worker
+                await asyncio.shield(self._release(handed))
+
+    # -- hand-over: a job leased in the transaction that creates it --------------------------------------
+    def reserve(self) -> bool:
+        """Claim this worker for a job about to be created (True while it waits for work with nothing handed
+        to it or claimed). The creator then leases the new row to it (`lease_new`) in its own transaction and
+        hands it over in memory (`hand_over`): no leasing transaction, no re-read of the episode."""
+        if not self._waiting or self._reserved or self._handed is not None or self._stop.is_set():
+            return False
+        self._reserved = True
+        return True
+
+    def lease_new(self, job: JobRow, now: datetime) -> None:
+        """Lease a job row that is being created (attempt 1) to this worker."""
+        jobs_repo.assign_lease(job, worker_id=self.worker_id, lease_s=self.lease_s, now=now)
+
+    def hand_over(self, job: JobRow | None, inputs: dict[str, Any] | None = None) -> None:
+        """End a reservation: run the committed `job` next, with its reflection inputs (None: the creating
+        transaction failed, there is nothing to run). A worker that stopped meanwhile queues the job again."""
+        self._reserved = False
+        if job is None:
+            return
+        lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts, inputs)
+        if not self._running:
+            self._pending_release = asyncio.ensure_future(self._release(lease))
+            return
+        self._handed = lease
+        if self._wakeup is not None:
+            self._wakeup.set()
 
     async def lease(self, *, check_first: bool = True) -> Lease | None:
         """Lease the oldest runnable job (the embedded worker's way of finding work). A poll (`check_first`)
@@ -267,20 +316,15 @@ class ReflectionWorker:
     async def _inputs_of(self, db: AsyncSession, session: SessionRow) -> dict[str, Any]:
         """agent.reflect's arguments from a session row read with its state."""
         graph = await self.graphs.get(db, session.environment_id) if session.environment_id else None
-        state = EpisodeState.model_validate(session.state)
-        reference = list(session.reference_path) if session.reference_path else None
-        if graph is not None and reference and any(vp not in graph for vp in reference):
-            graph = None  # the environment was replaced since finish; fall back to the stored metrics
-        feedback = Feedback.model_validate(session.feedback) if session.feedback else None
-        return {
-            "state": state,
-            "session_id": session.id,
-            "environment_id": session.environment_id,
-            "graph": graph,
-            "reference_path": reference,
-            "metrics": session.metrics,
-            "feedback": feedback,
-        }
+        return reflection_inputs(
+            state=EpisodeState.model_validate(session.state),
+            session_id=session.id,
+            environment_id=session.environment_id,
+            graph=graph,
+            reference_path=list(session.reference_path) if session.reference_path else None,
+            metrics=session.metrics,
+            feedback=Feedback.model_validate(session.feedback) if session.feedback else None,
+        )
 
     async def _complete(self, lease: Lease, experience: Experience | None) -> None:
         outbox = Outbox()
@@ -367,6 +411,30 @@ class ReflectionWorker:
                         None,
                         utcnow(),
                     )
+
+
+def reflection_inputs(
+    *,
+    state: EpisodeState,
+    session_id: str,
+    environment_id: str | None,
+    graph: NavigationGraph | None,
+    reference_path: list[str] | None,
+    metrics: dict[str, Any] | None,
+    feedback: Feedback | None,
+) -> dict[str, Any]:
+    """agent.reflect's arguments for a finished episode."""
+    if graph is not None and reference_path and any(vp not in graph for vp in reference_path):
+        graph = None  # the environment was replaced since finish; fall back to the stored metrics
+    return {
+        "state": state,
+        "session_id": session_id,
+        "environment_id": environment_id,
+        "graph": graph,
+        "reference_path": reference_path,
+        "metrics": metrics,
+        "feedback": feedback,
+    }
 
 
 def _store_down(exc: BaseException | None) -> bool:

@@ -243,3 +243,84 @@ async def test_job_long_poll_gives_up_after_wait_s(app_factory: AppFactory) -> N
         took = asyncio.get_running_loop().time() - t0
         assert job["status"] == "queued" and 0.55 <= took < 3.0, (job, took)
         assert (await client.get("/v1/jobs/job_nope", params={"wait_s": 1})).status_code == 404
+
+
+async def test_an_idle_worker_takes_the_job_in_the_finish_transaction(client: httpx.AsyncClient) -> None:
+    """No leasing transaction: finish commits the job as running under the idle embedded worker's lease."""
+    sid, fin = await _finished_episode(client)
+    assert fin["reflection_job"]["status"] == "running"
+    job = await wait_job(client, fin["reflection_job"]["id"])
+    assert job["status"] == "done" and job["attempts"] == 1 and job["result"]["experience_ids"]
+    types = [e.type for e in await _events(client, sid)]
+    assert types[-5:] == [
+        "session.stopped",
+        "session.finished",
+        "reflection.started",
+        "reflection.done",
+        "experience.created",
+    ]
+
+
+async def test_a_busy_worker_leaves_the_next_job_queued_for_its_next_lease(
+    client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    agent = _resources(client).agent
+    original = agent.reflect
+    entered, release = asyncio.Event(), asyncio.Event()
+
+    async def held(**kwargs: Any) -> Any:
+        entered.set()
+        await release.wait()
+        return await original(**kwargs)
+
+    monkeypatch.setattr(agent, "reflect", held)
+    _, first = await _finished_episode(client, 0)
+    await asyncio.wait_for(entered.wait(), 10)
+    _, second = await _finished_episode(client, 1)
+    assert first["reflection_job"]["status"] == "running"
+    assert second["reflection_job"]["status"] == "queued"  # the worker is busy: nothing is handed to it
+    release.set()
+    for fin in (first, second):
+        job = await wait_job(client, fin["reflection_job"]["id"])
+        assert job["status"] == "done" and job["attempts"] == 1
+    assert await _count(client, ExperienceRow) == 2
+
+
+async def test_a_job_handed_to_a_stopped_worker_is_queued_again(app_factory: AppFactory) -> None:
+    """The worker stops between the reservation and the hand-over: the job goes back to queued (no lease to
+    wait out), and the next app runs it; a reservation ended without a job frees the worker again."""
+    async with running(app_factory()) as client:
+        resources = _resources(client)
+        worker = resources.sessions.handoff
+        for _ in range(250):  # until the worker has started and waits for work
+            if worker.reserve():
+                break
+            await asyncio.sleep(0.02)
+        else:
+            pytest.fail("the embedded worker never waited for work")
+        assert not worker.reserve()  # one reservation at a time
+        worker.hand_over(None)  # the creating transaction failed
+        assert worker.reserve()
+        sid, _ = await _finished_episode(client)  # reserved meanwhile: this job is queued the usual way
+        resources.worker_stop.set()
+        await resources.worker_task
+        now = utcnow()
+        job = JobRow(
+            id="job_handed_late", kind="reflection", status="queued", session_id=sid,
+            attempts=0, max_attempts=3, created_at=now, updated_at=now,
+        )  # fmt: skip
+        worker.lease_new(job, now)
+        async with resources.db.begin() as db:
+            db.add(job)
+        worker.hand_over(job)
+        for _ in range(100):
+            async with resources.db() as db:
+                row = await db.get(JobRow, "job_handed_late")
+            if row is not None and row.status == "queued":
+                break
+            await asyncio.sleep(0.02)
+        assert row is not None and row.status == "queued" and row.leased_by is None and row.attempts == 1
+
+    async with running(app_factory()) as client:
+        job = await wait_job(client, "job_handed_late")
+        assert job["status"] == "done" and job["attempts"] == 2

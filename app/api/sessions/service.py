@@ -49,7 +49,8 @@ from app.db.repositories import events as events_repo
 from app.db.repositories import sessions as repo
 from app.db.repositories.paging import BadCursor, encode_cursor
 from app.settings import Settings
-from app.workers.queue import JobQueue
+from app.workers.queue import JobHandoff, JobQueue
+from app.workers.reflection import reflection_inputs
 
 log = logging.getLogger(__name__)
 # A queue that does not take a job id this fast is treated as down: finish answers anyway (the job row is
@@ -97,6 +98,7 @@ class SessionService:
         wakeup: asyncio.Event,
         queue: JobQueue | None = None,
         graphs: EnvironmentGraphs | None = None,
+        handoff: JobHandoff | None = None,
     ) -> None:
         self.db = db
         self.graphs = graphs or EnvironmentGraphs()
@@ -106,6 +108,7 @@ class SessionService:
         self.settings = settings
         self.wakeup = wakeup
         self.queue = queue
+        self.handoff = handoff
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
         self._states = _StateCache(STATE_CACHE_SIZE)
 
@@ -351,68 +354,98 @@ class SessionService:
             cached = self._states.latest(session_id)
             self._states.drop(session_id)
             outbox = Outbox()
-            # One transaction reads, scores and closes the episode (scoring is a fraction of a millisecond
-            # on a cached graph), so no step stored by another process in between can be missed.
-            async with self.db.begin() as db:
-                row = await self._load(db, session_id, for_update=True, with_state=False)
-                if row.status == "finished":
-                    raise AlreadyFinished(f"Session {session_id} is already finished.")
-                if cached is not None and cached[0] == row.step_count:
-                    state = cached[1]
-                else:
-                    await db.refresh(row, ["state"])
-                    state = EpisodeState.model_validate(row.state)
-                graph = await self.graphs.get(db, row.environment_id) if row.environment_id else None
-                metrics = body.metrics
-                if body.reference_path and graph is not None:
-                    unknown = [vp for vp in body.reference_path if vp not in graph]
-                    if unknown:
-                        raise Invalid(
-                            f"reference_path names viewpoints not in environment {row.environment_id}: "
-                            f"{', '.join(unknown[:5])}."
+            handed = False  # the job is leased to the idle in-process worker in this transaction
+            try:
+                # One transaction reads, scores and closes the episode (scoring is a fraction of a millisecond
+                # on a cached graph), so no step stored by another process in between can be missed.
+                async with self.db.begin() as db:
+                    row = await self._load(db, session_id, for_update=True, with_state=False)
+                    if row.status == "finished":
+                        raise AlreadyFinished(f"Session {session_id} is already finished.")
+                    if cached is not None and cached[0] == row.step_count:
+                        state = cached[1]
+                    else:
+                        await db.refresh(row, ["state"])
+                        state = EpisodeState.model_validate(row.state)
+                    graph = await self.graphs.get(db, row.environment_id) if row.environment_id else None
+                    metrics = body.metrics
+                    if body.reference_path and graph is not None:
+                        unknown = [vp for vp in body.reference_path if vp not in graph]
+                        if unknown:
+                            raise Invalid(
+                                f"reference_path names viewpoints not in environment {row.environment_id}: "
+                                f"{', '.join(unknown[:5])}."
+                            )
+                        if state.steps:
+                            metrics = await asyncio.to_thread(
+                                self.agent.evaluate, state, graph, body.reference_path
+                            )
+                    now = utcnow()
+                    if row.status == "active":
+                        row.stopped_at = now
+                        await self.events.emit(
+                            db,
+                            outbox,
+                            row,
+                            "session.stopped",
+                            {"reason": "finished", "steps": row.step_count},
                         )
-                    if state.steps:
-                        metrics = await asyncio.to_thread(
-                            self.agent.evaluate, state, graph, body.reference_path
+                    row.status = "finished"
+                    row.finished_at = now
+                    row.updated_at = now
+                    row.metrics = metrics
+                    row.reference_path = body.reference_path
+                    row.feedback = body.feedback.model_dump(mode="json") if body.feedback else None
+                    job: JobRow | None = None
+                    if state.config.reflection:
+                        job = JobRow(
+                            id=new_id("job"),
+                            kind="reflection",
+                            status="queued",
+                            session_id=session_id,
+                            attempts=0,
+                            max_attempts=self.settings.job_max_attempts,
+                            created_at=now,
+                            updated_at=now,
                         )
-                now = utcnow()
-                if row.status == "active":
-                    row.stopped_at = now
+                        handed = self.handoff is not None and self.handoff.reserve()
+                        if handed and self.handoff is not None:
+                            self.handoff.lease_new(job, now)
+                        db.add(job)
                     await self.events.emit(
-                        db, outbox, row, "session.stopped", {"reason": "finished", "steps": row.step_count}
+                        db,
+                        outbox,
+                        row,
+                        "session.finished",
+                        {
+                            "metrics": metrics,
+                            "reflection_job_id": job.id if job else None,
+                            "feedback": row.feedback,
+                        },
                     )
-                row.status = "finished"
-                row.finished_at = now
-                row.updated_at = now
-                row.metrics = metrics
-                row.reference_path = body.reference_path
-                row.feedback = body.feedback.model_dump(mode="json") if body.feedback else None
-                job: JobRow | None = None
-                if state.config.reflection:
-                    job = JobRow(
-                        id=new_id("job"),
-                        kind="reflection",
-                        status="queued",
-                        session_id=session_id,
-                        attempts=0,
-                        max_attempts=self.settings.job_max_attempts,
-                        created_at=now,
-                        updated_at=now,
-                    )
-                    db.add(job)
-                await self.events.emit(
-                    db,
-                    outbox,
-                    row,
-                    "session.finished",
-                    {
-                        "metrics": metrics,
-                        "reflection_job_id": job.id if job else None,
-                        "feedback": row.feedback,
-                    },
-                )
+                    if handed and job is not None:
+                        await self.events.emit(
+                            db, outbox, row, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
+                        )
+            except BaseException:
+                if handed and self.handoff is not None:
+                    self.handoff.hand_over(None)
+                raise
             self.events.publish(outbox)
-        if job is not None:
+        if job is not None and handed and self.handoff is not None:
+            self.handoff.hand_over(
+                job,
+                reflection_inputs(
+                    state=state,
+                    session_id=session_id,
+                    environment_id=row.environment_id,
+                    graph=graph,
+                    reference_path=body.reference_path,
+                    metrics=metrics,
+                    feedback=body.feedback,
+                ),
+            )
+        elif job is not None:
             self.wakeup.set()
             if self.queue is not None:
                 try:

@@ -55,13 +55,18 @@ async def any_due(db: AsyncSession, *, now: datetime | None = None) -> bool:
     return (await db.execute(stmt)).first() is not None
 
 
-async def _take(db: AsyncSession, job: JobRow, *, worker_id: str, lease_s: float, now: datetime) -> None:
-    """Lease `job` to `worker_id`: running, the next attempt (the fencing token), a fresh lease."""
+def assign_lease(job: JobRow, *, worker_id: str, lease_s: float, now: datetime) -> None:
+    """Lease `job` to `worker_id`: running, the next attempt (the fencing token), a fresh lease. Also for a job
+    leased in the transaction that creates it (its `attempts` starts at 0)."""
     job.status = "running"
     job.attempts += 1
     job.leased_by = worker_id
     job.lease_until = now + timedelta(seconds=lease_s)
     job.updated_at = now
+
+
+async def _take(db: AsyncSession, job: JobRow, *, worker_id: str, lease_s: float, now: datetime) -> None:
+    assign_lease(job, worker_id=worker_id, lease_s=lease_s, now=now)
     await db.flush()
 
 
