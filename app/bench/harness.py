@@ -146,7 +146,16 @@ async def open_backend(
 
     var_dir = None if cfg.fresh_store else cfg.store_dir
     log_path = log_dir / "server.log" if log_dir is not None else None
-    server = EmbeddedServer(var_dir=var_dir, llm=cfg.llm, log_path=log_path, torch_threads=cfg.torch_threads)
+    # One robot: the model in the server process, as in-process runs it (its worker processes cost ~1 ms per
+    # uncached embedding in hand-offs and pay off only when robots run concurrently; docs/benchmarks.md).
+    embedder_processes = 0 if cfg.concurrency == 1 else None
+    server = EmbeddedServer(
+        var_dir=var_dir,
+        llm=cfg.llm,
+        log_path=log_path,
+        torch_threads=cfg.torch_threads,
+        embedder_processes=embedder_processes,
+    )
     t0 = time.perf_counter()
     await asyncio.to_thread(server.start)
     startup_s = time.perf_counter() - t0
@@ -154,7 +163,13 @@ async def open_backend(
         async with http_client(server.url, api_key=None, concurrency=cfg.concurrency) as local:
             backend = HttpBackend(local, world)
             await backend.prepare(cfg)
-            info = {"mode": "http", "server": server.url, "embedded": True, "startup_s": round(startup_s, 2)}
+            info = {
+                "mode": "http",
+                "server": server.url,
+                "embedded": True,
+                "startup_s": round(startup_s, 2),
+                "embedder_processes": "server default" if embedder_processes is None else embedder_processes,
+            }
             if var_dir is not None:
                 info["store_dir"] = str(var_dir)
             yield backend, info

@@ -52,6 +52,7 @@ class EmbeddedServer:
 
     `torch_threads` sets OMP_NUM_THREADS/MKL_NUM_THREADS for the child: on a small shared machine one thread
     per process embeds MiniLM's short batches several times faster than torch's default (measured here).
+    `embedder_processes` sets SEVLN_EMBEDDER_PROCESSES (None: the server's default, worker processes).
 
     Every SEVLN_ setting that could reach another database, index, queue or key set is overridden with the
     embedded value, so a stray environment variable or .env file cannot send the benchmark elsewhere.
@@ -66,6 +67,7 @@ class EmbeddedServer:
         startup_timeout_s: float = 240.0,
         worker_poll_s: float = 0.2,
         torch_threads: int = 1,
+        embedder_processes: int | None = None,
     ) -> None:
         self.var_dir = var_dir
         self.llm = llm
@@ -73,6 +75,7 @@ class EmbeddedServer:
         self.startup_timeout_s = startup_timeout_s
         self.worker_poll_s = worker_poll_s
         self.torch_threads = torch_threads
+        self.embedder_processes = embedder_processes
         self.port = 0
         self._tmp: str | None = None
         self._proc: subprocess.Popen[bytes] | None = None
@@ -94,6 +97,8 @@ class EmbeddedServer:
         env["SEVLN_WORKER_POLL_S"] = str(self.worker_poll_s)
         env["SEVLN_EMBEDDED_WORKER"] = "true"
         env.setdefault("TOKENIZERS_PARALLELISM", "false")
+        if self.embedder_processes is not None:
+            env["SEVLN_EMBEDDER_PROCESSES"] = str(self.embedder_processes)
         if self.torch_threads > 0:
             env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(self.torch_threads)
         if self.llm is not None:

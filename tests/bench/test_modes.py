@@ -174,8 +174,16 @@ def test_embedded_server_subprocess(world: SyntheticWorld, tmp_path: Path) -> No
         pytest.skip(str(app_import_error()))
     result = asyncio.run(run_bench(BenchConfig(limit=2), world=world, log_dir=tmp_path, show_progress=False))
     assert result.error is None and result.backend["embedded"] is True
+    assert result.backend["embedder_processes"] == 0  # one robot: the model in the server process
     assert result.backend["server"].startswith("http://127.0.0.1:")
     assert result.store_end == 2 and [len(r.retrieved) for r in result.records] == [0, 1]
     assert (tmp_path / "server.log").exists()
     with pytest.raises(httpx.TransportError):
         httpx.get(f"{result.backend['server']}/healthz", timeout=2.0)
+
+
+def test_embedded_server_environment_sets_the_embedder_processes_only_when_asked(tmp_path: Path) -> None:
+    from app.bench.server import EmbeddedServer
+
+    assert EmbeddedServer(embedder_processes=0).environment(tmp_path)["SEVLN_EMBEDDER_PROCESSES"] == "0"
+    assert "SEVLN_EMBEDDER_PROCESSES" not in EmbeddedServer().environment(tmp_path)
