@@ -86,12 +86,17 @@ class Settings(BaseSettings):
         """How many embedding worker processes to start (resolves `embedder_processes=None`)."""
         if self.embedder_processes is not None:
             return self.embedder_processes
-        cpus = os.cpu_count() or 1
-        return 0 if cpus < 2 else min(cpus, 4)
+        return default_embedder_workers()
 
     @property
     def llm_configured(self) -> bool:
         return bool(self.llm_base_url and self.llm_model)
+
+
+def default_embedder_workers() -> int:
+    """Embedding worker processes when none are configured: one per CPU, at most 4; none on one CPU."""
+    cpus = os.cpu_count() or 1
+    return 0 if cpus < 2 else min(cpus, 4)
 
 
 def _parse_keys(raw: str) -> dict[str, Role]:

@@ -54,7 +54,16 @@ class BenchConfig(BaseModel):
     job_timeout_s: float = Field(default=300.0, gt=0)
     # Torch/OpenMP threads for the embedder (bench process in-process, server env otherwise); 0 = torch's default.
     torch_threads: int = Field(default=1, ge=0, le=256)
+    # Embedding worker processes of the embedded server; None = one robot: 0 (the model in the server process,
+    # as --in-process runs it), more robots: the server's default. Fixed by runs that compare robot counts.
+    embedder_processes: int | None = Field(default=None, ge=0, le=64)
     label: str | None = None
+
+    def server_embedder_processes(self) -> int | None:
+        """What the embedded server is started with (None: its own default)."""
+        if self.embedder_processes is not None:
+            return self.embedder_processes
+        return 0 if self.concurrency == 1 else None
 
     @model_validator(mode="after")
     def _check(self) -> BenchConfig:

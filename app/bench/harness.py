@@ -148,7 +148,7 @@ async def open_backend(
     log_path = log_dir / "server.log" if log_dir is not None else None
     # One robot: the model in the server process, as in-process runs it (its worker processes cost ~1 ms per
     # uncached embedding in hand-offs and pay off only when robots run concurrently; docs/benchmarks.md).
-    embedder_processes = 0 if cfg.concurrency == 1 else None
+    embedder_processes = cfg.server_embedder_processes()
     server = EmbeddedServer(
         var_dir=var_dir,
         llm=cfg.llm,

@@ -25,6 +25,7 @@ from app.bench.report import percentiles
 from app.core.decision import Action, Decision
 from app.core.policy import DecisionContext, Policy
 from app.core.ports import Embedder
+from app.settings import default_embedder_workers
 from app.sim.world import Episode, NavigationWorld
 
 PROMPT_STEPS = (1, 5, 10, 15)
@@ -96,6 +97,8 @@ async def throughput(opts: PerfOptions, world: NavigationWorld, *, llm: bool, lo
         "data_dir": opts.data_dir,
         "reflection": False,
         "shots": 2,
+        # every robot count against the same server configuration (the default's worker processes)
+        "embedder_processes": default_embedder_workers(),
     }
     if fake is not None:
         fake.start()

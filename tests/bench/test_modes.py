@@ -187,3 +187,7 @@ def test_embedded_server_environment_sets_the_embedder_processes_only_when_asked
 
     assert EmbeddedServer(embedder_processes=0).environment(tmp_path)["SEVLN_EMBEDDER_PROCESSES"] == "0"
     assert "SEVLN_EMBEDDER_PROCESSES" not in EmbeddedServer().environment(tmp_path)
+    # one robot: the model in the server process; more: the server's default; a run comparing counts fixes it
+    assert BenchConfig(concurrency=1).server_embedder_processes() == 0
+    assert BenchConfig(concurrency=8).server_embedder_processes() is None
+    assert BenchConfig(concurrency=1, embedder_processes=2).server_embedder_processes() == 2
