@@ -245,25 +245,45 @@ async def test_job_long_poll_gives_up_after_wait_s(app_factory: AppFactory) -> N
         assert (await client.get("/v1/jobs/job_nope", params={"wait_s": 1})).status_code == 404
 
 
-async def test_an_idle_worker_takes_the_job_in_the_finish_transaction(client: httpx.AsyncClient) -> None:
-    """No leasing transaction: finish commits the job as running under the idle embedded worker's lease."""
-    sid, fin = await _finished_episode(client)
-    assert fin["reflection_job"]["status"] == "running"
-    job = await wait_job(client, fin["reflection_job"]["id"])
-    assert job["status"] == "done" and job["attempts"] == 1 and job["result"]["experience_ids"]
-    types = [e.type for e in await _events(client, sid)]
-    assert types[-5:] == [
-        "session.stopped",
-        "session.finished",
-        "reflection.started",
-        "reflection.done",
-        "experience.created",
-    ]
+async def _until_idle(client: httpx.AsyncClient) -> Any:
+    """The embedded worker, once it waits for work (a reservation taken and given back proves it)."""
+    worker = _resources(client).sessions.handoff
+    for _ in range(250):
+        if worker.reserve():
+            worker.hand_over(None)
+            return worker
+        await asyncio.sleep(0.02)
+    pytest.fail("the embedded worker never waited for work")
+
+
+async def test_an_idle_worker_takes_the_job_in_the_finish_transaction(app_factory: AppFactory) -> None:
+    """No leasing transaction: finish commits the job as running under the idle embedded worker's lease (a long
+    poll interval keeps the worker waiting rather than polling when finish comes)."""
+    async with running(app_factory(worker_poll_s=30.0)) as client:
+        await _until_idle(client)
+        sid, fin = await _finished_episode(client)
+        assert fin["reflection_job"]["status"] == "running"
+        job = await wait_job(client, fin["reflection_job"]["id"])
+        assert job["status"] == "done" and job["attempts"] == 1 and job["result"]["experience_ids"]
+        types = [e.type for e in await _events(client, sid)]
+        assert types[-5:] == [
+            "session.stopped",
+            "session.finished",
+            "reflection.started",
+            "reflection.done",
+            "experience.created",
+        ]
 
 
 async def test_a_busy_worker_leaves_the_next_job_queued_for_its_next_lease(
-    client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    async with running(app_factory(worker_poll_s=30.0)) as client:
+        await _until_idle(client)
+        await _busy_worker_case(client, monkeypatch)
+
+
+async def _busy_worker_case(client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch) -> None:
     agent = _resources(client).agent
     original = agent.reflect
     entered, release = asyncio.Event(), asyncio.Event()
@@ -289,16 +309,10 @@ async def test_a_busy_worker_leaves_the_next_job_queued_for_its_next_lease(
 async def test_a_job_handed_to_a_stopped_worker_is_queued_again(app_factory: AppFactory) -> None:
     """The worker stops between the reservation and the hand-over: the job goes back to queued (no lease to
     wait out), and the next app runs it; a reservation ended without a job frees the worker again."""
-    async with running(app_factory()) as client:
+    async with running(app_factory(worker_poll_s=30.0)) as client:
         resources = _resources(client)
-        worker = resources.sessions.handoff
-        for _ in range(250):  # until the worker has started and waits for work
-            if worker.reserve():
-                break
-            await asyncio.sleep(0.02)
-        else:
-            pytest.fail("the embedded worker never waited for work")
-        assert not worker.reserve()  # one reservation at a time
+        worker = await _until_idle(client)
+        assert worker.reserve() and not worker.reserve()  # one reservation at a time
         worker.hand_over(None)  # the creating transaction failed
         assert worker.reserve()
         sid, _ = await _finished_episode(client)  # reserved meanwhile: this job is queued the usual way

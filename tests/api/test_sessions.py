@@ -68,8 +68,8 @@ async def test_whole_episode_on_synthetic_world(client: httpx.AsyncClient) -> No
     expected = OutcomeEvaluator(WORLD.graph(episode.scan)).evaluate(walked, episode.path).as_dict()
     assert fin["status"] == "finished" and fin["session_id"] == session["id"]
     assert fin["metrics"] == expected
-    # the idle embedded worker takes the job in finish's own transaction
-    assert fin["reflection_job"]["status"] == "running"
+    # "running" when the embedded worker was idle and took the job in finish's own transaction
+    assert fin["reflection_job"]["status"] in ("queued", "running")
 
 
 async def test_step_retry_returns_stored_decision_and_other_indexes_conflict(
