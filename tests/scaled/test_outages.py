@@ -203,13 +203,18 @@ async def test_redis_down_steps_answer_and_queue_and_events_recover(
             # Live events flow again through Redis, and nothing is missing from SQL.
             _, _, third = await _episode(client, 2)
             assert (await _wait_done(client, third, 60))["status"] == "done"
-            await asyncio.sleep(1.0)
-            got: list[dict[str, Any]] = []
-            while not live.queue.empty():
-                message = live.queue.get_nowait()
-                if message is not None:
-                    got.append(message)
             third_session = (await client.get(f"/v1/jobs/{third}")).json()["session_id"]
+            # The worker process's events come through Redis after its commit; give them up to 10 s.
+            got: list[dict[str, Any]] = []
+            deadline = asyncio.get_running_loop().time() + 10.0
+            while asyncio.get_running_loop().time() < deadline:
+                with contextlib.suppress(TimeoutError):
+                    message = await asyncio.wait_for(live.queue.get(), timeout=0.2)
+                    if message is not None:
+                        got.append(message)
+                types = [m["type"] for m in got if m["session_id"] == third_session]
+                if types and types[-1] == "experience.created":
+                    break
             assert [m["type"] for m in got if m["session_id"] == third_session][-1] == "experience.created"
             stored = (await client.get(f"/v1/sessions/{session['id']}")).json()
             assert stored["status"] == "finished" and stored["step_count"] == len(steps)
