@@ -280,30 +280,26 @@ async def test_a_busy_worker_leaves_the_next_job_queued_for_its_next_lease(
 ) -> None:
     async with running(app_factory(worker_poll_s=30.0)) as client:
         await _until_idle(client)
-        await _busy_worker_case(client, monkeypatch)
+        agent = _resources(client).agent
+        original = agent.reflect
+        entered, release = asyncio.Event(), asyncio.Event()
 
+        async def held(**kwargs: Any) -> Any:
+            entered.set()
+            await release.wait()
+            return await original(**kwargs)
 
-async def _busy_worker_case(client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch) -> None:
-    agent = _resources(client).agent
-    original = agent.reflect
-    entered, release = asyncio.Event(), asyncio.Event()
-
-    async def held(**kwargs: Any) -> Any:
-        entered.set()
-        await release.wait()
-        return await original(**kwargs)
-
-    monkeypatch.setattr(agent, "reflect", held)
-    _, first = await _finished_episode(client, 0)
-    await asyncio.wait_for(entered.wait(), 10)
-    _, second = await _finished_episode(client, 1)
-    assert first["reflection_job"]["status"] == "running"
-    assert second["reflection_job"]["status"] == "queued"  # the worker is busy: nothing is handed to it
-    release.set()
-    for fin in (first, second):
-        job = await wait_job(client, fin["reflection_job"]["id"])
-        assert job["status"] == "done" and job["attempts"] == 1
-    assert await _count(client, ExperienceRow) == 2
+        monkeypatch.setattr(agent, "reflect", held)
+        _, first = await _finished_episode(client, 0)
+        await asyncio.wait_for(entered.wait(), 10)
+        _, second = await _finished_episode(client, 1)
+        assert first["reflection_job"]["status"] == "running"
+        assert second["reflection_job"]["status"] == "queued"  # the worker is busy: nothing is handed to it
+        release.set()
+        for fin in (first, second):
+            job = await wait_job(client, fin["reflection_job"]["id"])
+            assert job["status"] == "done" and job["attempts"] == 1
+        assert await _count(client, ExperienceRow) == 2
 
 
 async def test_a_job_handed_to_a_stopped_worker_is_queued_again(app_factory: AppFactory) -> None:
