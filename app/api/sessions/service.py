@@ -354,7 +354,7 @@ class SessionService:
             cached = self._states.latest(session_id)
             self._states.drop(session_id)
             outbox = Outbox()
-            handed = False  # the job is leased to the idle in-process worker in this transaction
+            handoff: JobHandoff | None = None  # the idle in-process worker the job is leased to, if any
             try:
                 # One transaction reads, scores and closes the episode (scoring is a fraction of a millisecond
                 # on a cached graph), so no step stored by another process in between can be missed.
@@ -408,9 +408,9 @@ class SessionService:
                             created_at=now,
                             updated_at=now,
                         )
-                        handed = self.handoff is not None and self.handoff.reserve()
-                        if handed and self.handoff is not None:
-                            self.handoff.lease_new(job, now)
+                        if self.handoff is not None and self.handoff.reserve():
+                            handoff = self.handoff
+                            handoff.lease_new(job, now)
                         db.add(job)
                     await self.events.emit(
                         db,
@@ -423,17 +423,17 @@ class SessionService:
                             "feedback": row.feedback,
                         },
                     )
-                    if handed and job is not None:
+                    if handoff is not None and job is not None:
                         await self.events.emit(
                             db, outbox, row, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
                         )
             except BaseException:
-                if handed and self.handoff is not None:
-                    self.handoff.hand_over(None)
+                if handoff is not None:
+                    handoff.hand_over(None)
                 raise
             self.events.publish(outbox)
-        if job is not None and handed and self.handoff is not None:
-            self.handoff.hand_over(
+        if job is not None and handoff is not None:
+            handoff.hand_over(
                 job,
                 reflection_inputs(
                     state=state,
