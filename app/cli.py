@@ -76,8 +76,8 @@ def reindex() -> None:
 
 
 async def _reindex(settings: Settings) -> int:
-    from app.api.ops.metrics import ServiceMetrics
-    from app.main import close_resources, open_resources
+    from app.bootstrap import close_resources, open_resources
+    from app.observability import ServiceMetrics
 
     resources = await open_resources(settings, ServiceMetrics())
     try:
@@ -116,11 +116,17 @@ def export_openapi(
 
 
 def _register_research_commands() -> None:
-    from app.bench.cli import bench_app
+    """`sevln run` and `sevln data` live beside the text worlds; other packages (the benchmark) add their
+    sub-commands through the `sevln.commands` entry-point group, so the service never imports them."""
+    from importlib.metadata import entry_points
+
+    from app.sim.data import data_app
     from app.sim.experiment import run_command
 
     cli.command("run")(run_command)
-    cli.add_typer(bench_app, name="bench")
+    cli.add_typer(data_app, name="data")
+    for entry in entry_points(group="sevln.commands"):
+        cli.add_typer(entry.load(), name=entry.name)
 
 
 _register_research_commands()

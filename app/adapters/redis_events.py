@@ -1,7 +1,7 @@
 """Event fan-out across API (and worker) processes over Redis pub/sub (SEVLN_EVENTS_URL).
 
-Every process publishes its committed events to one channel and delivers what the channel carries to the
-subscribers of its own in-process `EventBus`, so a dashboard connected to any API process sees every session.
+Every process publishes its committed events to one channel and hands what the channel carries to its own
+`deliver` callback (the in-process event bus), so a dashboard connected to any API process sees every session.
 Pub/sub is fire-and-forget: a message lost while Redis is away is not replayed by Redis — session streams fill any
 gap in `seq` from SQL (the system of record) as soon as the next message arrives, and a reconnect with
 `after_seq` replays everything. `publish` never blocks a request: messages wait in a bounded local queue for the
@@ -17,7 +17,8 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-from app.api.events.bus import EventBus, Message
+Message = dict[str, Any]
+
 
 log = logging.getLogger(__name__)
 CHANNEL = "sevln:events"
@@ -25,21 +26,19 @@ RECONNECT_S = 1.0
 
 
 class RedisEventFanout:
-    """Publishes to and listens on one Redis channel; delivers received messages to the local bus."""
+    """Publishes to and listens on one Redis channel; hands received messages to `deliver`."""
 
     def __init__(
         self,
         url: str,
-        bus: EventBus,
+        deliver: Callable[[list[Message]], None],
         *,
         channel: str = CHANNEL,
         max_pending: int = 10_000,
-        on_delivered: Callable[[int], None] | None = None,
     ) -> None:
         self.url = url
-        self.bus = bus
+        self.deliver = deliver
         self.channel = channel
-        self.on_delivered = on_delivered
         self.lost = 0
         self._pending: asyncio.Queue[str] = asyncio.Queue(max_pending)
         self._redis: Any = None
@@ -85,7 +84,7 @@ class RedisEventFanout:
                 while True:
                     message = await pubsub.get_message(timeout=1.0)
                     if message is not None and message.get("type") == "message":
-                        self._deliver(message["data"])
+                        self._receive(message["data"])
             except asyncio.CancelledError:
                 raise
             except Exception:  # noqa: BLE001 - reconnect and resubscribe
@@ -95,16 +94,13 @@ class RedisEventFanout:
                 with contextlib.suppress(Exception):
                     await pubsub.aclose()
 
-    def _deliver(self, data: bytes | str) -> None:
+    def _receive(self, data: bytes | str) -> None:
         try:
             message = json.loads(data)
         except ValueError:
             log.warning("ignored a malformed event message on %s", self.channel)
             return
-        before = self.bus.dropped
-        self.bus.publish([message])
-        if self.on_delivered is not None:
-            self.on_delivered(self.bus.dropped - before)
+        self.deliver([message])
 
     async def close(self) -> None:
         deadline = asyncio.get_running_loop().time() + 2.0

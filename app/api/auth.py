@@ -2,35 +2,15 @@
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Request
 
-from app.api.errors import Forbidden, Unauthorized
+from app.services.errors import Forbidden, Unauthorized
+from app.services.principal import OPEN, Principal, fingerprint
 from app.settings import Role, Settings
-
-
-@dataclass(frozen=True)
-class Principal:
-    """The caller: its role and a fingerprint of its key (never the key itself), used as `who` in history."""
-
-    role: Role
-    key_id: str
-
-    @property
-    def actor(self) -> str:
-        return f"{self.role}:{self.key_id}"
-
-
-OPEN = Principal(role="admin", key_id="open")
-
-
-def fingerprint(key: str) -> str:
-    return hashlib.sha256(key.encode()).hexdigest()[:10]
 
 
 def authenticate(settings: Settings, token: str | None) -> Principal:

@@ -1,7 +1,7 @@
 """`sevln worker`: reflection jobs from the arq queue (SEVLN_QUEUE_URL), run as their own process.
 
-The job function leases the delivered job id in SQL and runs it through `ReflectionWorker.run_leased`, the embedded
-worker's own code path, so the deterministic experience id and the fenced, single-transaction completion are
+The job function leases the delivered job id in SQL and runs it through `ReflectionJobRunner.run_leased`, the
+embedded worker's own code path, so the deterministic experience id and the fenced, single-transaction completion are
 the same. A failure with attempts left is retried by arq after an exponential backoff; a job still leased by a
 live worker (a duplicate delivery) is deferred until that lease ends. A sweep re-enqueues queued jobs and jobs
 whose lease expired, so a job whose enqueue was lost (Redis down at finish) or whose worker died still runs.
@@ -17,10 +17,13 @@ import logging
 import signal
 from typing import Any
 
-from app.api.ops.metrics import ServiceMetrics
+from app.bootstrap import close_resources, freeze_startup_objects, open_resources
 from app.core.ports import Embedder
+from app.observability import ServiceMetrics
+from app.services.jobs import repository as jobs_repo
 from app.settings import Settings
 from app.workers.queue import JOB_FUNCTION, QUEUE_NAME, ArqJobQueue, redis_settings
+from app.workers.reflection import job_runner
 
 log = logging.getLogger(__name__)
 SWEEP_EVERY_S = 5
@@ -56,7 +59,6 @@ async def reflect(ctx: dict[str, Any], job_id: str) -> str:
 
 async def sweep(ctx: dict[str, Any]) -> int:
     """Enqueue every job SQL says should run (arq keeps one entry per job id)."""
-    from app.db.repositories import jobs as jobs_repo
 
     resources = ctx["resources"]
     await ctx["reflection"].fail_exhausted()
@@ -75,19 +77,15 @@ def build_worker(
     from arq import Worker, cron, func
 
     async def startup(ctx: dict[str, Any]) -> None:
-        from app.main import freeze_startup_objects, make_worker, open_resources
-
         resources = await open_resources(settings, ServiceMetrics(), embedder=embedder)
         freeze_startup_objects()
         ctx["resources"] = resources
         ctx["settings"] = settings
-        ctx["reflection"] = make_worker(resources)
+        ctx["reflection"] = job_runner(resources)
         ctx["queue"] = ArqJobQueue(ctx["redis"])
         log.info("reflection worker %s is ready", ctx["reflection"].worker_id)
 
     async def shutdown(ctx: dict[str, Any]) -> None:
-        from app.main import close_resources
-
         resources = ctx.pop("resources", None)
         if resources is not None:
             await close_resources(resources, owns_llm=True)

@@ -1,4 +1,5 @@
-"""Where a finished session's reflection job id goes: the embedded worker's wake-up, or an arq queue on Redis.
+"""Where a finished session's reflection job id goes (services.jobs.queue.JobQueue): the embedded worker's
+wake-up, or an arq queue on Redis.
 
 The SQL job row is the system of record for a job's status; a queue only carries the job id. Why arq (over SAQ,
 Dramatiq, Celery): it is asyncio-native like the service (the job function is the embedded worker's own
@@ -13,33 +14,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from datetime import datetime
-from typing import Any, Protocol
-
-from app.db.models import JobRow
+from typing import Any
 
 log = logging.getLogger(__name__)
 QUEUE_NAME = "sevln:reflection"
 JOB_FUNCTION = "reflect"
-
-
-class JobQueue(Protocol):
-    """Hands a committed job id to whoever runs jobs."""
-
-    async def submit(self, job_id: str) -> None: ...
-
-    async def close(self) -> None: ...
-
-
-class JobHandoff(Protocol):
-    """An idle in-process worker that takes a new job straight from the transaction creating it
-    (ReflectionWorker: reserve, then lease_new inside the transaction, then hand_over after it)."""
-
-    def reserve(self) -> bool: ...
-
-    def lease_new(self, job: JobRow, now: datetime) -> None: ...
-
-    def hand_over(self, job: JobRow | None, inputs: dict[str, Any] | None = None) -> None: ...
 
 
 class LocalJobQueue:

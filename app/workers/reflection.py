@@ -1,9 +1,10 @@
-"""The reflection job: lease from SQL → evaluate and correct → store the experience exactly once.
+"""Running a reflection job: lease it in SQL → evaluate and correct → store the experience exactly once.
 
 Exactly once: the job's `attempts` is a fencing token. The experience, the job's completion and the events are
 written in one transaction that first re-checks that this worker still holds this attempt's lease; a worker whose
 lease expired (and was re-leased by another) writes nothing. The experience id is deterministic, so even a second
-completion path could only upsert the same row.
+completion path could only upsert the same row. The embedded worker (app/workers/embedded.py) and the arq job
+(app/workers/arq_worker.py) both run jobs through this one `ReflectionJobRunner`.
 """
 
 from __future__ import annotations
@@ -16,23 +17,26 @@ import socket
 import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from sqlalchemy.ext.asyncio import AsyncSession
 
-from app.api.environments.graphs import EnvironmentGraphs
-from app.api.events.service import EventService, Outbox
-from app.api.experiences.service import ExperienceService
-from app.api.ops.metrics import ServiceMetrics
 from app.core.agent import NavigationAgent
 from app.core.episode import EpisodeState, Feedback
 from app.core.experience import Experience
-from app.core.navgraph import NavigationGraph
 from app.core.ports import StoreUnavailable
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, utcnow
-from app.db.repositories import jobs as jobs_repo
-from app.db.repositories import sessions as sessions_repo
+from app.observability import ServiceMetrics
+from app.services.environments.graphs import EnvironmentGraphs
+from app.services.events.service import EventService, Outbox
+from app.services.experiences.service import ExperienceService
+from app.services.jobs import repository as jobs_repo
+from app.services.jobs.queue import ReflectionHandover, reflection_handover
+from app.services.sessions import repository as sessions_repo
+
+if TYPE_CHECKING:
+    from app.bootstrap import Resources
 
 log = logging.getLogger(__name__)
 RETRY_CAP_S = 60.0
@@ -49,7 +53,7 @@ class Lease:
     session_id: str
     attempt: int
     max_attempts: int
-    inputs: dict[str, Any] | None = field(default=None, compare=False, repr=False)
+    inputs: ReflectionHandover | None = field(default=None, compare=False, repr=False)
     """What agent.reflect needs, read in the leasing transaction (None: read it when the job runs)."""
 
 
@@ -66,8 +70,10 @@ class _Stopped(Exception):
     """The worker is shutting down."""
 
 
-class ReflectionWorker:
-    """Leases reflection jobs one at a time and runs them; many workers may share one database."""
+class ReflectionJobRunner:
+    """Leases reflection jobs and runs each to one outcome; many runners (processes) may share one database.
+
+    `stop`, once set, abandons a running reflection and hands its lease back (cooperative shutdown)."""
 
     def __init__(
         self,
@@ -78,10 +84,10 @@ class ReflectionWorker:
         events: EventService,
         metrics: ServiceMetrics,
         lease_s: float,
-        poll_s: float,
         retry_backoff_s: float = 1.0,
         worker_id: str | None = None,
         graphs: EnvironmentGraphs | None = None,
+        stop: asyncio.Event | None = None,
     ) -> None:
         self.db = db
         self.graphs = graphs or EnvironmentGraphs()
@@ -90,87 +96,14 @@ class ReflectionWorker:
         self.events = events
         self.metrics = metrics
         self.lease_s = lease_s
-        self.poll_s = poll_s
         self.retry_backoff_s = retry_backoff_s
         self.worker_id = worker_id or worker_name()
         self.actor = f"worker:{self.worker_id}"
-        self._stop = asyncio.Event()
-        self._wakeup: asyncio.Event | None = None
-        self._running = False
-        self._waiting = False
-        self._reserved = False
-        self._handed: Lease | None = None
-        self._pending_release: asyncio.Future[None] | None = None
+        self.stop = stop or asyncio.Event()
 
-    async def run_forever(self, wakeup: asyncio.Event, stop: asyncio.Event) -> None:
-        """Process jobs until `stop` is set; sleep until woken (a finish) or the poll interval passes.
-
-        Shutdown is cooperative: a running reflection is abandoned (its lease handed back) but no database
-        transaction is ever cancelled half-way, which would leave SQLite's write lock held."""
-        self._stop, self._wakeup = stop, wakeup
-        self._running = True
-        woken = False
-        try:
-            while not stop.is_set():
-                handed, self._handed = self._handed, None
-                try:
-                    if handed is not None:
-                        await self.run_leased(handed)
-                        worked = True
-                    else:
-                        worked = await self.run_once(check_first=not woken)
-                    woken = False
-                except Exception:  # noqa: BLE001 - a broken database must not kill the worker loop
-                    log.exception("reflection worker iteration failed")
-                    worked = False
-                if worked or stop.is_set() or self._handed is not None:
-                    continue
-                wakeup.clear()
-                waits = [asyncio.ensure_future(wakeup.wait()), asyncio.ensure_future(stop.wait())]
-                self._waiting = True
-                try:
-                    await asyncio.wait(waits, timeout=self.poll_s, return_when=asyncio.FIRST_COMPLETED)
-                finally:
-                    self._waiting = False
-                    for w in waits:
-                        w.cancel()
-                woken = wakeup.is_set()  # a finish queued a job: lease at once, without the read check
-        finally:
-            self._running = False
-            handed, self._handed = self._handed, None
-            if handed is not None:  # stopped before running it: queue it again for the next worker
-                await asyncio.shield(self._release(handed))
-
-    # -- hand-over: a job leased in the transaction that creates it --------------------------------------
-    def reserve(self) -> bool:
-        """Claim this worker for a job about to be created (True while it waits for work with nothing handed
-        to it or claimed). The creator then leases the new row to it (`lease_new`) in its own transaction and
-        hands it over in memory (`hand_over`): no leasing transaction, no re-read of the episode."""
-        if not self._waiting or self._reserved or self._handed is not None or self._stop.is_set():
-            return False
-        self._reserved = True
-        return True
-
-    def lease_new(self, job: JobRow, now: datetime) -> None:
-        """Lease a job row that is being created (attempt 1) to this worker."""
-        jobs_repo.assign_lease(job, worker_id=self.worker_id, lease_s=self.lease_s, now=now)
-
-    def hand_over(self, job: JobRow | None, inputs: dict[str, Any] | None = None) -> None:
-        """End a reservation: run the committed `job` next, with its reflection inputs (None: the creating
-        transaction failed, there is nothing to run). A worker that stopped meanwhile queues the job again."""
-        self._reserved = False
-        if job is None:
-            return
-        lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts, inputs)
-        if not self._running:
-            self._pending_release = asyncio.ensure_future(self._release(lease))
-            return
-        self._handed = lease
-        if self._wakeup is not None:
-            self._wakeup.set()
-
+    # -- leasing ----------------------------------------------------------------------------------------
     async def lease(self, *, check_first: bool = True) -> Lease | None:
-        """Lease the oldest runnable job (the embedded worker's way of finding work). A poll (`check_first`)
+        """Lease the oldest runnable job (how the embedded worker finds work). A poll (`check_first`)
         reads first, so an idle one takes no write lock, and fails the jobs that ran out of attempts."""
         if check_first:
             async with self.db() as db:
@@ -236,14 +169,11 @@ class ReflectionWorker:
                 {"job_id": job.id, "attempts": job.attempts, "error": job.error},
             )
 
-    async def run_once(self, *, check_first: bool = True) -> bool:
-        """Lease and run one job; False when there was none."""
-        lease = await self.lease(check_first=check_first)
-        if lease is None:
-            return False
-        await self.run_leased(lease)
-        return True
+    def lease_new(self, job: JobRow, now: datetime) -> None:
+        """Lease a job row that is being created (attempt 1) to this runner, inside the creating transaction."""
+        jobs_repo.assign_lease(job, worker_id=self.worker_id, lease_s=self.lease_s, now=now)
 
+    # -- running ----------------------------------------------------------------------------------------
     async def run_leased(self, lease: Lease) -> Outcome:
         """Run a leased job to one of its outcomes (the same path for the embedded and the queue worker)."""
         outcome: Outcome = "done"
@@ -259,10 +189,10 @@ class ReflectionWorker:
             log.warning("lost the lease of job %s (attempt %s)", lease.job_id, lease.attempt)
             outcome = "lost"
         except _Stopped:
-            await self._release(lease)
+            await self.release(lease)
             outcome = "released"
         except asyncio.CancelledError:
-            await asyncio.shield(self._release(lease))  # cancelled by a queue engine shutting down
+            await asyncio.shield(self.release(lease))  # cancelled by a queue engine shutting down
             raise
         except Exception as exc:  # noqa: BLE001 - the failure is recorded on the job
             log.exception("reflection job %s failed", lease.job_id)
@@ -276,7 +206,7 @@ class ReflectionWorker:
     async def _until_stopped(self, work: Any, heartbeat: asyncio.Task[None]) -> Experience | None:
         """Run the reflection; abandon it when the worker stops or the lease is lost."""
         task: asyncio.Task[Experience | None] = asyncio.ensure_future(work)
-        stop = asyncio.ensure_future(self._stop.wait())
+        stop = asyncio.ensure_future(self.stop.wait())
         try:
             await asyncio.wait([task, stop, heartbeat], return_when=asyncio.FIRST_COMPLETED)
         finally:
@@ -305,7 +235,7 @@ class ReflectionWorker:
                     raise LeaseLost(lease.job_id)
                 job.lease_until = utcnow() + timedelta(seconds=self.lease_s)
 
-    async def _inputs(self, lease: Lease) -> dict[str, Any]:
+    async def _inputs(self, lease: Lease) -> ReflectionHandover:
         """Everything agent.reflect needs, read from SQL."""
         async with self.db() as db:
             session = await sessions_repo.get(db, lease.session_id)
@@ -313,10 +243,10 @@ class ReflectionWorker:
                 raise RuntimeError(f"session {lease.session_id} no longer exists")
             return await self._inputs_of(db, session)
 
-    async def _inputs_of(self, db: AsyncSession, session: SessionRow) -> dict[str, Any]:
+    async def _inputs_of(self, db: AsyncSession, session: SessionRow) -> ReflectionHandover:
         """agent.reflect's arguments from a session row read with its state."""
         graph = await self.graphs.get(db, session.environment_id) if session.environment_id else None
-        return reflection_inputs(
+        return reflection_handover(
             state=EpisodeState.model_validate(session.state),
             session_id=session.id,
             environment_id=session.environment_id,
@@ -397,7 +327,7 @@ class ReflectionWorker:
         self.metrics.jobs.labels("reflection", "failed" if final else "retried").inc()
         return final
 
-    async def _release(self, lease: Lease) -> None:
+    async def release(self, lease: Lease) -> None:
         """On shutdown: hand the job back so the next worker need not wait for the lease to expire."""
         with contextlib.suppress(Exception):
             async with self.db.begin() as db:
@@ -411,30 +341,6 @@ class ReflectionWorker:
                         None,
                         utcnow(),
                     )
-
-
-def reflection_inputs(
-    *,
-    state: EpisodeState,
-    session_id: str,
-    environment_id: str | None,
-    graph: NavigationGraph | None,
-    reference_path: list[str] | None,
-    metrics: dict[str, Any] | None,
-    feedback: Feedback | None,
-) -> dict[str, Any]:
-    """agent.reflect's arguments for a finished episode."""
-    if graph is not None and reference_path and any(vp not in graph for vp in reference_path):
-        graph = None  # the environment was replaced since finish; fall back to the stored metrics
-    return {
-        "state": state,
-        "session_id": session_id,
-        "environment_id": environment_id,
-        "graph": graph,
-        "reference_path": reference_path,
-        "metrics": metrics,
-        "feedback": feedback,
-    }
 
 
 def _store_down(exc: BaseException | None) -> bool:
@@ -453,3 +359,19 @@ def _finish(job: JobRow, *, status: str, result: dict | None) -> None:
     job.lease_until = None
     job.finished_at = now
     job.updated_at = now
+
+
+def job_runner(resources: Resources, *, stop: asyncio.Event | None = None) -> ReflectionJobRunner:
+    """A runner over the resources a process opened (app.bootstrap.open_resources)."""
+    s = resources.settings
+    return ReflectionJobRunner(
+        db=resources.db,
+        agent=resources.agent,
+        experiences=resources.experiences,
+        events=resources.events,
+        metrics=resources.metrics,
+        lease_s=s.job_lease_s,
+        retry_backoff_s=s.job_retry_backoff_s,
+        graphs=resources.graphs,
+        stop=stop,
+    )

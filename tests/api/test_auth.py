@@ -9,9 +9,8 @@ from starlette.websockets import WebSocketDisconnect
 
 from app.cli import check_bind
 from app.settings import Settings
-
-from . import house
-from .conftest import AppFactory, error_of, running
+from tests import house
+from tests.service import AppFactory, error_of, running
 
 KEYS = "robot-key:robot,viewer-key:viewer,admin-key:admin"
 

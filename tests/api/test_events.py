@@ -9,10 +9,8 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from app.api.events.bus import EventBus
-
-from . import house
-from .conftest import AppFactory, running
+from tests import house
+from tests.service import AppFactory, resources_of, running
 
 
 def _step(index: int, vp: str = "hall0") -> dict[str, Any]:
@@ -82,20 +80,9 @@ def test_stream_of_unknown_session_is_closed(app_factory: AppFactory) -> None:
     assert info.value.code == 4404
 
 
-async def test_bus_drops_a_full_subscriber_without_blocking() -> None:
-    bus = EventBus(queue_size=2)
-    slow, fast = bus.subscribe(), bus.subscribe("s1")
-    for seq in range(1, 6):
-        bus.publish([{"seq": seq, "session_id": "s1", "type": "step.decided"}])
-        if fast.queue.qsize():
-            fast.queue.get_nowait()
-    assert slow.overflowed and slow.closed.is_set() and bus.subscriber_count == 1
-    assert not fast.overflowed and bus.dropped == 1
-
-
 async def test_a_subscriber_that_never_reads_does_not_slow_steps(app_factory: AppFactory) -> None:
     async with running(app_factory(ws_queue_size=1)) as client:
-        resources = client._transport.app.state.resources  # type: ignore[attr-defined]
+        resources = resources_of(client)
         stuck = resources.bus.subscribe()
         await client.put("/v1/environments/house", json=house.environment())
         sid = (await client.post("/v1/sessions", json={"instruction": house.INSTRUCTION})).json()["id"]

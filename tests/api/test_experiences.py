@@ -13,8 +13,8 @@ from typing import Any
 import httpx
 import pytest
 
-from .conftest import AppFactory, error_of, running
-from .servers import ChromaServer, chroma_executable
+from tests.servers import ChromaServer, chroma_executable
+from tests.service import AppFactory, error_of, resources_of, running
 
 
 @pytest.fixture(scope="module")
@@ -245,7 +245,7 @@ async def test_reindex_rebuilds_the_vector_index_from_sql(
     async with running(app_factory()) as client:
         made = [await _create(client, i, ["sofa", f"item{i}"]) for i in range(3)]
         await client.patch(f"/v1/experiences/{made[2]['id']}", json={"status": "archived"})
-        resources: Any = client._transport.app.state.resources  # type: ignore[attr-defined]
+        resources = resources_of(client)
         settings = resources.settings
         resources.index.clear()
         assert await _search(client, ["sofa", "item0"]) == []

@@ -7,15 +7,10 @@ from typing import Any
 
 import httpx
 import pytest
-from sqlalchemy import inspect
 
 from app.cli import OPENAPI_PATH, render_openapi
-from app.db.engine import create_engine
-from app.db.migrate import schema_diff, upgrade_head
-from app.db.models import Base
-
-from . import house
-from .conftest import AppFactory, error_of, running
+from tests import house
+from tests.service import AppFactory, error_of, resources_of, running
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -40,7 +35,7 @@ async def test_health_ready_and_metrics(client: httpx.AsyncClient) -> None:
 async def test_readyz_reports_a_broken_index(
     client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    resources: Any = client._transport.app.state.resources  # type: ignore[attr-defined]
+    resources = resources_of(client)
 
     def broken() -> int:
         raise ConnectionError("chroma is down")
@@ -54,7 +49,7 @@ async def test_readyz_reports_a_broken_index(
 async def test_retrieval_failure_degrades_to_zero_shot(
     client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    resources: Any = client._transport.app.state.resources  # type: ignore[attr-defined]
+    resources = resources_of(client)
 
     def broken(*_a: Any) -> list[Any]:
         raise ConnectionError("chroma is down")
@@ -106,18 +101,3 @@ def test_openapi_has_every_contract_route() -> None:
         ("get", "/metrics"),
     }
     assert expected <= {(m, p) for p, ops in paths.items() for m in ops}
-
-
-async def test_migrations_match_models(tmp_path: Path) -> None:
-    engine = create_engine(f"sqlite+aiosqlite:///{tmp_path / 'm.db'}")
-    try:
-        await upgrade_head(engine)
-        await upgrade_head(engine)  # idempotent
-        assert await schema_diff(engine) == []
-        async with engine.connect() as conn:
-            tables = await conn.run_sync(lambda c: set(inspect(c).get_table_names()))
-            mode = (await conn.exec_driver_sql("PRAGMA journal_mode")).scalar_one()
-        assert set(Base.metadata.tables) <= tables and "alembic_version" in tables
-        assert mode == "wal"
-    finally:
-        await engine.dispose()

@@ -11,10 +11,9 @@ from sqlalchemy import func, select
 from app.core.metrics import OutcomeEvaluator
 from app.db.models import EventRow, StepRow
 from app.sim.synthetic import SyntheticWorld
-
-from . import house
-from .conftest import error_of
-from .robot import drive, register
+from tests import house
+from tests.robot import drive, register
+from tests.service import error_of, resources_of, running
 
 WORLD = SyntheticWorld(seed=3, houses=2)
 
@@ -100,7 +99,7 @@ async def test_concurrent_posts_of_one_step_make_one_decision(client: httpx.Asyn
     )
     assert all(r.status_code == 200 for r in results)
     assert len({json.dumps(r.json(), sort_keys=True) for r in results}) == 1
-    resources = client._transport.app.state.resources  # type: ignore[attr-defined]
+    resources = resources_of(client)
     async with resources.db() as db:
         steps = (await db.execute(select(func.count()).select_from(StepRow))).scalar_one()
         decided = (
@@ -254,8 +253,6 @@ async def test_steps_alternating_between_two_api_processes_stay_consistent(
 ) -> None:
     """Two app instances on one database (two API processes behind a balancer). Each keeps the state of the
     steps it decided in memory; a step decided by the other must never be answered from that stale copy."""
-    from .conftest import running
-
     url = sql_url_for(var_dir) or f"sqlite+aiosqlite:///{(var_dir / 'sevln.db').resolve()}"
     app_a = app_factory(database_url=url, chroma_path=var_dir / "chroma-a")
     app_b = app_factory(database_url=url, chroma_path=var_dir / "chroma-b")
@@ -274,7 +271,7 @@ async def test_steps_alternating_between_two_api_processes_stay_consistent(
         assert fin.status_code == 202
         after = await a.post(f"/v1/sessions/{sid}/steps", json=_step(2))
         assert after.status_code == 409 and error_of(after) == "SessionNotActive"
-        resources = a._transport.app.state.resources  # type: ignore[attr-defined]
+        resources = resources_of(a)
         async with resources.db() as db:
             rows = (await db.execute(select(StepRow.step_index).where(StepRow.session_id == sid))).all()
         assert sorted(r[0] for r in rows) == [0, 1]

@@ -1,0 +1,136 @@
+"""WebSocket streams: replay from SQL after `after_seq` (or `after_id`), then live from the bus."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Annotated
+
+from fastapi import APIRouter, Query, WebSocket
+from starlette.websockets import WebSocketDisconnect, WebSocketState
+
+from app.api.auth import authenticate, authorize, bearer_token
+from app.bootstrap import Resources
+from app.services.errors import ServiceError
+from app.services.events.bus import Subscription
+from app.services.events.service import EventService
+
+router = APIRouter(tags=["events"])
+CLOSE_CODES = {401: 4401, 403: 4403, 404: 4404}
+TOO_SLOW = 1013
+
+
+async def _authorize(websocket: WebSocket, token: str | None) -> bool:
+    resources: Resources = websocket.app.state.resources
+    try:
+        principal = authenticate(
+            resources.settings, token or bearer_token(websocket.headers.get("authorization"))
+        )
+        authorize(principal, frozenset({"viewer"}))
+    except ServiceError as exc:
+        await websocket.close(code=CLOSE_CODES.get(exc.status_code, 4400), reason=exc.detail[:120])
+        return False
+    return True
+
+
+async def _watch_disconnect(websocket: WebSocket, sub: Subscription, events: EventService) -> None:
+    """Read (and ignore) client frames until it goes away, then end the subscription."""
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+    finally:
+        events.bus.unsubscribe(sub)
+
+
+async def _replay_session(websocket: WebSocket, events: EventService, session_id: str, last: int) -> int:
+    async for message in events.replay_session(session_id, last):
+        await websocket.send_json(message)
+        last = message["seq"]
+    return last
+
+
+async def _replay_all(websocket: WebSocket, events: EventService, last: int) -> int:
+    async for message in events.replay_all(last):
+        await websocket.send_json(message)
+        last = message["id"]
+    return last
+
+
+async def _pump(
+    websocket: WebSocket, sub: Subscription, events: EventService, *, session_id: str | None, last: int
+) -> None:
+    """Send live messages; fill gaps of a session stream from SQL; stop when the subscription ends."""
+    while True:
+        message = await sub.queue.get()
+        if message is None or sub.overflowed or sub.closed.is_set():
+            return
+        if session_id is None:
+            if message["id"] <= last:
+                continue
+            await websocket.send_json(message)
+            continue
+        if message["seq"] <= last:
+            continue
+        if message["seq"] > last + 1:
+            last = await _replay_session(websocket, events, session_id, last)
+            if message["seq"] <= last:
+                continue
+        await websocket.send_json(message)
+        last = message["seq"]
+
+
+async def _serve(websocket: WebSocket, session_id: str | None, after: int | None) -> None:
+    resources: Resources = websocket.app.state.resources
+    events = resources.events
+    sub = events.bus.subscribe(session_id)
+    resources.metrics.ws_subscribers.inc()
+    watcher: asyncio.Task[None] | None = None
+    try:
+        await websocket.accept()
+        watcher = asyncio.create_task(_watch_disconnect(websocket, sub, events))
+        if session_id is not None:
+            last = await _replay_session(websocket, events, session_id, after or 0)
+        elif after is not None:
+            last = await _replay_all(websocket, events, after)
+        else:
+            last = await events.latest_id()
+        await _pump(websocket, sub, events, session_id=session_id, last=last)
+        if sub.overflowed and websocket.client_state == WebSocketState.CONNECTED:
+            await websocket.close(code=TOO_SLOW, reason="too slow: reconnect with after_seq to catch up")
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        events.bus.unsubscribe(sub)
+        resources.metrics.ws_subscribers.dec()
+        if watcher is not None:
+            watcher.cancel()
+
+
+@router.websocket("/v1/sessions/{session_id}/events")
+async def session_events(
+    websocket: WebSocket,
+    session_id: str,
+    after_seq: Annotated[int, Query(ge=0)] = 0,
+    token: str | None = None,
+) -> None:
+    """Events of one session with seq > after_seq, then live ones."""
+    if not await _authorize(websocket, token):
+        return
+    resources: Resources = websocket.app.state.resources
+    if not await resources.events.session_exists(session_id):
+        await websocket.close(code=4404, reason=f"There is no session {session_id}.")
+        return
+    await _serve(websocket, session_id, after_seq)
+
+
+@router.websocket("/v1/events")
+async def all_events(
+    websocket: WebSocket,
+    after_id: Annotated[int | None, Query(ge=0)] = None,
+    token: str | None = None,
+) -> None:
+    """Live events of all sessions; with `after_id` (an extension) first those with a larger global id."""
+    if not await _authorize(websocket, token):
+        return
+    await _serve(websocket, None, after_id)

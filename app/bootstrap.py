@@ -1,0 +1,228 @@
+"""Opening and closing what the service runs on (SQL, Chroma, the embedder, the LLM client, events, the queue)
+and building the agent and the services over them: used by the app factory and by `sevln worker`."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import gc
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy.ext.asyncio import AsyncEngine
+
+from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+from app.core.agent import NavigationAgent
+from app.core.builtin_policy import BuiltinPolicy
+from app.core.corrector import ExperienceCorrector
+from app.core.landmarks import LandmarkMatcher
+from app.core.policy import Policy
+from app.core.ports import ChatModel, Embedder
+from app.core.retrieval import ExperienceRetriever
+from app.core.scene import SceneDescriber
+from app.db.engine import Database, create_engine
+from app.db.migrate import upgrade_head
+from app.observability import ServiceMetrics
+from app.services.environments.graphs import EnvironmentGraphs
+from app.services.environments.service import EnvironmentService
+from app.services.events.bus import EventBus
+from app.services.events.service import EventFanout, EventService
+from app.services.experiences.service import ExperienceService
+from app.services.jobs.queue import JobQueue
+from app.services.jobs.service import JobService
+from app.services.sessions.service import SessionService
+from app.settings import Settings
+from app.workers.queue import LocalJobQueue
+
+log = logging.getLogger(__name__)
+WORKER_GRACE_S = 30.0
+
+
+@dataclass
+class Resources:
+    """Everything created at startup and closed at shutdown."""
+
+    settings: Settings
+    engine: AsyncEngine
+    db: Database
+    embedder: Embedder
+    chroma: Any
+    index: ChromaExperienceIndex
+    retriever: ExperienceRetriever
+    agent: NavigationAgent
+    llm: ChatModel | None
+    bus: EventBus
+    events: EventService
+    metrics: ServiceMetrics
+    sessions: SessionService
+    experiences: ExperienceService
+    environments: EnvironmentService
+    jobs: JobService
+    worker_wakeup: asyncio.Event = field(default_factory=asyncio.Event)
+    worker_stop: asyncio.Event = field(default_factory=asyncio.Event)
+    worker_task: asyncio.Task[None] | None = None
+    queue: JobQueue | None = None
+    graphs: EnvironmentGraphs = field(default_factory=EnvironmentGraphs)
+    fanout: Any = None
+    owns_embedder: bool = False
+
+
+def build_llm(settings: Settings) -> ChatModel | None:
+    """The OpenAI-compatible client when SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL are set."""
+    if not settings.llm_configured:
+        return None
+    from app.adapters.openai_chat import OpenAIChatModel
+
+    return OpenAIChatModel(
+        str(settings.llm_base_url),
+        str(settings.llm_model),
+        api_key=settings.llm_api_key,
+        timeout=settings.llm_timeout_s,
+        supports_vision=settings.llm_vision,
+    )
+
+
+def build_agent(retriever: ExperienceRetriever, embedder: Embedder, llm: ChatModel | None) -> NavigationAgent:
+    """The episode loop with the built-in policy, and the LLM decider when an LLM is configured."""
+    policies: dict[str, Policy] = {"builtin": BuiltinPolicy(embedder)}
+    if llm is not None:
+        from app.core.decider import MultiStepDecider
+        from app.core.prompting import PromptGenerator
+
+        policies["llm"] = MultiStepDecider(llm, PromptGenerator())
+    return NavigationAgent(
+        retriever=retriever,
+        policies=policies,
+        landmarks=LandmarkMatcher(),
+        corrector=ExperienceCorrector(llm),
+        describer=SceneDescriber(llm),
+    )
+
+
+async def open_resources(
+    settings: Settings,
+    metrics: ServiceMetrics,
+    *,
+    embedder: Embedder | None = None,
+    llm: ChatModel | None = None,
+) -> Resources:
+    """Create and connect everything the service needs (migrating SQL to head first)."""
+    engine = create_engine(settings.sql_url)
+    await upgrade_head(engine)
+    db = Database(engine)
+    owns_embedder = embedder is None
+    if embedder is None:
+        from app.adapters.embedder import open_embedder
+
+        embedder = await asyncio.to_thread(
+            open_embedder, settings.embedding_model_path, settings.embedder_workers
+        )
+    await asyncio.to_thread(embedder.embed, ["warm up the embedding model"])
+    chroma = await asyncio.to_thread(make_client, path=settings.chroma_dir, url=settings.chroma_url)
+    index = await asyncio.to_thread(
+        ChromaExperienceIndex, chroma, model_name=embedder.model_name, dimension=embedder.dimension
+    )
+    llm = llm if llm is not None else build_llm(settings)
+    retriever = ExperienceRetriever(embedder, index)
+    agent = build_agent(retriever, embedder, llm)
+    bus = EventBus(settings.ws_queue_size)
+    events = EventService(bus, metrics, db)
+    fanout = await open_fanout(settings, bus, events)
+    events.fanout = fanout
+    wakeup = asyncio.Event()
+    queue = await open_queue(settings, wakeup)
+    graphs = EnvironmentGraphs()
+    return Resources(
+        settings=settings,
+        engine=engine,
+        db=db,
+        embedder=embedder,
+        chroma=chroma,
+        index=index,
+        retriever=retriever,
+        agent=agent,
+        llm=llm,
+        bus=bus,
+        events=events,
+        metrics=metrics,
+        sessions=SessionService(
+            db=db,
+            agent=agent,
+            events=events,
+            metrics=metrics,
+            settings=settings,
+            wakeup=wakeup,
+            queue=queue,
+            graphs=graphs,
+        ),
+        experiences=ExperienceService(db=db, retriever=retriever, index=index, agent=agent),
+        environments=EnvironmentService(db=db),
+        jobs=JobService(db=db, bus=bus),
+        worker_wakeup=wakeup,
+        queue=queue,
+        graphs=graphs,
+        fanout=fanout,
+        owns_embedder=owns_embedder,
+    )
+
+
+async def open_fanout(settings: Settings, bus: EventBus, events: EventService) -> EventFanout | None:
+    """Redis pub/sub between processes when SEVLN_EVENTS_URL is set (else events stay on this process)."""
+    if not settings.events_url:
+        return None
+    from app.adapters.redis_events import RedisEventFanout
+
+    def deliver(messages: list[dict[str, Any]]) -> None:
+        before = bus.dropped
+        bus.publish(messages)
+        events.count_dropped(bus.dropped - before)
+
+    fanout = RedisEventFanout(settings.events_url, deliver)
+    await fanout.start()
+    return fanout
+
+
+async def open_queue(settings: Settings, wakeup: asyncio.Event) -> JobQueue:
+    """arq on Redis when SEVLN_QUEUE_URL is set, else the embedded worker's wake-up."""
+    if settings.queue_url:
+        from app.workers.queue import ArqJobQueue
+
+        return await ArqJobQueue.connect(settings.queue_url)
+    return LocalJobQueue(wakeup)
+
+
+def freeze_startup_objects() -> None:
+    """Everything loaded at startup (~570k objects in the service) lives as long as the process: keep it out
+    of the cyclic collector's full passes, which would otherwise walk all of it every time."""
+    gc.collect()
+    gc.freeze()
+
+
+async def close_resources(resources: Resources, *, owns_llm: bool) -> None:
+    """Stop the embedded worker (cooperatively, then by cancelling), then close everything opened."""
+    task = resources.worker_task
+    if task is not None:
+        resources.worker_stop.set()
+        try:
+            await asyncio.wait_for(asyncio.shield(task), timeout=WORKER_GRACE_S)
+        except TimeoutError:
+            log.warning("the reflection worker did not stop in %.0f s; cancelling it", WORKER_GRACE_S)
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+    if resources.fanout is not None:
+        with contextlib.suppress(Exception):
+            await resources.fanout.close()
+    resources.bus.close()
+    if resources.queue is not None:
+        with contextlib.suppress(Exception):
+            await resources.queue.close()
+    if owns_llm and resources.llm is not None:
+        aclose = getattr(resources.llm, "aclose", None)
+        if aclose is not None:
+            await aclose()
+    await resources.engine.dispose()
+    close = getattr(resources.embedder, "close", None)
+    if resources.owns_embedder and close is not None:
+        await asyncio.to_thread(close)

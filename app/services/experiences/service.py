@@ -1,0 +1,359 @@
+"""Experience curation: SQL is the system of record (with history); the Chroma index follows every change."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import uuid
+from collections.abc import AsyncIterator, Sequence
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+from sqlalchemy import delete as sql_delete
+from sqlalchemy import select
+from sqlalchemy.ext.asyncio import AsyncSession
+
+from app.core.agent import NavigationAgent
+from app.core.experience import Experience
+from app.core.ports import ExperienceIndex
+from app.core.retrieval import ExperienceRetriever
+from app.db.engine import Database
+from app.db.models import ExperienceHistoryRow, ExperienceRow, utcnow
+from app.services.errors import Conflict, Invalid, NotFound, Unavailable, VersionMismatch, validation_sentence
+from app.services.experiences import repository as repo
+from app.services.experiences.schemas import (
+    ExperienceCreate,
+    ExperiencePatch,
+    HistoryEntry,
+    ImportResult,
+    SearchHit,
+    SearchIn,
+)
+from app.services.paging import BadCursor, Page, encode_cursor
+from app.services.principal import Principal
+
+EXPORT_BATCH = 500
+
+
+def to_experience(row: ExperienceRow) -> Experience:
+    return Experience.model_validate(row.body)
+
+
+def _dump(exp: Experience) -> dict[str, Any]:
+    return exp.model_dump(mode="json")
+
+
+def _apply(row: ExperienceRow, exp: Experience) -> None:
+    row.status = exp.status
+    row.version = exp.version
+    row.instruction = exp.instruction
+    row.landmark_tags = repo.landmark_tags(exp.landmarks)
+    row.environment_id = exp.environment_id
+    row.source_session_id = exp.source_session_id
+    row.body = _dump(exp)
+    row.created_at = exp.created_at
+    row.updated_at = exp.updated_at
+
+
+def new_row(exp: Experience) -> ExperienceRow:
+    row = ExperienceRow(id=exp.id)
+    _apply(row, exp)
+    return row
+
+
+class ExperienceService:
+    """Create, edit, retire, search, export and import experiences; every change leaves a history row."""
+
+    def __init__(
+        self,
+        *,
+        db: Database,
+        retriever: ExperienceRetriever,
+        index: ExperienceIndex,
+        agent: NavigationAgent,
+    ) -> None:
+        self.db = db
+        self.retriever = retriever
+        self.index = index
+        self.agent = agent
+
+    # -- index ------------------------------------------------------------------------------------------
+    async def embed(self, experiences: Sequence[Experience]) -> np.ndarray:
+        """Key vectors of experiences, computed off the loop (do it before taking the write lock)."""
+        return await asyncio.to_thread(self.retriever.vectors, list(experiences))
+
+    async def index_upsert(
+        self, experiences: Sequence[Experience], vectors: np.ndarray | None = None
+    ) -> None:
+        """Upsert into the vector index, embedding first unless `vectors` are given (blocking work off the loop)."""
+        if not experiences:
+            return
+        exps = list(experiences)
+        try:
+            vecs = vectors if vectors is not None else await self.embed(exps)
+            await asyncio.to_thread(self.index.upsert, exps, vecs)
+        except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
+            raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
+
+    async def index_delete(self, ids: Sequence[str]) -> None:
+        try:
+            await asyncio.to_thread(self.index.delete, list(ids))
+        except Exception as exc:  # noqa: BLE001
+            raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
+
+    # -- writes inside a caller's transaction -------------------------------------------------------------
+    async def insert(
+        self, db: AsyncSession, exp: Experience, *, actor: str, action: str = "created", flush: bool = True
+    ) -> ExperienceRow:
+        """Add a new experience row and its history entry (no index write, no commit)."""
+        row = new_row(exp)
+        db.add(row)
+        db.add(
+            ExperienceHistoryRow(
+                experience_id=exp.id,
+                version=exp.version,
+                action=action,
+                actor=actor,
+                at=utcnow(),
+                changes={"fields": sorted(_dump(exp))},
+                snapshot=_dump(exp),
+            )
+        )
+        if flush:
+            await db.flush()
+        return row
+
+    async def insert_if_absent(self, db: AsyncSession, exp: Experience, *, actor: str) -> bool:
+        """Idempotent store of a reflection result: True when the experience was new."""
+        if await repo.get(db, exp.id) is not None:
+            return False
+        await self.insert(db, exp, actor=actor)
+        return True
+
+    # -- endpoints ----------------------------------------------------------------------------------------
+    async def create(self, body: ExperienceCreate, principal: Principal) -> Experience:
+        now = utcnow()
+        data = body.model_dump(exclude={"id"})
+        exp = Experience(
+            id=body.id or f"exp_{uuid.uuid4().hex[:24]}", version=1, created_at=now, updated_at=now, **data
+        )
+        vectors = await self.embed([exp])
+        async with self.db.begin() as db:
+            if await repo.get(db, exp.id) is not None:
+                raise Conflict(f"An experience with id {exp.id} already exists.")
+            await self.insert(db, exp, actor=principal.actor)
+            await self.index_upsert([exp], vectors)
+        return exp
+
+    async def get(self, experience_id: str) -> Experience:
+        async with self.db() as db:
+            row = await repo.get(db, experience_id)
+        if row is None:
+            raise NotFound(f"There is no experience {experience_id}.")
+        return to_experience(row)
+
+    async def page(self, *, limit: int, cursor: str | None, **filters: str | None) -> Page[Experience]:
+        try:
+            async with self.db() as db:
+                rows = await repo.page(db, limit=limit + 1, cursor=cursor, **filters)
+        except BadCursor as exc:
+            raise Invalid("The cursor is not one this server issued.") from exc
+        more = len(rows) > limit
+        rows = rows[:limit]
+        nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
+        return Page[Experience](items=[to_experience(r) for r in rows], next_cursor=nxt)
+
+    async def patch(self, experience_id: str, body: ExperiencePatch, principal: Principal) -> Experience:
+        async with self.db.begin() as db:
+            row = await repo.get(db, experience_id, for_update=True)
+            if row is None:
+                raise NotFound(f"There is no experience {experience_id}.")
+            if body.version is not None and body.version != row.version:
+                raise VersionMismatch(
+                    f"Experience {experience_id} is at version {row.version}, not {body.version}; "
+                    "reload it and try again."
+                )
+            current = to_experience(row)
+            before = _dump(current)
+            updates = {k: getattr(body, k) for k in body.model_fields_set if k != "version"}
+            candidate = current.model_copy(update=updates)
+            after = _dump(Experience.model_validate(_dump(candidate)))
+            changes = {k: {"from": before[k], "to": after[k]} for k in updates if before[k] != after[k]}
+            if not changes:
+                return current
+            updated = Experience.model_validate(
+                {**after, "version": current.version + 1, "updated_at": utcnow().isoformat()}
+            )
+            _apply(row, updated)
+            action = "status" if set(changes) == {"status"} else "updated"
+            db.add(
+                ExperienceHistoryRow(
+                    experience_id=experience_id,
+                    version=updated.version,
+                    action=action,
+                    actor=principal.actor,
+                    at=updated.updated_at,
+                    changes=changes,
+                    snapshot=_dump(updated),
+                )
+            )
+            await self.index_upsert([updated])
+        return updated
+
+    async def delete(self, experience_id: str, principal: Principal) -> None:
+        async with self.db.begin() as db:
+            row = await repo.get(db, experience_id, for_update=True)
+            if row is None:
+                raise NotFound(f"There is no experience {experience_id}.")
+            snapshot = dict(row.body)
+            db.add(
+                ExperienceHistoryRow(
+                    experience_id=experience_id,
+                    version=row.version,
+                    action="deleted",
+                    actor=principal.actor,
+                    at=utcnow(),
+                    changes={},
+                    snapshot=snapshot,
+                )
+            )
+            await db.execute(sql_delete(ExperienceRow).where(ExperienceRow.id == experience_id))
+            await self.index_delete([experience_id])
+
+    async def history(self, experience_id: str) -> list[HistoryEntry]:
+        async with self.db() as db:
+            rows = await repo.history(db, experience_id)
+        if not rows:
+            raise NotFound(f"There is no experience {experience_id} and no history of one.")
+        return [
+            HistoryEntry(
+                id=r.id,
+                experience_id=r.experience_id,
+                version=r.version,
+                action=r.action,  # type: ignore[arg-type]
+                actor=r.actor,
+                at=r.at,
+                changes=r.changes,
+                snapshot=r.snapshot,
+            )
+            for r in rows
+        ]
+
+    async def search(self, body: SearchIn) -> list[SearchHit]:
+        landmarks = body.landmarks if body.landmarks else await self.agent.extract_landmarks(body.query)
+
+        def run() -> list[tuple[Experience, float]]:
+            return self.index.query(self.retriever.query_vector(landmarks, body.query), body.k)
+
+        try:
+            hits = await asyncio.to_thread(run)
+        except Exception as exc:  # noqa: BLE001
+            raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
+        if not hits:
+            return []
+        async with self.db() as db:
+            rows = (
+                (await db.execute(select(ExperienceRow).where(ExperienceRow.id.in_([e.id for e, _ in hits]))))
+                .scalars()
+                .all()
+            )
+        current = {r.id: to_experience(r) for r in rows}
+        return [
+            SearchHit(experience=current[e.id], similarity=sim)
+            for e, sim in hits
+            if e.id in current and current[e.id].status == "active"
+        ]
+
+    async def export(self, **filters: str | None) -> AsyncIterator[bytes]:
+        """JSON Lines of every matching experience, oldest first, read in batches."""
+        cursor: str | None = None
+        while True:
+            async with self.db() as db:
+                rows = await repo.page(db, limit=EXPORT_BATCH, cursor=cursor, **filters)
+            if not rows:
+                return
+            yield "".join(json.dumps(r.body, ensure_ascii=False) + "\n" for r in rows).encode()
+            if len(rows) < EXPORT_BATCH:
+                return
+            cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
+
+    async def import_lines(self, data: bytes, principal: Principal) -> ImportResult:
+        """Create unknown ids, update those whose incoming version is newer, skip the rest."""
+        incoming = _parse_lines(data)
+        created = updated = skipped = 0
+        touched: list[Experience] = []
+        vectors = (
+            dict(zip([e.id for e in incoming], await self.embed(incoming), strict=True)) if incoming else {}
+        )
+        async with self.db.begin() as db:
+            existing = await repo.get_many(db, [e.id for e in incoming])
+            for exp in incoming:
+                row = existing.get(exp.id)
+                if row is None:
+                    await self.insert(db, exp, actor=principal.actor, action="imported", flush=False)
+                    created += 1
+                elif exp.version > row.version:
+                    before = dict(row.body)
+                    _apply(row, exp)
+                    after = _dump(exp)
+                    db.add(
+                        ExperienceHistoryRow(
+                            experience_id=exp.id,
+                            version=exp.version,
+                            action="imported",
+                            actor=principal.actor,
+                            at=utcnow(),
+                            changes={
+                                k: {"from": before.get(k), "to": after[k]}
+                                for k in after
+                                if before.get(k) != after[k]
+                            },
+                            snapshot=after,
+                        )
+                    )
+                    updated += 1
+                else:
+                    skipped += 1
+                    continue
+                touched.append(exp)
+            if touched:
+                await self.index_upsert(touched, np.stack([vectors[e.id] for e in touched]))
+        return ImportResult(created=created, updated=updated, skipped=skipped)
+
+    async def reindex(self, *, batch: int = 256) -> int:
+        """Rebuild the vector index from SQL (every status; the index filters on `active`)."""
+        clear = getattr(self.index, "clear", None)
+        if clear is not None:
+            await asyncio.to_thread(clear)
+        total = 0
+        cursor: str | None = None
+        while True:
+            async with self.db() as db:
+                rows = await repo.page(db, limit=batch, cursor=cursor)
+            if not rows:
+                return total
+            await self.index_upsert([to_experience(r) for r in rows])
+            total += len(rows)
+            cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
+
+
+def _parse_lines(data: bytes) -> list[Experience]:
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise Invalid("The import body is not UTF-8 text.") from exc
+    out: list[Experience] = []
+    seen: set[str] = set()
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            exp = Experience.model_validate_json(line)
+        except ValidationError as exc:
+            raise Invalid(f"Line {number}: {validation_sentence(list(exc.errors()))}") from exc
+        if exp.id in seen:
+            raise Invalid(f"Line {number}: experience {exp.id} appears twice in the file.")
+        seen.add(exp.id)
+        out.append(exp)
+    return out

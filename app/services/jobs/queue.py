@@ -1,0 +1,56 @@
+"""The ports through which a committed reflection job reaches whoever runs it (implemented in app/workers)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Protocol
+
+from app.core.episode import EpisodeState, Feedback
+from app.core.navgraph import NavigationGraph
+from app.db.models import JobRow
+
+ReflectionHandover = dict[str, Any]
+"""agent.reflect's arguments for a finished episode, handed to an in-process worker with its job."""
+
+
+class JobQueue(Protocol):
+    """Hands a committed job id to whoever runs jobs (the embedded worker's wake-up, or arq on Redis)."""
+
+    async def submit(self, job_id: str) -> None: ...
+
+    async def close(self) -> None: ...
+
+
+class JobHandoff(Protocol):
+    """An idle in-process worker that takes a new job straight from the transaction creating it: `reserve`,
+    then `lease_new` inside the transaction, then `hand_over` after it (None when it failed)."""
+
+    def reserve(self) -> bool: ...
+
+    def lease_new(self, job: JobRow, now: datetime) -> None: ...
+
+    def hand_over(self, job: JobRow | None, inputs: ReflectionHandover | None = None) -> None: ...
+
+
+def reflection_handover(
+    *,
+    state: EpisodeState,
+    session_id: str,
+    environment_id: str | None,
+    graph: NavigationGraph | None,
+    reference_path: list[str] | None,
+    metrics: dict[str, Any] | None,
+    feedback: Feedback | None,
+) -> ReflectionHandover:
+    """agent.reflect's arguments for a finished episode."""
+    if graph is not None and reference_path and any(vp not in graph for vp in reference_path):
+        graph = None  # the environment was replaced since finish; fall back to the stored metrics
+    return {
+        "state": state,
+        "session_id": session_id,
+        "environment_id": environment_id,
+        "graph": graph,
+        "reference_path": reference_path,
+        "metrics": metrics,
+        "feedback": feedback,
+    }

@@ -1,0 +1,156 @@
+"""Request and response bodies of sessions, steps, finish and the map (contract v1)."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from app.core.decision import Action
+from app.core.episode import AgentConfig, Feedback
+from app.core.observation import MAX_TEXT, Observation
+
+IdStr = Field(default=None, min_length=1, max_length=200)
+
+
+class MoveAction(BaseModel):
+    type: Literal["move"]
+    viewpoint_id: str
+
+
+class StopAction(BaseModel):
+    type: Literal["stop"]
+
+
+WireAction = Annotated[MoveAction | StopAction, Field(discriminator="type")]
+
+
+def wire_action(action: Action) -> MoveAction | StopAction:
+    """The contract's action object for a core action."""
+    if action.type == "stop":
+        return StopAction(type="stop")
+    return MoveAction(type="move", viewpoint_id=str(action.viewpoint_id))
+
+
+class SessionCreate(BaseModel):
+    """POST /v1/sessions."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    instruction: str = Field(max_length=MAX_TEXT)
+    environment_id: str | None = IdStr
+    external_id: str | None = IdStr
+    config: AgentConfig = Field(default_factory=AgentConfig)
+    metadata: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("instruction")
+    @classmethod
+    def _not_empty(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("the instruction must not be empty")
+        return value
+
+
+class RetrievedRef(BaseModel):
+    id: str
+    landmarks: list[str]
+    similarity: float
+
+
+class SessionOut(BaseModel):
+    """A session as the contract shows it, plus a few extension fields."""
+
+    id: str
+    status: Literal["active", "stopped", "finished"]
+    instruction: str
+    landmarks: list[str]
+    experiences: list[RetrievedRef]
+    config: AgentConfig
+    created_at: datetime
+    environment_id: str | None = None
+    external_id: str | None = None
+    metadata: dict[str, Any] = Field(default_factory=dict)
+    step_count: int = 0
+    retrieval_note: str | None = None
+    metrics: dict[str, float] | None = None
+    updated_at: datetime | None = None
+    finished_at: datetime | None = None
+
+
+class StepIn(BaseModel):
+    """POST /v1/sessions/{id}/steps."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    step_index: int = Field(ge=0, le=10_000)
+    observation: Observation
+
+
+class ServerTiming(BaseModel):
+    total_ms: float
+    llm_ms: float
+    retrieval_ms: float
+    policy_ms: float = 0.0
+
+
+class StepOut(BaseModel):
+    step_index: int
+    thinking: str
+    planning: str
+    action: WireAction
+    done: bool
+    server_timing: ServerTiming
+    fallback: bool = False
+
+
+class FinishIn(BaseModel):
+    """POST /v1/sessions/{id}/finish: any of the three may be given."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    reference_path: list[str] | None = Field(default=None, min_length=1, max_length=500)
+    metrics: dict[str, float] | None = None
+    feedback: Feedback | None = None
+
+    @field_validator("metrics")
+    @classmethod
+    def _finite(cls, value: dict[str, float] | None) -> dict[str, float] | None:
+        if value is not None and not all(math.isfinite(v) for v in value.values()):
+            raise ValueError("metric values must be finite numbers")
+        return value
+
+
+class JobRef(BaseModel):
+    id: str
+    status: str
+
+
+class FinishOut(BaseModel):
+    session_id: str
+    status: Literal["finished"]
+    metrics: dict[str, float] | None
+    reflection_job: JobRef | None
+
+
+class MapNode(BaseModel):
+    id: str
+    visited: bool
+    description: str | None
+    position: list[float] | None
+
+
+class MapDecision(BaseModel):
+    step_index: int
+    viewpoint_id: str
+    thinking: str
+    planning: str
+    action: WireAction
+
+
+class MapOut(BaseModel):
+    nodes: list[MapNode]
+    edges: list[tuple[str, str]]
+    trajectory: list[str]
+    decisions: list[MapDecision]

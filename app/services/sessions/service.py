@@ -1,0 +1,531 @@
+"""Sessions: start an episode, decide steps (idempotent, one at a time per session), finish and queue reflection."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import uuid
+import weakref
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.ext.asyncio import AsyncSession
+
+from app.core.agent import EpisodeStopped, InvalidDecision, NavigationAgent, StepResult
+from app.core.episode import EpisodeState
+from app.core.navgraph import NavigationGraph
+from app.core.observation import Observation
+from app.core.topological_map import VerbalTopologicalMap
+from app.db.engine import Database
+from app.db.models import JobRow, SessionRow, StepRow, utcnow
+from app.observability import ServiceMetrics
+from app.services.environments.graphs import EnvironmentGraphs
+from app.services.errors import (
+    AlreadyFinished,
+    Invalid,
+    NotFound,
+    PolicyUnavailable,
+    SessionNotActive,
+    StepOutOfOrder,
+    sentence,
+)
+from app.services.events import repository as events_repo
+from app.services.events.service import EventService, Outbox
+from app.services.jobs.queue import JobHandoff, JobQueue, reflection_handover
+from app.services.paging import BadCursor, Page, encode_cursor
+from app.services.principal import Principal
+from app.services.sessions import repository as repo
+from app.services.sessions.schemas import (
+    FinishIn,
+    FinishOut,
+    JobRef,
+    MapOut,
+    RetrievedRef,
+    ServerTiming,
+    SessionCreate,
+    SessionOut,
+    StepIn,
+    StepOut,
+    wire_action,
+)
+from app.services.sessions.state_cache import StateCache
+from app.settings import Settings
+
+log = logging.getLogger(__name__)
+# A queue that does not take a job id this fast is treated as down: finish answers anyway (the job row is
+# committed) and the worker's sweep enqueues the job when the queue is back.
+QUEUE_SUBMIT_TIMEOUT_S = 2.0
+STATE_CACHE_SIZE = 512  # sessions whose latest state stays in memory (~40 kB each on R2R)
+
+
+def new_id(prefix: str) -> str:
+    return f"{prefix}_{uuid.uuid4().hex[:20]}"
+
+
+def session_out(row: SessionRow) -> SessionOut:
+    return SessionOut(
+        id=row.id,
+        status=row.status,  # type: ignore[arg-type]
+        instruction=row.instruction,
+        landmarks=list(row.landmarks),
+        experiences=[RetrievedRef.model_validate(r) for r in row.retrieved],
+        config=row.config,  # type: ignore[arg-type]
+        created_at=row.created_at,
+        environment_id=row.environment_id,
+        external_id=row.external_id,
+        metadata=row.meta,
+        step_count=row.step_count,
+        retrieval_note=row.retrieval_note,
+        metrics=row.metrics,
+        updated_at=row.updated_at,
+        finished_at=row.finished_at,
+    )
+
+
+class SessionService:
+    """The robot-facing episode lifecycle. Each call owns its short transactions; no transaction spans the
+    policy/LLM call, and a per-session lock keeps steps of one session strictly one at a time."""
+
+    def __init__(
+        self,
+        *,
+        db: Database,
+        agent: NavigationAgent,
+        events: EventService,
+        metrics: ServiceMetrics,
+        settings: Settings,
+        wakeup: asyncio.Event,
+        queue: JobQueue | None = None,
+        graphs: EnvironmentGraphs | None = None,
+        handoff: JobHandoff | None = None,
+    ) -> None:
+        self.db = db
+        self.graphs = graphs or EnvironmentGraphs()
+        self.agent = agent
+        self.events = events
+        self.metrics = metrics
+        self.settings = settings
+        self.wakeup = wakeup
+        self.queue = queue
+        self.handoff = handoff
+        self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
+        self._states = StateCache(STATE_CACHE_SIZE)
+
+    def _lock(self, session_id: str) -> asyncio.Lock:
+        lock = self._locks.get(session_id)
+        if lock is None:
+            lock = asyncio.Lock()
+            self._locks[session_id] = lock
+        return lock
+
+    async def _load(
+        self, db: AsyncSession, session_id: str, *, for_update: bool = False, with_state: bool = True
+    ) -> SessionRow:
+        row = await repo.get(db, session_id, for_update=for_update, with_state=with_state)
+        if row is None:
+            raise NotFound(f"There is no session {session_id}.")
+        return row
+
+    # -- create / read -----------------------------------------------------------------------------------
+    async def create(self, body: SessionCreate, principal: Principal) -> SessionOut:
+        if body.config.policy not in self.agent.policies:
+            raise PolicyUnavailable(
+                f"The '{body.config.policy}' policy is not available: no LLM is configured on this server "
+                "(set SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL)."
+            )
+        try:
+            state = await self.agent.start(body.instruction, body.config)
+        except ValueError as exc:
+            raise Invalid(sentence(str(exc))) from exc
+        retrieved = [
+            {"id": r.experience.id, "landmarks": list(r.experience.landmarks), "similarity": r.similarity}
+            for r in state.experiences
+        ]
+        now = utcnow()
+        row = SessionRow(
+            id=new_id("ses"),
+            status="active",
+            instruction=body.instruction,
+            environment_id=body.environment_id,
+            external_id=body.external_id,
+            config=body.config.model_dump(mode="json"),
+            meta=body.metadata,
+            landmarks=list(state.landmarks),
+            retrieved=retrieved,
+            retrieval_note=state.retrieval_note,
+            state=state.model_dump(mode="json"),
+            step_count=0,
+            last_seq=0,
+            created_by=principal.actor,
+            created_at=now,
+            updated_at=now,
+        )
+        outbox = Outbox()
+        async with self.db.begin() as db:
+            db.add(row)
+            await db.flush()
+            await self.events.emit(
+                db,
+                outbox,
+                row,
+                "session.created",
+                {
+                    "instruction": row.instruction,
+                    "landmarks": row.landmarks,
+                    "experiences": retrieved,
+                    "config": row.config,
+                    "environment_id": row.environment_id,
+                    "external_id": row.external_id,
+                },
+            )
+        self.events.publish(outbox)
+        self.metrics.sessions.inc()
+        return session_out(row)
+
+    async def get(self, session_id: str) -> SessionOut:
+        async with self.db() as db:
+            return session_out(await self._load(db, session_id))
+
+    async def page(
+        self, *, status: str | None, environment_id: str | None, limit: int, cursor: str | None
+    ) -> Page[SessionOut]:
+        try:
+            async with self.db() as db:
+                rows = await repo.page(
+                    db, status=status, environment_id=environment_id, limit=limit + 1, cursor=cursor
+                )
+        except BadCursor as exc:
+            raise Invalid("The cursor is not one this server issued.") from exc
+        more = len(rows) > limit
+        rows = rows[:limit]
+        nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
+        return Page[SessionOut](items=[session_out(r) for r in rows], next_cursor=nxt)
+
+    async def map(self, session_id: str) -> MapOut:
+        async with self.db() as db:
+            row = await self._load(db, session_id)
+        state = row.state
+        return MapOut.model_validate(VerbalTopologicalMap.from_json(state.get("map") or {}).to_wire())
+
+    # -- steps --------------------------------------------------------------------------------------------
+    def _check_observation(self, obs: Observation) -> None:
+        limit = self.settings.max_image_chars
+        images = [("views", i, v.image) for i, v in enumerate(obs.views)]
+        images += [("candidates", i, c.image) for i, c in enumerate(obs.candidates)]
+        for where, i, image in images:
+            if image is not None and len(image) > limit:
+                raise Invalid(
+                    f"observation.{where}.{i}.image is {len(image)} characters; the limit is {limit}."
+                )
+        seen: set[str] = set()
+        for cand in obs.candidates:
+            if cand.viewpoint_id in seen:
+                raise Invalid(f"Candidate {cand.viewpoint_id} is listed twice in the observation.")
+            if cand.viewpoint_id == obs.viewpoint_id:
+                raise Invalid(f"Candidate {cand.viewpoint_id} is the viewpoint the robot stands on.")
+            seen.add(cand.viewpoint_id)
+
+    async def step(self, session_id: str, body: StepIn) -> StepOut:
+        started = time.perf_counter()
+        async with self._lock(session_id):
+            found: EpisodeState | StepOut | None = self._states.get(session_id, body.step_index)
+            if found is None:
+                found = await self._state_for_step(session_id, body)
+            if isinstance(found, StepOut):
+                return found
+            state = found
+            self._check_observation(body.observation)
+            try:
+                result = await self.agent.step(state, body.observation, body.step_index)
+            except InvalidDecision as exc:
+                raise Invalid(sentence(str(exc))) from exc
+            except EpisodeStopped as exc:
+                raise SessionNotActive(
+                    f"Session {session_id} has stopped; it accepts no more steps."
+                ) from exc
+            return await self._store_step(session_id, body, result, started)
+
+    async def _state_for_step(self, session_id: str, body: StepIn) -> EpisodeState | StepOut:
+        """The state to decide `body` from, read from SQL; or the stored answer when the step is a replay."""
+        async with self.db() as db:
+            row = await self._load(db, session_id)
+            if row.step_count > 0 and body.step_index == row.step_count - 1:
+                stored = await repo.get_step(db, session_id, body.step_index)
+                if stored is not None:
+                    return StepOut.model_validate(stored.response)
+            if body.step_index != row.step_count:
+                raise StepOutOfOrder(
+                    f"step_index {body.step_index} is out of order: {row.step_count} steps are decided, "
+                    f"so the next step_index is {row.step_count}."
+                )
+            if row.status != "active":
+                raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
+            return EpisodeState.model_validate(row.state)
+
+    async def _store_step(self, session_id: str, body: StepIn, result: StepResult, started: float) -> StepOut:
+        """Write the decided step (one transaction), publish its events, and answer it; a step stored first
+        by another request is answered from SQL instead."""
+        response = step_response(body.step_index, result)
+        outbox = Outbox()
+        try:
+            await self._write_step(session_id, body, result, response, outbox, started)
+        except (_Raced, IntegrityError):
+            # Another process stored this step first: return what it stored (same index) or refuse.
+            self._states.drop(session_id)
+            return await self._stored_step(session_id, body.step_index)
+        self.events.publish(outbox)
+        self._states.put(session_id, body.step_index + 1, result.state)  # a stopped one is kept for finish
+        self.metrics.steps.labels(result.state.config.policy).inc()
+        overhead = max(0.0, response.server_timing.total_ms - result.timing.total_ms) / 1000.0
+        self.metrics.step_overhead.observe(overhead)
+        return response
+
+    async def _write_step(
+        self,
+        session_id: str,
+        body: StepIn,
+        result: StepResult,
+        response: StepOut,
+        outbox: Outbox,
+        started: float,
+    ) -> None:
+        """One transaction: advance the session (checking step_count and status as the state was read), append
+        the step's events and the step row; raises _Raced when another request advanced it first."""
+        decision = result.decision
+        now = utcnow()
+        events = 2 if result.done else 1  # step.decided, and session.stopped when the episode ends
+        async with self.db.begin() as db:
+            last_seq = await repo.advance(
+                db,
+                session_id,
+                step_index=body.step_index,
+                state=result.state.model_dump(mode="json"),
+                now=now,
+                events=events,
+                stop=result.done,
+            )
+            if last_seq is None:
+                row = await self._load(db, session_id, with_state=False)
+                if row.status != "active":  # finished by another request since the state was read
+                    self._states.drop(session_id)
+                    raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
+                raise _Raced()
+            seq = events_repo.Reserved(session_id, last_seq - events)
+            await self.events.emit(db, outbox, seq, "step.decided", step_event(body.step_index, result))
+            if result.done:
+                reason = "stop" if decision.action.type == "stop" else "max_steps"
+                await self.events.emit(
+                    db, outbox, seq, "session.stopped", {"reason": reason, "steps": body.step_index + 1}
+                )
+            response.server_timing.total_ms = round((time.perf_counter() - started) * 1000.0, 3)
+            db.add(
+                StepRow(
+                    session_id=session_id,
+                    step_index=body.step_index,
+                    viewpoint_id=body.observation.viewpoint_id,
+                    observation=body.observation.model_dump(mode="json"),
+                    decision=decision.model_dump(mode="json"),
+                    response=response.model_dump(mode="json"),
+                    done=result.done,
+                    created_at=now,
+                )
+            )
+
+    async def _stored_step(self, session_id: str, step_index: int) -> StepOut:
+        """The answer another request stored for this step index, or StepOutOfOrder when there is none."""
+        async with self.db() as db:
+            stored = await repo.get_step(db, session_id, step_index)
+        if stored is None:
+            raise StepOutOfOrder(f"step_index {step_index} was overtaken by another request.") from None
+        return StepOut.model_validate(stored.response)
+
+    # -- finish -------------------------------------------------------------------------------------------
+    async def finish(self, session_id: str, body: FinishIn) -> FinishOut:
+        """Close the episode, score it when the environment is known, and queue (or hand over) reflection."""
+        async with self._lock(session_id):
+            cached = self._states.latest(session_id)
+            self._states.drop(session_id)
+            outbox = Outbox()
+            handoff: JobHandoff | None = None  # the idle in-process worker the job is leased to, if any
+            try:
+                # One transaction reads, scores and closes the episode (scoring is a fraction of a millisecond
+                # on a cached graph), so no step stored by another process in between can be missed.
+                async with self.db.begin() as db:
+                    closed = await self._close(db, outbox, session_id, body, cached)
+                    job = self._reflection_job(closed) if closed.state.config.reflection else None
+                    if job is not None:
+                        handoff = self._reserve_handoff(job, closed.now)
+                        db.add(job)
+                    await self._emit_finished(db, outbox, closed, job, handed=handoff is not None)
+            except BaseException:
+                if handoff is not None:
+                    handoff.hand_over(None)
+                raise
+            self.events.publish(outbox)
+        if job is not None:
+            await self._dispatch(job, handoff, closed, body)
+        return FinishOut(
+            session_id=session_id,
+            status="finished",
+            metrics=closed.metrics,
+            reflection_job=JobRef(id=job.id, status=job.status) if job else None,
+        )
+
+    async def _close(
+        self,
+        db: AsyncSession,
+        outbox: Outbox,
+        session_id: str,
+        body: FinishIn,
+        cached: tuple[int, EpisodeState] | None,
+    ) -> _Closed:
+        """Read the session under its lock, score it, and mark it finished (stopping it first if active)."""
+        row = await self._load(db, session_id, for_update=True, with_state=False)
+        if row.status == "finished":
+            raise AlreadyFinished(f"Session {session_id} is already finished.")
+        if cached is not None and cached[0] == row.step_count:
+            state = cached[1]
+        else:
+            await db.refresh(row, ["state"])
+            state = EpisodeState.model_validate(row.state)
+        graph = await self.graphs.get(db, row.environment_id) if row.environment_id else None
+        metrics = await self._score(row, state, graph, body)
+        now = utcnow()
+        if row.status == "active":
+            row.stopped_at = now
+            await self.events.emit(
+                db, outbox, row, "session.stopped", {"reason": "finished", "steps": row.step_count}
+            )
+        row.status = "finished"
+        row.finished_at = now
+        row.updated_at = now
+        row.metrics = metrics
+        row.reference_path = body.reference_path
+        row.feedback = body.feedback.model_dump(mode="json") if body.feedback else None
+        return _Closed(row=row, state=state, graph=graph, metrics=metrics, now=now)
+
+    async def _score(
+        self, row: SessionRow, state: EpisodeState, graph: NavigationGraph | None, body: FinishIn
+    ) -> dict[str, float] | None:
+        """Metrics computed here from the reference path on the registered graph, else those the robot sent."""
+        if not body.reference_path or graph is None:
+            return body.metrics
+        unknown = [vp for vp in body.reference_path if vp not in graph]
+        if unknown:
+            raise Invalid(
+                f"reference_path names viewpoints not in environment {row.environment_id}: "
+                f"{', '.join(unknown[:5])}."
+            )
+        if not state.steps:
+            return body.metrics
+        return await asyncio.to_thread(self.agent.evaluate, state, graph, body.reference_path)
+
+    def _reflection_job(self, closed: _Closed) -> JobRow:
+        return JobRow(
+            id=new_id("job"),
+            kind="reflection",
+            status="queued",
+            session_id=closed.row.id,
+            attempts=0,
+            max_attempts=self.settings.job_max_attempts,
+            created_at=closed.now,
+            updated_at=closed.now,
+        )
+
+    def _reserve_handoff(self, job: JobRow, now: datetime) -> JobHandoff | None:
+        """Lease the new job to the idle in-process worker, when there is one (inside the transaction)."""
+        if self.handoff is None or not self.handoff.reserve():
+            return None
+        self.handoff.lease_new(job, now)
+        return self.handoff
+
+    async def _emit_finished(
+        self, db: AsyncSession, outbox: Outbox, closed: _Closed, job: JobRow | None, *, handed: bool
+    ) -> None:
+        row = closed.row
+        data = {
+            "metrics": closed.metrics,
+            "reflection_job_id": job.id if job else None,
+            "feedback": row.feedback,
+        }
+        await self.events.emit(db, outbox, row, "session.finished", data)
+        if handed and job is not None:
+            await self.events.emit(
+                db, outbox, row, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
+            )
+
+    async def _dispatch(
+        self, job: JobRow, handoff: JobHandoff | None, closed: _Closed, body: FinishIn
+    ) -> None:
+        """After commit: hand the leased job to the in-process worker, or wake/enqueue whoever runs jobs."""
+        if handoff is not None:
+            handoff.hand_over(
+                job,
+                reflection_handover(
+                    state=closed.state,
+                    session_id=closed.row.id,
+                    environment_id=closed.row.environment_id,
+                    graph=closed.graph,
+                    reference_path=body.reference_path,
+                    metrics=closed.metrics,
+                    feedback=body.feedback,
+                ),
+            )
+            return
+        self.wakeup.set()
+        if self.queue is None:
+            return
+        try:
+            await asyncio.wait_for(self.queue.submit(job.id), timeout=QUEUE_SUBMIT_TIMEOUT_S)
+        except Exception:  # noqa: BLE001 - the job row is committed; the worker's sweep enqueues it
+            log.warning("could not enqueue job %s; the worker sweep will pick it up", job.id, exc_info=True)
+
+
+@dataclass
+class _Closed:
+    """A session closed by finish, with what scoring and reflection need."""
+
+    row: SessionRow
+    state: EpisodeState
+    graph: NavigationGraph | None
+    metrics: dict[str, float] | None
+    now: datetime
+
+
+def step_response(step_index: int, result: StepResult) -> StepOut:
+    """The contract's answer to a decided step (`total_ms` is filled in when the step is written)."""
+    decision = result.decision
+    return StepOut(
+        step_index=step_index,
+        thinking=decision.thinking,
+        planning=decision.planning,
+        action=wire_action(decision.action),
+        done=result.done,
+        server_timing=ServerTiming(
+            total_ms=0.0,
+            llm_ms=result.timing.llm_ms,
+            retrieval_ms=result.timing.retrieval_ms,
+            policy_ms=result.timing.total_ms,
+        ),
+        fallback=decision.fallback,
+    )
+
+
+def step_event(step_index: int, result: StepResult) -> dict[str, Any]:
+    """The data of a step.decided event."""
+    decision = result.decision
+    return {
+        "step_index": step_index,
+        "viewpoint_id": decision.viewpoint_id,
+        "thinking": decision.thinking,
+        "planning": decision.planning,
+        "action": decision.action.wire(),
+        "done": result.done,
+    }
+
+
+class _Raced(Exception):
+    """The step was stored by someone else between our read and our write."""
