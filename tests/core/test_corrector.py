@@ -1,8 +1,13 @@
+"""ExperienceCorrector without an LLM: ground-truth revision on a small graph, and feedback revision."""
+
+from __future__ import annotations
+
 from app.core.corrector import ExperienceCorrector
-from app.core.decision import Action, Decision
-from app.core.episode import CandidateRecord, EpisodeState, Feedback, StepRecord
-from app.core.experience import experience_id
+from app.core.decision import Action
+from app.core.episode import EpisodeState, Feedback
+from app.core.experience import Experience, experience_id
 from app.core.navgraph import NavigationGraph
+from tests import factories as make
 
 # a - b - c - d  (2 m apart on a line) and a side branch b - x
 GRAPH = NavigationGraph(
@@ -13,23 +18,22 @@ TEXT = {"a": "start hall", "b": "corridor", "c": "kitchen door", "d": "kitchen",
 
 
 def _state(moves: list[tuple[str, str | None]]) -> EpisodeState:
-    steps = []
-    for i, (here, target) in enumerate(moves):
-        cands = [
-            CandidateRecord(viewpoint_id=n, direction="front", text=TEXT[n]) for n in GRAPH.neighbours(here)
-        ]
-        action = Action.move(target) if target else Action.stop()
-        decision = Decision(step_index=i, viewpoint_id=here, thinking="t", planning="p", action=action)
-        steps.append(
-            StepRecord(
-                step_index=i, viewpoint_id=here, description=TEXT[here], candidates=cands, decision=decision
-            )
+    """An episode on GRAPH: at each `here` every neighbour was offered, then `target` was chosen (None: stop)."""
+    steps = [
+        make.step(
+            i,
+            here,
+            target,
+            description=TEXT[here],
+            candidates=[make.candidate_record(n, TEXT[n]) for n in GRAPH.neighbours(here)],
         )
-    return EpisodeState(instruction="Walk to the kitchen.", landmarks=["kitchen"], steps=steps)
+        for i, (here, target) in enumerate(moves)
+    ]
+    return make.episode_state("Walk to the kitchen.", landmarks=["kitchen"], steps=steps)
 
 
-def _fix(moves):
-    exp = ExperienceCorrector().from_ground_truth(
+def _fix(moves: list[tuple[str, str | None]]) -> Experience:
+    return ExperienceCorrector().from_ground_truth(
         _state(moves),
         graph=GRAPH,
         reference_path=["a", "b", "c", "d"],
@@ -37,10 +41,9 @@ def _fix(moves):
         session_id="s1",
         environment_id="env",
     )
-    return exp
 
 
-def test_wrong_turn_is_revised_to_the_shortest_path_candidate():
+def test_wrong_turn_is_revised_to_the_shortest_path_candidate() -> None:
     exp = _fix([("a", "b"), ("b", "x"), ("x", None)])
     rev = exp.revised
     assert rev is not None and rev.step_index == 1
@@ -51,24 +54,24 @@ def test_wrong_turn_is_revised_to_the_shortest_path_candidate():
     assert [d.chosen_text for d in exp.decisions] == ["corridor", "bathroom", ""]
 
 
-def test_stopping_short_is_revised_to_keep_going():
+def test_stopping_short_is_revised_to_keep_going() -> None:
     rev = _fix([("a", "b"), ("b", None)]).revised
     assert rev is not None and rev.step_index == 1 and rev.action == Action.move("c")
     assert "stopped 4.0 m" in rev.reason
 
 
-def test_walking_past_the_goal_is_revised_to_stop():
+def test_walking_past_the_goal_is_revised_to_stop() -> None:
     # goal d; at c (2 m away) moving on to d is fine, but turning back from d is walking past it
     rev = _fix([("a", "b"), ("b", "c"), ("c", "d"), ("d", "c"), ("c", None)]).revised
     assert rev is not None and rev.step_index == 3 and rev.action.type == "stop"
     assert "walked past" in rev.reason
 
 
-def test_success_has_no_revision():
+def test_success_has_no_revision() -> None:
     assert _fix([("a", "b"), ("b", "c"), ("c", "d"), ("d", None)]).revised is None
 
 
-def test_feedback_failure_revises_the_final_stop():
+def test_feedback_failure_revises_the_final_stop() -> None:
     state = _state([("a", "b"), ("b", None)])
     exp = ExperienceCorrector().from_feedback(
         state,

@@ -8,15 +8,10 @@ import numpy as np
 import pytest
 
 from app.adapters.memory_index import InMemoryExperienceIndex
-from app.core.experience import Experience, landmark_query_text
+from app.core.experience import landmark_query_text
 from app.core.ports import Embedder, ExperienceIndex
 from app.core.retrieval import MAX_SHOTS, ExperienceRetriever
-
-
-def _exp(id_: str, landmarks: list[str], instruction: str = "", status: str = "active") -> Experience:
-    return Experience(
-        id=id_, landmarks=landmarks, instruction=instruction or f"Go to the {landmarks[0]}.", status=status
-    )
+from tests import factories as make
 
 
 @pytest.fixture
@@ -35,9 +30,9 @@ def test_embedder_and_index_satisfy_their_protocols(embedder) -> None:
 def test_top_n_by_landmark_similarity(retriever: ExperienceRetriever) -> None:
     retriever.add(
         [
-            _exp("garage", ["garage", "car"]),
-            _exp("kitchen", ["kitchen", "sofa"]),
-            _exp("bath", ["bathroom", "bathtub"]),
+            make.experience("garage", ["garage", "car"]),
+            make.experience("kitchen", ["kitchen", "sofa"]),
+            make.experience("bath", ["bathroom", "bathtub"]),
         ]
     )
     hits = retriever.retrieve_sync(["kitchen", "sofa"], "Walk past the sofa into the kitchen.", 3)
@@ -56,8 +51,8 @@ def test_equally_similar_experiences_are_ranked_oldest_first_whatever_their_ids(
     retriever: ExperienceRetriever,
 ) -> None:
     """Two stores that grew in the same order rank ties alike although their ids differ (HTTP vs in-process)."""
-    old = _exp("zz_first", ["kitchen", "sofa"], "Go to the kitchen.")
-    new = _exp("aa_second", ["kitchen", "sofa"], "Go to the kitchen.")
+    old = make.experience("zz_first", ["kitchen", "sofa"], "Go to the kitchen.")
+    new = make.experience("aa_second", ["kitchen", "sofa"], "Go to the kitchen.")
     new.created_at = old.created_at + timedelta(seconds=1)
     retriever.add([new, old])
     top = retriever.retrieve_sync(["kitchen", "sofa"], "Go to the kitchen.", 2)
@@ -66,7 +61,7 @@ def test_equally_similar_experiences_are_ranked_oldest_first_whatever_their_ids(
 
 
 def test_similarity_is_the_cosine_of_query_and_key(retriever: ExperienceRetriever, embedder) -> None:
-    exp = _exp("e", ["staircase", "bedroom"])
+    exp = make.experience("e", ["staircase", "bedroom"])
     retriever.add([exp])
     ((hit, sim),) = retriever.retrieve_sync(["bed"], "Go upstairs to the bed.", 1)
     q = embedder.embed(["bed"])[0]
@@ -88,7 +83,7 @@ def test_zero_shots_returns_nothing_and_never_queries(embedder) -> None:
             raise AssertionError("k=0 must not reach the index")
 
     r = ExperienceRetriever(embedder, ExplodingIndex())
-    r.add([_exp("a", ["kitchen"])])
+    r.add([make.experience("a", ["kitchen"])])
     assert r.retrieve_sync(["kitchen"], "Go to the kitchen.", 0) == []
 
 
@@ -99,7 +94,7 @@ def test_shots_out_of_range_raise(retriever: ExperienceRetriever, k: int) -> Non
 
 
 def test_ten_shots_is_allowed_and_returns_at_most_what_is_stored(retriever: ExperienceRetriever) -> None:
-    retriever.add([_exp(f"e{i}", [w]) for i, w in enumerate(["kitchen", "garage", "bedroom"])])
+    retriever.add([make.experience(f"e{i}", [w]) for i, w in enumerate(["kitchen", "garage", "bedroom"])])
     assert len(retriever.retrieve_sync(["kitchen"], "x", MAX_SHOTS)) == 3
 
 
@@ -110,9 +105,9 @@ def test_empty_index_returns_nothing(retriever: ExperienceRetriever) -> None:
 def test_quarantined_and_archived_are_never_returned(retriever: ExperienceRetriever) -> None:
     retriever.add(
         [
-            _exp("q", ["kitchen", "sofa"], status="quarantined"),
-            _exp("a", ["kitchen", "sofa"], status="archived"),
-            _exp("ok", ["garage", "car"]),
+            make.experience("q", ["kitchen", "sofa"], status="quarantined"),
+            make.experience("a", ["kitchen", "sofa"], status="archived"),
+            make.experience("ok", ["garage", "car"]),
         ]
     )
     assert retriever.index.count() == 1  # non-active experiences live in SQL only, never in the index
@@ -121,8 +116,8 @@ def test_quarantined_and_archived_are_never_returned(retriever: ExperienceRetrie
 
 
 def test_status_change_by_upsert_hides_then_restores(retriever: ExperienceRetriever) -> None:
-    exp = _exp("k", ["kitchen", "sofa"])
-    retriever.add([exp, _exp("g", ["garage", "car"])])
+    exp = make.experience("k", ["kitchen", "sofa"])
+    retriever.add([exp, make.experience("g", ["garage", "car"])])
     assert retriever.retrieve_sync(["kitchen", "sofa"], "x", 1)[0][0].id == "k"
     retriever.add([exp.model_copy(update={"status": "quarantined"})])
     assert [e.id for e, _ in retriever.retrieve_sync(["kitchen", "sofa"], "x", 2)] == ["g"]
@@ -132,11 +127,11 @@ def test_status_change_by_upsert_hides_then_restores(retriever: ExperienceRetrie
 
 
 def test_readding_same_id_replaces_instead_of_duplicating(retriever: ExperienceRetriever) -> None:
-    retriever.add([_exp("same", ["kitchen", "sofa"])])
-    retriever.add([_exp("same", ["kitchen", "sofa"])])
+    retriever.add([make.experience("same", ["kitchen", "sofa"])])
+    retriever.add([make.experience("same", ["kitchen", "sofa"])])
     assert retriever.index.count() == 1
     # a re-add with new landmarks replaces the stored key vector too
-    retriever.add([_exp("same", ["garage", "car"], instruction="Park in the garage.")])
+    retriever.add([make.experience("same", ["garage", "car"], instruction="Park in the garage.")])
     assert retriever.index.count() == 1
     ((hit, sim),) = retriever.retrieve_sync(["garage", "car"], "x", 5)
     assert hit.landmarks == ["garage", "car"] and sim == pytest.approx(1.0, abs=1e-4)
@@ -148,14 +143,14 @@ def test_add_nothing_is_a_no_op(retriever: ExperienceRetriever) -> None:
 
 
 def test_delete_removes_from_results(retriever: ExperienceRetriever) -> None:
-    retriever.add([_exp("k", ["kitchen"]), _exp("g", ["garage"])])
+    retriever.add([make.experience("k", ["kitchen"]), make.experience("g", ["garage"])])
     retriever.index.delete(["k", "missing"])
     assert retriever.index.count() == 1
     assert [e.id for e, _ in retriever.retrieve_sync(["kitchen"], "x", 5)] == ["g"]
 
 
 async def test_async_retrieve_matches_sync(retriever: ExperienceRetriever) -> None:
-    retriever.add([_exp("k", ["kitchen", "sofa"]), _exp("g", ["garage", "car"])])
+    retriever.add([make.experience("k", ["kitchen", "sofa"]), make.experience("g", ["garage", "car"])])
     got = await retriever.retrieve(["kitchen", "sofa"], "x", 2)
     want = retriever.retrieve_sync(["kitchen", "sofa"], "x", 2)
     assert [(e.id, round(s, 5)) for e, s in got] == [(e.id, round(s, 5)) for e, s in want]

@@ -17,17 +17,17 @@ from app.core.agent import (
 from app.core.builtin_policy import BuiltinPolicy
 from app.core.decision import Action, Decision
 from app.core.episode import AgentConfig, EpisodeState, Feedback
-from app.core.experience import Experience, experience_id
+from app.core.experience import experience_id
 from app.core.instruction import split_instruction
 from app.core.landmarks import LandmarkMatcher
 from app.core.metrics import OutcomeEvaluator
-from app.core.observation import Observation
 from app.core.perception import candidate_lines, scene_description
 from app.core.policy import DecisionContext
 from app.core.retrieval import ExperienceRetriever
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.synthetic import SyntheticWorld
 from app.sim.world import Episode
+from tests import factories as make
 
 INSTRUCTION = "Walk past the sofa and stop at the kitchen door."
 
@@ -46,14 +46,7 @@ class ScriptedPolicy:
         self.contexts.append(ctx)
         self.decisions_in_map.append(len(ctx.map.decisions))
         target = self.actions[ctx.step_index] if ctx.step_index < len(self.actions) else None
-        return Decision(
-            step_index=ctx.step_index,
-            viewpoint_id=ctx.observation.viewpoint_id,
-            thinking=f"scripted thinking {ctx.step_index}",
-            planning=f"scripted planning {ctx.step_index}",
-            action=Action.stop() if target is None else Action.move(target),
-            llm_ms=1.5,
-        )
+        return make.decision(ctx.step_index, ctx.observation.viewpoint_id, target, llm_ms=1.5)
 
 
 class FailingIndex(InMemoryExperienceIndex):
@@ -70,6 +63,8 @@ def world() -> SyntheticWorld:
 def episode(world: SyntheticWorld) -> Episode:
     ep = world.episodes("synthetic:test", limit=1)[0]
     assert ep.distance is not None and ep.distance > 3.0  # stopping at the start is a failure
+    start = world.observe(ep.scan, ep.start, ep.heading)
+    assert ep.path[1] in {c.viewpoint_id for c in start.candidates}  # the scripted routes follow the path
     return ep
 
 
@@ -110,10 +105,8 @@ async def _drive(
 
 async def test_start_extracts_landmarks_and_retrieves(embedder) -> None:
     agent = _agent(embedder)
-    near = Experience(
-        id="near", landmarks=["sofa", "kitchen", "door"], instruction="Pass the sofa to the kitchen."
-    )
-    far = Experience(id="far", landmarks=["garage", "car"], instruction="Go to the garage.")
+    near = make.experience("near", ["sofa", "kitchen", "door"], "Pass the sofa to the kitchen.")
+    far = make.experience("far", ["garage", "car"], "Go to the garage.")
     agent.retriever.add([far, near])
     state = await agent.start(INSTRUCTION, AgentConfig(shots=2))
     assert state.instruction == INSTRUCTION
@@ -123,7 +116,6 @@ async def test_start_extracts_landmarks_and_retrieves(embedder) -> None:
     assert state.experiences[1].similarity < state.experiences[0].similarity
     assert state.status == "active" and state.steps == [] and state.retrieval_note is None
     assert state.map == VerbalTopologicalMap().to_json()
-    assert state.retrieval_ms >= 0.0
     one = await agent.start(INSTRUCTION, AgentConfig(shots=1))
     assert [r.experience.id for r in one.experiences] == ["near"]
     zero = await agent.start(INSTRUCTION, AgentConfig(shots=0))
@@ -203,8 +195,7 @@ async def test_step_writes_the_decision_into_the_map(embedder, world, episode, b
     ]
     assert result.done is False and result.state.status == "active"
     assert result.state.policy_state.get("sub_index") == 0
-    assert result.timing.retrieval_ms == state.retrieval_ms
-    assert result.timing.total_ms >= 0.0
+    assert result.timing.retrieval_ms == state.retrieval_ms  # the first step reports the retrieval
 
 
 async def test_step_does_not_mutate_the_state_passed_in(embedder, world, episode, builtin) -> None:
@@ -287,7 +278,7 @@ async def test_move_to_an_unlisted_candidate_is_invalid(embedder, world, episode
 async def test_policy_sees_the_context(embedder, world, episode) -> None:
     policy = ScriptedPolicy([episode.path[1]])
     agent = _agent(embedder, policy)
-    agent.retriever.add([Experience(id="e1", landmarks=["sofa"], instruction="Go to the sofa.")])
+    agent.retriever.add([make.experience("e1", ["sofa"], "Go to the sofa.")])
     state = await agent.start(episode.instruction, AgentConfig(cot=False, max_steps=7))
     obs = world.observe(episode.scan, episode.start, episode.heading)
     await agent.step(state, obs, 0)
@@ -473,9 +464,3 @@ async def test_reflected_experience_is_retrievable_for_the_next_episode(embedder
     key = agent.retriever.vectors([exp])[0]
     assert nxt.experiences[0].similarity == pytest.approx(float(np.dot(vec, key)), abs=1e-5)
     assert nxt.experiences[0].similarity == pytest.approx(1.0, abs=1e-4)  # same landmarks, same key text
-
-
-def test_observation_used_by_tests_has_candidates(world, episode) -> None:
-    obs: Observation = world.observe(episode.scan, episode.start, episode.heading)
-    assert obs.viewpoint_id == episode.start
-    assert episode.path[1] in {c.viewpoint_id for c in obs.candidates}

@@ -14,8 +14,9 @@ from app.core.geometry import (
     relative_heading,
     wrap_angle,
 )
-from app.core.observation import Candidate, Observation, SeenObject, View
+from app.core.observation import Candidate, Observation
 from app.core.perception import CandidateLine, candidate_line, candidate_lines, has_images, scene_description
+from tests import factories as make
 
 # -- geometry ------------------------------------------------------------------------------------------------
 
@@ -98,8 +99,8 @@ def test_heading_and_elevation_between_positions_follow_matterport_convention() 
 # -- candidate lines -----------------------------------------------------------------------------------------
 
 
-def _obs(heading: float, candidates: list[Candidate], **kw) -> Observation:
-    return Observation(viewpoint_id="here", heading=heading, candidates=candidates, **kw)
+def _obs(heading: float, candidates: list[Candidate]) -> Observation:
+    return make.observation("here", heading=heading, candidates=candidates)
 
 
 def test_candidate_lines_are_relative_to_agent_heading() -> None:
@@ -107,14 +108,14 @@ def test_candidate_lines_are_relative_to_agent_heading() -> None:
     obs = _obs(
         h,
         [
-            Candidate(viewpoint_id="fr", heading=h + 0.6, text="a door"),
-            Candidate(viewpoint_id="fl", heading=h - 0.6),
-            Candidate(viewpoint_id="f", heading=h),
-            Candidate(viewpoint_id="r", heading=h + math.pi / 2),
-            Candidate(viewpoint_id="l", heading=0.0),  # north while facing east: left
-            Candidate(viewpoint_id="b", heading=h + math.pi),
-            Candidate(viewpoint_id="br", heading=h + math.radians(135)),
-            Candidate(viewpoint_id="bl", heading=h - math.radians(135)),
+            make.candidate("fr", h + 0.6, text="a door"),
+            make.candidate("fl", h - 0.6),
+            make.candidate("f", h),
+            make.candidate("r", h + math.pi / 2),
+            make.candidate("l", 0.0),  # north while facing east: left
+            make.candidate("b", h + math.pi),
+            make.candidate("br", h + math.radians(135)),
+            make.candidate("bl", h - math.radians(135)),
         ],
     )
     lines = candidate_lines(obs)
@@ -135,16 +136,14 @@ def test_candidate_lines_are_relative_to_agent_heading() -> None:
 
 
 def test_same_absolute_candidate_changes_side_when_agent_turns() -> None:
-    cand = Candidate(viewpoint_id="c", heading=1.0)
+    cand = make.candidate("c", 1.0)
     assert candidate_line(cand, 0.0).direction == "front-right"
     assert candidate_line(cand, 2.0).direction == "front-left"
     assert candidate_line(cand, 1.0 + math.pi).direction == "behind"
 
 
 def test_candidate_line_fields_from_candidate() -> None:
-    cand = Candidate(
-        viewpoint_id="vp9", heading=-0.61, elevation=0.35, distance=1.234, text="  a staircase  "
-    )
+    cand = make.candidate("vp9", -0.61, elevation=0.35, distance=1.234, text="  a staircase  ")
     line = candidate_line(cand, 0.0)
     assert line == CandidateLine(
         viewpoint_id="vp9",
@@ -154,7 +153,7 @@ def test_candidate_line_fields_from_candidate() -> None:
         distance=1.234,
         text="a staircase",
     )
-    assert candidate_line(Candidate(viewpoint_id="x", heading=0.0, text=None), 0.0).text == ""
+    assert candidate_line(make.candidate("x", 0.0, text=None), 0.0).text == ""
 
 
 def test_render_format_full() -> None:
@@ -177,11 +176,7 @@ def test_render_rounds_degrees_and_distance_and_omits_missing_parts() -> None:
 def test_render_of_candidate_built_from_observation() -> None:
     obs = _obs(
         math.pi / 2,
-        [
-            Candidate(
-                viewpoint_id="c", heading=math.pi / 2 + 0.6, elevation=-0.3, distance=2.0, text="stairs down"
-            )
-        ],
+        [make.candidate("c", math.pi / 2 + 0.6, elevation=-0.3, distance=2.0, text="stairs down")],
     )
     assert candidate_lines(obs)[0].render() == "front-right 34°, down, 2.0 m: stairs down"
 
@@ -190,21 +185,21 @@ def test_render_of_candidate_built_from_observation() -> None:
 
 
 def test_scene_description_combines_description_views_and_objects() -> None:
-    obs = Observation(
-        viewpoint_id="v",
+    obs = make.observation(
+        "v",
         heading=math.pi,  # facing -y
         description="  a hallway with an arched door ",
         views=[
-            View(heading=math.pi, text=" a bathroom with a tub "),  # straight ahead
-            View(heading=0.0, text="a front door"),  # behind
-            View(heading=math.pi / 2, text=None),  # no caption: skipped
-            View(heading=3 * math.pi / 2, text="a kitchen"),  # west while facing south: right
+            make.view(math.pi, " a bathroom with a tub "),  # straight ahead
+            make.view(0.0, "a front door"),  # behind
+            make.view(math.pi / 2, None),  # no caption: skipped
+            make.view(3 * math.pi / 2, "a kitchen"),  # west while facing south: right
         ],
         objects=[
-            SeenObject(name="sofa", distance=3.0),
-            SeenObject(name="lamp", distance=1.0),
-            SeenObject(name="rug"),  # unknown distance sorts last
-            SeenObject(name="sofa", distance=0.5),  # duplicate name listed once (at its nearest rank)
+            make.seen_object("sofa", distance=3.0),
+            make.seen_object("lamp", distance=1.0),
+            make.seen_object("rug"),  # unknown distance sorts last
+            make.seen_object("sofa", distance=0.5),  # duplicate name listed once (at its nearest rank)
         ],
     )
     assert scene_description(obs) == (
@@ -217,42 +212,35 @@ def test_scene_description_combines_description_views_and_objects() -> None:
 
 
 def test_scene_description_limits_views_and_objects() -> None:
-    obs = Observation(
-        viewpoint_id="v",
-        views=[View(heading=0.0, text=f"view {i}") for i in range(5)],
-        objects=[SeenObject(name=f"obj{i}", distance=float(i)) for i in range(5)],
+    obs = make.observation(
+        "v",
+        views=[make.view(0.0, f"view {i}") for i in range(5)],
+        objects=[make.seen_object(f"obj{i}", distance=float(i)) for i in range(5)],
     )
     text = scene_description(obs, max_views=2, max_objects=3)
     assert text.splitlines() == ["front: view 0", "front: view 1", "nearby objects: obj0, obj1, obj2"]
 
 
 def test_scene_description_empty_observation() -> None:
-    assert scene_description(Observation(viewpoint_id="v")) == "no description available"
+    assert scene_description(make.observation("v")) == "no description available"
     assert (
-        scene_description(Observation(viewpoint_id="v", views=[View(heading=0.0)]))
-        == "no description available"
+        scene_description(make.observation("v", views=[make.view(text=None)])) == "no description available"
     )
 
 
 def test_whitespace_only_description_falls_back() -> None:
     # regression: a whitespace-only description used to give D_t = "" instead of the fallback
-    assert scene_description(Observation(viewpoint_id="v", description="   ")) == "no description available"
+    assert scene_description(make.observation("v", description="   ")) == "no description available"
 
 
 def test_whitespace_only_view_caption_is_skipped() -> None:
     # regression: a whitespace-only caption used to emit an empty line "front: "
-    obs = Observation(viewpoint_id="v", description="a hall", views=[View(heading=0.0, text="   ")])
+    obs = make.observation("v", description="a hall", views=[make.view(0.0, "   ")])
     assert scene_description(obs) == "a hall"
 
 
 def test_has_images() -> None:
-    assert not has_images(Observation(viewpoint_id="v", views=[View(heading=0.0, text="t")]))
-    assert has_images(Observation(viewpoint_id="v", views=[View(heading=0.0, image="aGVsbG8=")]))
-    assert has_images(
-        Observation(
-            viewpoint_id="v", candidates=[Candidate(viewpoint_id="c", heading=0.0, image="http://x/y.jpg")]
-        )
-    )
-    assert not has_images(
-        Observation(viewpoint_id="v", candidates=[Candidate(viewpoint_id="c", heading=0.0)])
-    )
+    assert not has_images(make.observation("v", views=[make.view(0.0, "t")]))
+    assert has_images(make.observation("v", views=[make.view(text=None, image="aGVsbG8=")]))
+    assert has_images(make.observation("v", candidates=[make.candidate("c", 0.0, image="http://x/y.jpg")]))
+    assert not has_images(make.observation("v", candidates=[make.candidate("c", 0.0)]))

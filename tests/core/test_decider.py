@@ -13,54 +13,45 @@ from app.core.decider import (
     parse_json_object,
     resolve_action,
 )
-from app.core.decision import Action, Decision
-from app.core.experience import DecisionRecord, Experience, RevisedDecision
+from app.core.decision import Action
 from app.core.landmarks import LandmarkMatcher
-from app.core.observation import Candidate, Observation, View
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext, Policy
-from app.core.ports import ChatModel, LLMError, LLMTimeout
+from app.core.ports import LLMError, LLMTimeout
 from app.core.prompting import PromptGenerator, option_letters, prompt_size
 from app.core.topological_map import VerbalTopologicalMap
+from tests import factories as make
 from tests.scripted_llm import ScriptedLLM
 
 
 def _context(*, cot: bool = True, step_index: int = 0, visited_vp2: bool = False) -> DecisionContext:
     vmap = VerbalTopologicalMap()
     if visited_vp2:
-        first = Observation(
-            viewpoint_id="vp2",
-            heading=0.0,
-            description="a narrow landing",
-            candidates=[Candidate(viewpoint_id="vp0", heading=3.1, distance=2.0)],
+        first = make.observation(
+            "vp2", description="a narrow landing", candidates=[make.candidate("vp0", 3.1, distance=2.0)]
         )
         vmap.observe(first, scene_description(first))
-    obs = Observation(
-        viewpoint_id="vp0",
-        heading=0.0,
+    obs = make.observation(
+        "vp0",
         description="a hallway with an arched door",
-        views=[View(heading=0.4, text="a bathroom with a tub")],
+        views=[make.view(0.4, "a bathroom with a tub")],
         candidates=[
-            Candidate(viewpoint_id="vp1", heading=0.03, distance=3.2, text="a doorway to the kitchen"),
-            Candidate(
-                viewpoint_id="vp2", heading=-1.6, elevation=0.3, distance=0.8, text="a staircase going up"
-            ),
-            Candidate(viewpoint_id="vp3", heading=3.0, distance=1.5, text="a sofa in a living room"),
+            make.candidate("vp1", 0.03, distance=3.2, text="a doorway to the kitchen"),
+            make.candidate("vp2", -1.6, elevation=0.3, distance=0.8, text="a staircase going up"),
+            make.candidate("vp3", 3.0, distance=1.5, text="a sofa in a living room"),
         ],
     )
     vmap.observe(obs, scene_description(obs))
-    exp = Experience(
-        id="exp_1",
-        landmarks=["kitchen", "refrigerator"],
-        instruction="Go to the kitchen and stop by the fridge.",
-        decisions=[
-            DecisionRecord(step_index=1, viewpoint_id="x1", thinking="t", planning="p", action=Action.stop())
-        ],
-        revised=RevisedDecision(
-            step_index=1,
+    exp = make.experience(
+        "exp_1",
+        ["kitchen", "refrigerator"],
+        "Go to the kitchen and stop by the fridge.",
+        decisions=[make.decision_record(1, "x1", None)],
+        revised=make.revised_decision(
+            1,
+            "x2",
             thinking="The fridge was not in view yet.",
             planning="Walk further into the kitchen.",
-            action=Action.move("x2"),
             reason="it stopped at the kitchen door",
         ),
     )
@@ -121,7 +112,7 @@ def test_prompt_attaches_images_with_labels() -> None:
     obs = ctx.observation
     cands = [obs.candidates[0].model_copy(update={"image": "iVBORw0KGgoAAA"}), *obs.candidates[1:]]
     ctx.observation = obs.model_copy(
-        update={"candidates": cands, "views": [View(heading=0.0, image="/9j/4AAQ")]}
+        update={"candidates": cands, "views": [make.view(text=None, image="/9j/4AAQ")]}
     )
     with_images = PromptGenerator().build(ctx)[1]
     assert [p.data for p in with_images.images] == ["/9j/4AAQ", "iVBORw0KGgoAAA"]
@@ -134,13 +125,12 @@ def test_prompt_attaches_images_with_labels() -> None:
 async def test_clean_json_decision() -> None:
     llm = ScriptedLLM([GOOD])
     decider = _decider(llm)
-    assert isinstance(decider, Policy) and decider.name == "llm" and isinstance(llm, ChatModel)
+    assert isinstance(decider, Policy) and decider.name == "llm"
     decision = await decider.decide(_context())
-    assert isinstance(decision, Decision)
     assert decision.action == Action.move("vp1") and not decision.fallback
     assert decision.thinking == "The doorway ahead leads to the kitchen."
     assert decision.planning == "Enter the kitchen."
-    assert decision.step_index == 0 and decision.viewpoint_id == "vp0" and decision.llm_ms >= 0.0
+    assert decision.step_index == 0 and decision.viewpoint_id == "vp0"
     schema = llm.calls[0]["schema"]
     assert schema["properties"]["action"]["enum"] == ["A", "B", "C", "D"]
     assert llm.calls[0]["max_tokens"] == 400
@@ -251,7 +241,7 @@ async def test_mapgpt_style_labelled_text_is_accepted() -> None:
 
 async def test_images_only_reach_a_vision_model() -> None:
     ctx = _context()
-    ctx.observation = ctx.observation.model_copy(update={"views": [View(heading=0.0, image="/9j/4AAQ")]})
+    ctx.observation = ctx.observation.model_copy(update={"views": [make.view(text=None, image="/9j/4AAQ")]})
     blind = ScriptedLLM([GOOD])
     await _decider(blind).decide(ctx)
     assert blind.calls[0]["messages"][1].images == []

@@ -3,19 +3,21 @@
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 
 import pytest
 
 from app.core.builtin_policy import BuiltinPolicy
 from app.core.decision import Action, Decision
-from app.core.experience import DecisionRecord, Experience, RevisedDecision, SceneRecord
+from app.core.experience import Experience, RevisedDecision
 from app.core.instruction import split_instruction
 from app.core.landmarks import LandmarkMatcher
-from app.core.observation import Candidate, Observation, View
+from app.core.observation import Observation
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext, Policy
 from app.core.topological_map import VerbalTopologicalMap
+from tests import factories as make
 
 BLUE = "a doorway into the blue room"
 GREEN = "a doorway into the green room"
@@ -29,28 +31,25 @@ def policy(embedder) -> BuiltinPolicy:
 
 def _hall(viewpoint_id: str = "here") -> Observation:
     """Two doorways symmetric about the agent's heading; only their colour words differ."""
-    return Observation(
-        viewpoint_id=viewpoint_id,
-        heading=0.0,
+    return make.observation(
+        viewpoint_id,
         description="a hallway with two doorways",
-        views=[View(heading=0.0, text="a hallway with a framed painting")],
+        views=[make.view(0.0, "a hallway with a framed painting")],
         candidates=[
-            Candidate(viewpoint_id="blue", heading=0.5, distance=2.0, text=BLUE),
-            Candidate(viewpoint_id="green", heading=-0.5, distance=2.0, text=GREEN),
+            make.candidate("blue", 0.5, distance=2.0, text=BLUE),
+            make.candidate("green", -0.5, distance=2.0, text=GREEN),
         ],
     )
 
 
 def _previous() -> tuple[Observation, Decision]:
     """A step already taken (a move from 'entry' to 'here'), so the policy has made one move."""
-    obs = Observation(
-        viewpoint_id="entry",
-        heading=0.0,
+    obs = make.observation(
+        "entry",
         description="an entryway with a coat rack",
-        candidates=[Candidate(viewpoint_id="here", heading=0.0, distance=2.0, text="a hallway")],
+        candidates=[make.candidate("here", distance=2.0, text="a hallway")],
     )
-    dec = Decision(step_index=0, viewpoint_id="entry", thinking="t", planning="p", action=Action.move("here"))
-    return obs, dec
+    return obs, make.decision(0, "entry", "here")
 
 
 def _ctx(
@@ -77,34 +76,43 @@ def _ctx(
     )
 
 
-def _corrected_toward(scene: str, correct: str, wrong: str, step: int = 0) -> Experience:
-    """A past episode that went toward `wrong` in a place described by `scene`, corrected toward `correct`."""
-    return Experience(
-        id="exp_corrected",
-        landmarks=["hallway", "piano"],
-        instruction=INSTRUCTION,
-        scenes=[SceneRecord(step_index=step, viewpoint_id="old", description=scene)],
-        decisions=[
-            DecisionRecord(
-                step_index=step,
-                viewpoint_id="old",
-                thinking="t",
-                planning="p",
-                action=Action.move("old_wrong"),
-                chosen_text=wrong,
-            )
-        ],
-        revised=RevisedDecision(
-            step_index=step,
-            thinking="The route continued through the other doorway.",
-            planning="Take the other doorway.",
-            action=Action.move("old_right"),
-            reason="it moved away from the goal",
-            wrong_text=wrong,
-            correct_text=correct,
-        ),
-        outcome={"sr": 0.0, "ne": 7.0},
+def _past(
+    scene: str,
+    chosen_text: str,
+    *,
+    revised: RevisedDecision | None = None,
+    outcome: dict[str, float] | None = None,
+    id: str = "exp_past",
+) -> Experience:
+    """A past episode that chose the candidate captioned `chosen_text` at step 0, in a place like `scene`."""
+    return make.experience(
+        id,
+        ["hallway", "piano"],
+        INSTRUCTION,
+        scenes=[make.scene(0, "old", scene)],
+        decisions=[make.decision_record(0, "old", "old_choice", chosen_text=chosen_text)],
+        revised=revised,
+        outcome=outcome,
     )
+
+
+def _corrected_toward(scene: str, correct: str, wrong: str) -> Experience:
+    """A past episode that went toward `wrong` in a place described by `scene`, corrected toward `correct`."""
+    fix = make.revised_decision(
+        0,
+        "old_right",
+        thinking="The route continued through the other doorway.",
+        planning="Take the other doorway.",
+        reason="it moved away from the goal",
+        wrong_text=wrong,
+        correct_text=correct,
+    )
+    return _past(scene, wrong, revised=fix, outcome={"sr": 0.0, "ne": 7.0}, id="exp_corrected")
+
+
+def _other_than(chosen: str | None) -> tuple[str, str, str]:
+    """(the other doorway's id, its caption, the chosen doorway's caption)."""
+    return ("green", GREEN, BLUE) if chosen == "blue" else ("blue", BLUE, GREEN)
 
 
 def test_is_a_policy(policy: BuiltinPolicy) -> None:
@@ -135,14 +143,14 @@ def test_corrected_experience_in_identical_scene_flips_the_choice(policy: Builti
     obs = _hall()
     baseline = policy.decide_sync(_ctx(obs))
     assert baseline.action.type == "move"
-    chosen = baseline.action.viewpoint_id
-    other, other_text, chosen_text = ("green", GREEN, BLUE) if chosen == "blue" else ("blue", BLUE, GREEN)
+    other, other_text, chosen_text = _other_than(baseline.action.viewpoint_id)
     exp = _corrected_toward(scene_description(obs), correct=other_text, wrong=chosen_text)
     dec = policy.decide_sync(_ctx(obs, experiences=[(exp, 0.9)]))
     assert dec.action == Action.move(other)
     assert "Past experience" in dec.thinking
     assert "a corrected decision" in dec.thinking and other_text in dec.thinking
-    assert "experience" in dec.thinking  # the score breakdown names the experience vote
+    # the score breakdown of the chosen option names a positive experience vote
+    assert re.search(r"\(score -?\d+\.\d\d: [^)]*experience \+\d+\.\d\d", dec.thinking), dec.thinking
 
 
 @pytest.mark.parametrize("target", ["blue", "green"])
@@ -156,7 +164,7 @@ def test_correction_wins_in_either_direction(policy: BuiltinPolicy, target: str)
 def test_experience_with_no_landmark_similarity_is_not_claimed(policy: BuiltinPolicy) -> None:
     obs = _hall()
     baseline = policy.decide_sync(_ctx(obs))
-    other_text, chosen_text = (GREEN, BLUE) if baseline.action.viewpoint_id == "blue" else (BLUE, GREEN)
+    _, other_text, chosen_text = _other_than(baseline.action.viewpoint_id)
     exp = _corrected_toward(scene_description(obs), correct=other_text, wrong=chosen_text)
     dec = policy.decide_sync(_ctx(obs, experiences=[(exp, 0.0)]))
     assert dec.action == baseline.action  # a zero-trust experience has no weight ...
@@ -166,8 +174,7 @@ def test_experience_with_no_landmark_similarity_is_not_claimed(policy: BuiltinPo
 def test_experience_from_a_different_scene_is_ignored(policy: BuiltinPolicy) -> None:
     obs = _hall()
     baseline = policy.decide_sync(_ctx(obs))
-    chosen = baseline.action.viewpoint_id
-    other_text, chosen_text = (GREEN, BLUE) if chosen == "blue" else (BLUE, GREEN)
+    _, other_text, chosen_text = _other_than(baseline.action.viewpoint_id)
     exp = _corrected_toward("a garage with a red car and a workbench", correct=other_text, wrong=chosen_text)
     dec = policy.decide_sync(_ctx(obs, experiences=[(exp, 0.9)]))
     assert dec.action == baseline.action
@@ -177,25 +184,8 @@ def test_experience_from_a_different_scene_is_ignored(policy: BuiltinPolicy) -> 
 def test_successful_experience_votes_for_what_worked(policy: BuiltinPolicy) -> None:
     obs = _hall()
     baseline = policy.decide_sync(_ctx(obs))
-    other, other_text = ("green", GREEN) if baseline.action.viewpoint_id == "blue" else ("blue", BLUE)
-    exp = Experience(
-        id="exp_ok",
-        landmarks=["hallway", "piano"],
-        instruction=INSTRUCTION,
-        scenes=[SceneRecord(step_index=0, viewpoint_id="old", description=scene_description(obs))],
-        decisions=[
-            DecisionRecord(
-                step_index=0,
-                viewpoint_id="old",
-                thinking="t",
-                planning="p",
-                action=Action.move("x"),
-                chosen_text=other_text,
-            )
-        ],
-        revised=None,
-        outcome={"sr": 1.0, "ne": 0.5},
-    )
+    other, other_text, _ = _other_than(baseline.action.viewpoint_id)
+    exp = _past(scene_description(obs), other_text, outcome={"sr": 1.0, "ne": 0.5}, id="exp_ok")
     dec = policy.decide_sync(_ctx(obs, experiences=[(exp, 0.9)]))
     assert dec.action == Action.move(other)
     assert "a decision that worked" in dec.thinking
@@ -204,24 +194,8 @@ def test_successful_experience_votes_for_what_worked(policy: BuiltinPolicy) -> N
 def test_failed_experience_without_revision_gives_no_guidance(policy: BuiltinPolicy) -> None:
     obs = _hall()
     baseline = policy.decide_sync(_ctx(obs))
-    other_text = GREEN if baseline.action.viewpoint_id == "blue" else BLUE
-    exp = Experience(
-        id="exp_failed",
-        landmarks=["hallway"],
-        instruction=INSTRUCTION,
-        scenes=[SceneRecord(step_index=0, viewpoint_id="old", description=scene_description(obs))],
-        decisions=[
-            DecisionRecord(
-                step_index=0,
-                viewpoint_id="old",
-                thinking="t",
-                planning="p",
-                action=Action.move("x"),
-                chosen_text=other_text,
-            )
-        ],
-        outcome={"sr": 0.0},
-    )
+    _, other_text, _ = _other_than(baseline.action.viewpoint_id)
+    exp = _past(scene_description(obs), other_text, outcome={"sr": 0.0}, id="exp_failed")
     dec = policy.decide_sync(_ctx(obs, experiences=[(exp, 0.9)]))
     assert dec.action == baseline.action and "Past experience" not in dec.thinking
 
@@ -231,32 +205,23 @@ def test_corrected_stop_at_identical_scene_makes_it_stop(policy: BuiltinPolicy) 
     prev = [_previous()]
     baseline = policy.decide_sync(_ctx(obs, prev=prev))
     assert baseline.action.type == "move"  # one move in: far from the usual route length
-    exp = Experience(
-        id="exp_stop",
-        landmarks=["hallway", "piano"],
-        instruction=INSTRUCTION,
+    exp = make.experience(
+        "exp_stop",
+        ["hallway", "piano"],
+        INSTRUCTION,
         scenes=[
-            SceneRecord(step_index=0, viewpoint_id="e0", description="an entryway with a coat rack"),
-            SceneRecord(step_index=1, viewpoint_id="e1", description=scene_description(obs)),
+            make.scene(0, "e0", "an entryway with a coat rack"),
+            make.scene(1, "e1", scene_description(obs)),
         ],
         decisions=[
-            DecisionRecord(
-                step_index=0, viewpoint_id="e0", thinking="t", planning="p", action=Action.move("e1")
-            ),
-            DecisionRecord(
-                step_index=1,
-                viewpoint_id="e1",
-                thinking="t",
-                planning="p",
-                action=Action.move("e2"),
-                chosen_text=BLUE,
-            ),
+            make.decision_record(0, "e0", "e1"),
+            make.decision_record(1, "e1", "e2", chosen_text=BLUE),
         ],
-        revised=RevisedDecision(
-            step_index=1,
+        revised=make.revised_decision(
+            1,
+            None,
             thinking="The destination is here.",
             planning="Stop here.",
-            action=Action.stop(),
             reason="it walked past the goal",
             wrong_text=BLUE,
         ),
@@ -271,24 +236,19 @@ def test_corrected_stop_at_identical_scene_makes_it_stop(policy: BuiltinPolicy) 
 
 def test_corrected_stop_is_not_applied_before_any_move(policy: BuiltinPolicy) -> None:
     obs = _hall()
-    exp = Experience(
-        id="exp_stop0",
-        landmarks=["hallway"],
-        instruction=INSTRUCTION,
-        scenes=[SceneRecord(step_index=0, viewpoint_id="e0", description=scene_description(obs))],
-        decisions=[
-            DecisionRecord(
-                step_index=0, viewpoint_id="e0", thinking="t", planning="p", action=Action.move("e1")
-            )
-        ],
-        revised=RevisedDecision(step_index=0, thinking="t", planning="p", action=Action.stop()),
+    exp = make.experience(
+        "exp_stop0",
+        ["hallway"],
+        INSTRUCTION,
+        scenes=[make.scene(0, "e0", scene_description(obs))],
+        decisions=[make.decision_record(0, "e0", "e1")],
+        revised=make.revised_decision(0, None),
     )
     assert policy.decide_sync(_ctx(obs, experiences=[(exp, 0.9)])).action.type == "move"
 
 
 def test_stops_when_there_is_nowhere_to_go(policy: BuiltinPolicy) -> None:
-    obs = Observation(viewpoint_id="dead_end", description="a closet")
-    dec = policy.decide_sync(_ctx(obs))
+    dec = policy.decide_sync(_ctx(make.observation("dead_end", description="a closet")))
     assert dec.action == Action.stop()
     assert "nowhere to go" in dec.thinking
 
@@ -300,26 +260,17 @@ def test_stops_on_the_last_allowed_step(policy: BuiltinPolicy) -> None:
 
 
 def test_stops_after_max_moves(policy: BuiltinPolicy) -> None:
-    prev = []
-    for i in range(policy.params.max_moves):
-        o = Observation(
-            viewpoint_id=f"p{i}",
-            heading=0.0,
-            description=f"corridor {i}",
-            candidates=[Candidate(viewpoint_id=f"p{i + 1}", heading=0.0, text="a corridor")],
+    prev = [
+        (
+            make.observation(
+                f"p{i}",
+                description=f"corridor {i}",
+                candidates=[make.candidate(f"p{i + 1}", text="a corridor")],
+            ),
+            make.decision(i, f"p{i}", f"p{i + 1}"),
         )
-        prev.append(
-            (
-                o,
-                Decision(
-                    step_index=i,
-                    viewpoint_id=f"p{i}",
-                    thinking="t",
-                    planning="p",
-                    action=Action.move(f"p{i + 1}"),
-                ),
-            )
-        )
+        for i in range(policy.params.max_moves)
+    ]
     dec = policy.decide_sync(_ctx(_hall(), prev=prev))
     assert dec.action == Action.stop()
     assert f"walked {policy.params.max_moves} moves" in dec.thinking
@@ -329,12 +280,12 @@ def test_stops_after_max_moves(policy: BuiltinPolicy) -> None:
 
 def test_turn_word_picks_the_side(policy: BuiltinPolicy) -> None:
     # identical captions left and right; the tie-break by id would pick "a_right", the turn cue must win
-    obs = Observation(
-        viewpoint_id="here",
+    obs = make.observation(
+        "here",
         heading=1.0,
         candidates=[
-            Candidate(viewpoint_id="a_right", heading=1.0 + math.pi / 2, text="a hallway"),
-            Candidate(viewpoint_id="b_left", heading=1.0 - math.pi / 2, text="a hallway"),
+            make.candidate("a_right", 1.0 + math.pi / 2, text="a hallway"),
+            make.candidate("b_left", 1.0 - math.pi / 2, text="a hallway"),
         ],
     )
     left = policy.decide_sync(_ctx(obs, "Turn left into the hallway. Stop at the piano."))
@@ -344,13 +295,12 @@ def test_turn_word_picks_the_side(policy: BuiltinPolicy) -> None:
 
 
 def test_stairs_cue_prefers_the_sloped_candidate(policy: BuiltinPolicy) -> None:
-    obs = Observation(
-        viewpoint_id="here",
-        heading=0.0,
+    obs = make.observation(
+        "here",
         candidates=[
-            Candidate(viewpoint_id="a_flat", heading=0.3, elevation=0.0, text="a staircase"),
-            Candidate(viewpoint_id="b_down", heading=-0.3, elevation=-0.4, text="a staircase"),
-            Candidate(viewpoint_id="c_up", heading=-0.3, elevation=0.4, text="a staircase"),
+            make.candidate("a_flat", 0.3, elevation=0.0, text="a staircase"),
+            make.candidate("b_down", -0.3, elevation=-0.4, text="a staircase"),
+            make.candidate("c_up", -0.3, elevation=0.4, text="a staircase"),
         ],
     )
     assert policy.decide_sync(_ctx(obs, "Go up the stairs. Stop at the bed.")).action == Action.move("c_up")
@@ -360,12 +310,11 @@ def test_stairs_cue_prefers_the_sloped_candidate(policy: BuiltinPolicy) -> None:
 
 
 def test_caption_matching_the_instruction_wins(policy: BuiltinPolicy) -> None:
-    obs = Observation(
-        viewpoint_id="here",
-        heading=0.0,
+    obs = make.observation(
+        "here",
         candidates=[
-            Candidate(viewpoint_id="a", heading=0.4, text="a garage with a car"),
-            Candidate(viewpoint_id="b", heading=-0.4, text="a kitchen with a fridge and a stove"),
+            make.candidate("a", 0.4, text="a garage with a car"),
+            make.candidate("b", -0.4, text="a kitchen with a fridge and a stove"),
         ],
     )
     dec = policy.decide_sync(_ctx(obs, "Walk into the kitchen. Stop next to the fridge."))
@@ -374,13 +323,9 @@ def test_caption_matching_the_instruction_wins(policy: BuiltinPolicy) -> None:
 
 def test_revisiting_is_penalised(policy: BuiltinPolicy) -> None:
     # going back to 'entry' (already visited) scores the revisit penalty; the same caption elsewhere wins
-    obs = Observation(
-        viewpoint_id="here",
-        heading=0.0,
-        candidates=[
-            Candidate(viewpoint_id="entry", heading=0.0, text="a hallway"),
-            Candidate(viewpoint_id="zz_new", heading=0.0, text="a hallway"),
-        ],
+    obs = make.observation(
+        "here",
+        candidates=[make.candidate("entry", text="a hallway"), make.candidate("zz_new", text="a hallway")],
     )
     dec = policy.decide_sync(_ctx(obs, prev=[_previous()]))
     assert dec.action == Action.move("zz_new")

@@ -16,12 +16,13 @@ from app.core.decision import Action, Decision
 from app.core.episode import AgentConfig, EpisodeState, Feedback
 from app.core.experience import experience_id
 from app.core.policy import DecisionContext
-from app.core.ports import ChatModel, LLMError, LLMTimeout
+from app.core.ports import LLMError, LLMTimeout
 from app.core.prompts import S_REF
 from app.core.retrieval import ExperienceRetriever
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.synthetic import SyntheticWorld
 from app.sim.world import Episode
+from tests import factories as make
 from tests.scripted_llm import ScriptedLLM
 
 
@@ -33,12 +34,9 @@ class ScriptedPolicy:
 
     async def decide(self, ctx: DecisionContext) -> Decision:
         target = self.actions[ctx.step_index] if ctx.step_index < len(self.actions) else None
-        return Decision(
-            step_index=ctx.step_index,
-            viewpoint_id=ctx.observation.viewpoint_id,
-            thinking=f"I think step {ctx.step_index}",
-            planning=f"I plan step {ctx.step_index}",
-            action=Action.stop() if target is None else Action.move(target),
+        i = ctx.step_index
+        return make.decision(
+            i, ctx.observation.viewpoint_id, target, thinking=f"I think step {i}", planning=f"I plan step {i}"
         )
 
 
@@ -93,10 +91,6 @@ def _answer(step_index: int, action: str, **extra: Any) -> str:
             "action": action,
         }
     )
-
-
-def test_scripted_llm_is_a_chat_model() -> None:
-    assert isinstance(ScriptedLLM([]), ChatModel)
 
 
 async def test_valid_answer_gives_an_experience_with_the_revised_action(two_steps: EpisodeState) -> None:
@@ -246,7 +240,7 @@ async def test_without_llm_or_steps_gives_none(two_steps: EpisodeState) -> None:
         is None
     )
     llm = ScriptedLLM([])
-    empty = EpisodeState(instruction="Go to the kitchen.", config=AgentConfig(policy="llm"))
+    empty = make.episode_state("Go to the kitchen.", config=AgentConfig(policy="llm"))
     assert (
         await ExperienceCorrector(llm).with_llm(
             empty, metrics=METRICS, feedback=None, session_id="s", environment_id=None

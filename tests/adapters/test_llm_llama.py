@@ -19,11 +19,11 @@ from app.adapters.openai_chat import OpenAIChatModel
 from app.core.decider import LLMLandmarkExtractor, MultiStepDecider
 from app.core.decision import Action
 from app.core.landmarks import LandmarkMatcher
-from app.core.observation import Candidate, Observation
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext
-from app.core.prompting import PromptGenerator, prompt_size
+from app.core.prompting import PromptGenerator
 from app.core.topological_map import VerbalTopologicalMap
+from tests import factories as make
 
 pytestmark = pytest.mark.llama
 
@@ -114,16 +114,13 @@ def _wait_ready(url: str, proc: subprocess.Popen[bytes], log: IO[bytes]) -> str:
 
 
 def _context() -> DecisionContext:
-    obs = Observation(
-        viewpoint_id="vp0",
-        heading=0.0,
+    obs = make.observation(
+        "vp0",
         description="a hallway with a wooden floor and an arched door",
         candidates=[
-            Candidate(
-                viewpoint_id="vp1", heading=0.05, distance=2.1, text="a doorway into a kitchen with a fridge"
-            ),
-            Candidate(viewpoint_id="vp2", heading=-1.5, distance=1.4, text="a staircase going up"),
-            Candidate(viewpoint_id="vp3", heading=2.9, distance=3.0, text="a living room with a grey sofa"),
+            make.candidate("vp1", 0.05, distance=2.1, text="a doorway into a kitchen with a fridge"),
+            make.candidate("vp2", -1.5, distance=1.4, text="a staircase going up"),
+            make.candidate("vp3", 2.9, distance=3.0, text="a living room with a grey sofa"),
         ],
     )
     vmap = VerbalTopologicalMap()
@@ -141,24 +138,13 @@ def _context() -> DecisionContext:
 
 async def test_decider_over_llama_cpp_server(llama_url: str) -> None:
     ctx = _context()
-    generator = PromptGenerator()
-    chars, tokens = prompt_size(generator.build(ctx))
     async with OpenAIChatModel(llama_url, "smollm2", timeout=180.0, max_retries=1, schema_mode="auto") as llm:
-        decider = MultiStepDecider(llm, generator)
-        started = time.perf_counter()
+        decider = MultiStepDecider(llm, PromptGenerator())
         decision = await decider.decide(ctx)
-        first_s = time.perf_counter() - started
+        # llama-cpp-python rejects OpenAI's json_schema form; the client settles on json_object + schema
         assert llm.resolved_schema_mode == "json_object_schema"
-        usage_first = llm.usage
-        started = time.perf_counter()
         second = await decider.decide(ctx)
-        second_s = time.perf_counter() - started
         usage_second = llm.usage
-    print(
-        f"\nllama.cpp decision: prompt {chars} chars (~{tokens} tokens); first call {first_s:.2f} s "
-        f"(with schema probing), second {second_s:.2f} s; usage {usage_first} / {usage_second}; "
-        f"decision action={decision.action.wire()} thinking={decision.thinking!r} planning={decision.planning!r}"
-    )
     valid = {Action.stop(), *(Action.move(c.viewpoint_id) for c in ctx.observation.candidates)}
     for d in (decision, second):
         assert not d.fallback, d.thinking
@@ -186,10 +172,7 @@ async def test_landmark_extractor_over_llama_cpp_server(llama_url: str) -> None:
     matcher = LandmarkMatcher()
     async with OpenAIChatModel(llama_url, "smollm2", timeout=180.0, schema_mode="json_object_schema") as llm:
         extractor = LLMLandmarkExtractor(llm, matcher.vocabulary, matcher.normalise)
-        started = time.perf_counter()
         found = await extractor.extract("Go past the sofa, through the kitchen and stop at the stairs.")
-        took = time.perf_counter() - started
-    print(f"\nllama.cpp landmarks in {took:.2f} s: {found}")
     assert extractor.last_error is None
     assert all(term in matcher.vocabulary for term in found)
     assert len(found) == len(set(found))
@@ -219,4 +202,3 @@ def test_bench_llm_policy_end_to_end_over_http_against_llama_cpp(llama_url: str,
         assert ep["job_status"] == "done", ep
         assert all(t["llm_ms"] > 0 for t in ep["step_timings"]), ep["step_timings"]
     assert report["summary"]["episodes"] == 2
-    print(f"\nbench --policy llm over llama.cpp: {report['summary']['wall_s']:.1f} s for 2 episodes")

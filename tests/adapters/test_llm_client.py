@@ -145,7 +145,7 @@ async def test_plain_call_body_usage_and_no_auth_header(server: tuple[str, Recor
     assert "authorization" not in seen[0]["headers"]
     assert llm.usage is not None
     assert (llm.usage.prompt_tokens, llm.usage.completion_tokens, llm.usage.total_tokens) == (11, 5, 16)
-    assert llm.usage.attempts == 1 and llm.usage.finish_reason == "stop" and llm.usage.latency_ms > 0
+    assert llm.usage.attempts == 1 and llm.usage.finish_reason == "stop"
 
 
 async def test_bearer_header(server: tuple[str, Recorder]) -> None:
@@ -170,6 +170,8 @@ async def test_retry_after_is_honoured(server: tuple[str, Recorder]) -> None:
     assert len(seen) == 2
     gap = seen[1]["t"] - seen[0]["t"]
     assert gap >= 0.95, f"the retry came {gap:.2f} s after a 429 with Retry-After: 1"
+    # the reported latency is the whole call, the wait for the retry included
+    assert llm.usage is not None and llm.usage.attempts == 2 and llm.usage.latency_ms >= 950.0
     # Without the header the same client backs off for only ~10 ms (backoff_s=0.01).
     llm2, seen2 = _client(server, "flaky", max_retries=3)
     async with llm2:
@@ -284,7 +286,7 @@ async def test_empty_answer_is_an_error(server: tuple[str, Recorder]) -> None:
             await llm.complete(USER)
 
 
-async def test_mock_transport_reuses_one_client() -> None:
+async def test_an_injected_transport_carries_every_call_and_missing_usage_is_none() -> None:
     calls: list[httpx.Request] = []
 
     def handler(request: httpx.Request) -> httpx.Response:

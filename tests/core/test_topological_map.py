@@ -1,26 +1,30 @@
+"""VerbalTopologicalMap: visited places, frontier, decisions, the verbal encoding and its JSON form."""
+
+from __future__ import annotations
+
 import math
 
-from app.core.decision import Action, Decision
-from app.core.observation import Candidate, Observation
+from app.core.decision import Decision
+from app.core.observation import Observation
 from app.core.topological_map import VerbalTopologicalMap
+from tests import factories as make
 
 
 def _obs(vp: str, cands: list[tuple[str, float, str]], heading: float = 0.0) -> Observation:
-    return Observation(
-        viewpoint_id=vp,
+    return make.observation(
+        vp,
         heading=heading,
         position=(0.0, 0.0, 1.5),
         description=f"room at {vp}",
-        candidates=[Candidate(viewpoint_id=c, heading=h, distance=2.0, text=t) for c, h, t in cands],
+        candidates=[make.candidate(c, h, distance=2.0, text=t) for c, h, t in cands],
     )
 
 
 def _decision(step: int, vp: str, target: str | None) -> Decision:
-    action = Action.move(target) if target else Action.stop()
-    return Decision(step_index=step, viewpoint_id=vp, thinking=f"t{step}", planning=f"p{step}", action=action)
+    return make.decision(step, vp, target, thinking=f"t{step}", planning=f"p{step}")
 
 
-def test_map_tracks_visited_frontier_and_decisions():
+def test_map_tracks_visited_frontier_and_decisions() -> None:
     m = VerbalTopologicalMap()
     m.observe(_obs("a", [("b", 0.0, "a hall"), ("c", math.pi, "a bathroom")]), "start room")
     m.record(_decision(0, "a", "b"))
@@ -37,7 +41,7 @@ def test_map_tracks_visited_frontier_and_decisions():
     assert "Previous planning (step 1): p1" in text
 
 
-def test_map_json_round_trip_is_lossless():
+def test_map_json_round_trip_is_lossless() -> None:
     m = VerbalTopologicalMap()
     m.observe(_obs("a", [("b", 0.0, "a hall")]), "start")
     m.record(_decision(0, "a", "b"))
@@ -51,7 +55,7 @@ def test_map_json_round_trip_is_lossless():
     assert wire["nodes"][0]["position"] == [0.0, 0.0, 1.5]
 
 
-def test_recording_the_same_step_twice_replaces_it():
+def test_recording_the_same_step_twice_replaces_it() -> None:
     m = VerbalTopologicalMap()
     m.observe(_obs("a", [("b", 0.0, "x")]), "start")
     m.record(_decision(0, "a", "b"))
@@ -59,5 +63,5 @@ def test_recording_the_same_step_twice_replaces_it():
     assert len(m.decisions) == 1 and m.decisions[0].action.type == "stop"
 
 
-def test_empty_map_encoding():
+def test_empty_map_encoding() -> None:
     assert "first step" in VerbalTopologicalMap().encode()
