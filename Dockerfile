@@ -15,6 +15,7 @@ WORKDIR /srv
 
 COPY pyproject.toml README.md ./
 COPY app ./app
+COPY bench ./bench
 RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL" "torch==2.13.0"; \
     else pip install "torch==2.13.0"; fi \
  && pip install . \

@@ -9,44 +9,36 @@
 - a random-walk baseline from the same harness (the llm policy against the fake OpenAI-compatible server in
   `random` mode: a uniformly random move each step, stopping after 3–7 steps).
 
-Every run writes its own report folder (report.json, summary.md, plots) under OUT/runs/; OUT/results.md holds
-every table, OUT/results.json the numbers. In-process by default (fast); --http plays every run through a fresh
-embedded server.
+Every row is one `run_bench` run with its own report folder (report.json, summary.md, plots) under OUT/runs/;
+OUT/results.md holds every table, OUT/results.json the numbers. In-process by default (fast); `http` plays every
+run through a fresh embedded server.
 
-    .venv/bin/python bench/paper.py --dataset r2r:val_unseen --limit 200 --out bench-out/paper
-    .venv/bin/python bench/paper.py --dataset synthetic:test --limit 24 --out bench-out/paper-synthetic
+    sevln bench paper --dataset r2r:val_unseen --limit 200 --out bench-out/paper
+    sevln bench paper --dataset synthetic:test --limit 24 --out bench-out/paper-synthetic
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
-import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from app.bench.config import BenchConfig, LLMEndpoint  # noqa: E402
-from app.bench.fake_llm import FakeLLMServer  # noqa: E402
-from app.bench.harness import (  # noqa: E402
-    BenchResult,
-    load_embedder,
-    open_backend,
-    open_world,
-    play,
-    select_episodes,
-    set_torch_threads,
-)
-from app.bench.report import METRICS_HEADER, PAPER_GPT4O, metrics_row, summary, write_outputs  # noqa: E402
-from app.core.ports import Embedder  # noqa: E402
-from app.sim.world import NavigationWorld  # noqa: E402
+from app.core.ports import Embedder
+from app.sim.data import default_data_dir, require_data
+from app.sim.world import NavigationWorld
+from app.sim.worlds import open_world
+from bench.config import BenchConfig, LLMEndpoint
+from bench.fake_llm import FakeLLMServer
+from bench.harness import load_embedder, run_bench, set_torch_threads
+from bench.report import METRICS_HEADER, PAPER_GPT4O, metrics_row, summary, write_outputs
 
 ENTRIES = (0, 10, 30, 50)
 SHOTS = (0, 2, 5)
+PARTS = ("table1", "shots", "entries", "baseline")
 # What DESIGN §1 quotes of the paper (GPT-4o); theirs, shown beside ours and never mixed with it.
 PAPER_NOTES = {
     "table1": "paper (GPT-4o, as DESIGN §1 quotes it): full method SR 57 on R2R val-unseen and SR 54.7 on the "
@@ -54,6 +46,42 @@ PAPER_NOTES = {
     "shots": "paper: N = 2 shots is best, N = 5 is worse (no figures quoted in DESIGN §1)",
     "entries": "paper: OSR 64.1 → 68.0 as the experience grows from 0 to 50 entries (64.1 is its 72-scene OSR)",
 }
+
+
+@dataclass
+class PaperOptions:
+    """What `sevln bench paper` runs: the dataset and its first `limit` episodes, mode, policy and parts."""
+
+    dataset: str = "synthetic:test"
+    limit: int = 24
+    data_dir: Path | None = None
+    http: bool = False
+    policy: str = "builtin"
+    llm: LLMEndpoint | None = None
+    seed: int = 0
+    torch_threads: int = 1
+    parts: set[str] = field(default_factory=lambda: set(PARTS))
+    entries: list[int] = field(default_factory=lambda: list(ENTRIES))
+    out: Path = Path("bench-out/paper")
+    command: str = "sevln bench paper"
+
+    def base_fields(self) -> dict[str, Any]:
+        """The BenchConfig fields every run shares (each run then changes a few)."""
+        base: dict[str, Any] = {
+            "dataset": self.dataset,
+            "limit": self.limit,
+            "data_dir": self.data_dir,
+            "mode": "http" if self.http else "in-process",
+            "policy": self.policy,
+            "torch_threads": self.torch_threads,
+        }
+        if self.llm is not None:
+            base["llm"] = self.llm
+        return base
+
+    def base_config(self, **over: Any) -> BenchConfig:
+        """One run's configuration (ValueError when the switches do not fit together)."""
+        return BenchConfig.model_validate({**self.base_fields(), **over})
 
 
 def warmup_split(dataset: str) -> str:
@@ -70,40 +98,23 @@ async def run_one(
     *,
     warmup: BenchConfig | None = None,
 ) -> dict[str, Any]:
-    """One run (optionally after a warm-up phase on the same store); writes OUT/runs/<name>/."""
-    episodes = select_episodes(world, cfg)
+    """One run_bench run (optionally after a warm-up phase on the same store); writes OUT/runs/<name>/."""
     folder = out / "runs" / name
     folder.mkdir(parents=True, exist_ok=True)
-    started = time.time()
-    async with open_backend(cfg, world, embedder=embedder, log_dir=folder) as (backend, info):
-        if warmup is not None and warmup.limit:
-            _warm, error = await play(backend, select_episodes(world, warmup), warmup)
-            if error:
-                raise RuntimeError(f"{name} warm-up: {error}")
-        store_start = await backend.store_size()
-        t0 = time.perf_counter()
-        records, error = await play(backend, episodes, cfg)
-        wall = time.perf_counter() - t0
-        store_end = await backend.indexed_count()
-    result = BenchResult(
-        config=cfg,
-        records=records,
-        wall_s=wall,
-        started_at=started,
-        store_start=store_start,
-        store_end=store_end,
-        backend=info,
-        error=error,
-        planned=len(episodes),
-    )
+    try:
+        result = await run_bench(
+            cfg, world=world, embedder=embedder, log_dir=folder, show_progress=False, warmup=warmup
+        )
+    except RuntimeError as exc:
+        raise RuntimeError(f"{name}: {exc}") from exc
     write_outputs(result, folder)
-    if error:
-        raise RuntimeError(f"{name}: {error}")
+    if result.error:
+        raise RuntimeError(f"{name}: {result.error}")
     row = summary(result)
     row["name"] = name
     print(
         f"{name}: SR {row['sr']:.1f} OSR {row['osr']:.1f} SPL {row['spl']:.1f} ({row['episodes']} episodes, "
-        f"{wall:.1f} s)",
+        f"{result.wall_s:.1f} s)",
         flush=True,
     )
     return row
@@ -117,36 +128,27 @@ def table(title: str, rows: Sequence[tuple[str, dict[str, Any]]], note: str | No
     return [*lines, ""]
 
 
-async def main_async(args: argparse.Namespace) -> None:
-    set_torch_threads(args.torch_threads)
-    out: Path = args.out
+async def run_paper(opts: PaperOptions) -> Path:
+    """Every selected part into OUT/results.md and OUT/results.json; returns the results.md path."""
+    set_torch_threads(opts.torch_threads)
+    out = opts.out
+    base = opts.base_fields()
+    world = open_world(opts.dataset, opts.data_dir)
+    if "entries" in opts.parts and not opts.dataset.startswith("synthetic"):
+        require_data(opts.data_dir or default_data_dir(), [warmup_split(opts.dataset)])
     out.mkdir(parents=True, exist_ok=True)
-    base: dict[str, Any] = {
-        "dataset": args.dataset,
-        "limit": args.limit,
-        "data_dir": args.data_dir,
-        "mode": "http" if args.http else "in-process",
-        "policy": args.policy,
-        "torch_threads": args.torch_threads,
-    }
-    if args.llm_base_url and args.llm_model:
-        base["llm"] = LLMEndpoint(base_url=args.llm_base_url, model=args.llm_model, api_key=args.llm_api_key)
-    world = open_world(BenchConfig.model_validate(base))
-    embedder = None if args.http else await asyncio.to_thread(load_embedder)
-    parts = set(args.only.split(","))
+    embedder = None if opts.http else await asyncio.to_thread(load_embedder)
     results: dict[str, Any] = {"config": {k: str(v) for k, v in base.items()}, "started_at": time.time()}
     doc = [
-        f"# SE-VLN paper experiments in shape: `{args.dataset}`, first {args.limit} episodes",
+        f"# SE-VLN paper experiments in shape: `{opts.dataset}`, first {opts.limit} episodes",
         "",
-        f"Mode {base['mode']}, policy {args.policy}; command: `{' '.join(sys.argv)}`. Rates ×100, NE/TL in metres. "
+        f"Mode {base['mode']}, policy {opts.policy}; command: `{opts.command}`. Rates ×100, NE/TL in metres. "
         "Every row is one run of `sevln bench` with its report under `runs/`.",
         "",
     ]
+    cfg = opts.base_config
 
-    def cfg(**over: Any) -> BenchConfig:
-        return BenchConfig.model_validate({**base, **over})
-
-    if "table1" in parts:
+    if "table1" in opts.parts:
         rows = []
         for cot in (True, False):
             for refl in (True, False):
@@ -161,12 +163,12 @@ async def main_async(args: argparse.Namespace) -> None:
         )
         results["table1"] = rows
         note = PAPER_NOTES["table1"]
-        if args.policy == "builtin":
+        if opts.policy == "builtin":
             note += (
                 " — the built-in policy does not read `cot`, so CoT rows equal their pairs by construction"
             )
         doc += table("Table 1: chain of thought × reflection (2 shots)", rows, note)
-    if "shots" in parts:
+    if "shots" in opts.parts:
         rows = [
             (f"{n} shots", await run_one(f"shots-{n}", cfg(shots=n), world, embedder, out)) for n in SHOTS
         ]
@@ -176,10 +178,10 @@ async def main_async(args: argparse.Namespace) -> None:
             rows,
             PAPER_NOTES["shots"],
         )
-    if "entries" in parts:
+    if "entries" in opts.parts:
         rows = []
-        split = warmup_split(args.dataset)
-        for n in args.entries:
+        split = warmup_split(opts.dataset)
+        for n in opts.entries:
             warm = cfg(dataset=split, limit=n if n else None, reflection=True)
             run = await run_one(
                 f"entries-{n}", cfg(reflection=False), world, embedder, out, warmup=warm if n else None
@@ -191,8 +193,8 @@ async def main_async(args: argparse.Namespace) -> None:
             rows,
             PAPER_NOTES["entries"],
         )
-    if "baseline" in parts:
-        with FakeLLMServer(delay_ms=0.0, mode="random", seed=args.seed) as fake:
+    if "baseline" in opts.parts:
+        with FakeLLMServer(delay_ms=0.0, mode="random", seed=opts.seed) as fake:
             walk = cfg(
                 policy="llm", reflection=False, shots=0, llm=LLMEndpoint(base_url=fake.base_url, model="fake")
             )
@@ -204,7 +206,7 @@ async def main_async(args: argparse.Namespace) -> None:
             ]
         results["baseline"] = rows
         doc += table("Baseline: random walk through the same harness", rows)
-    paper = PAPER_GPT4O.get(args.dataset)
+    paper = PAPER_GPT4O.get(opts.dataset)
     if paper:
         doc += [
             "## The paper's headline (GPT-4o), theirs",
@@ -215,31 +217,4 @@ async def main_async(args: argparse.Namespace) -> None:
         ]
     (out / "results.md").write_text("\n".join(doc))
     (out / "results.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
-    print(f"wrote {out / 'results.md'}")
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", default="synthetic:test")
-    parser.add_argument("--limit", type=int, default=24)
-    parser.add_argument("--data-dir", type=Path, default=None)
-    parser.add_argument("--http", action="store_true", help="every run through a fresh embedded server")
-    parser.add_argument("--policy", choices=("builtin", "llm"), default="builtin")
-    parser.add_argument("--llm-base-url", default=None)
-    parser.add_argument("--llm-model", default=None)
-    parser.add_argument("--llm-api-key", default=None)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--torch-threads", type=int, default=1)
-    parser.add_argument("--only", default="table1,shots,entries,baseline")
-    parser.add_argument(
-        "--entries",
-        type=lambda v: [int(x) for x in v.split(",")],
-        default=list(ENTRIES),
-        help="store sizes for the Fig. 4 sweep (default 0,10,30,50)",
-    )
-    parser.add_argument("--out", type=Path, default=Path("bench-out/paper"))
-    asyncio.run(main_async(parser.parse_args()))
-
-
-if __name__ == "__main__":
-    main()
+    return out / "results.md"

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import shutil
-import socket
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 from sqlalchemy.engine import URL, make_url
+
+from bench.processes import chroma_executable, free_port
 
 LOCAL_POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 
@@ -70,18 +69,6 @@ def postgres_server(url: str | None) -> tuple[PostgresServer | None, str]:
             f"PostgreSQL at {where} is unreachable ({type(exc).__name__}); set SEVLN_TEST_DATABASE_URL",
         )
     return server, ""
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def chroma_executable() -> str | None:
-    """The `chroma` CLI installed beside this Python (chromadb's console script)."""
-    beside = Path(sys.executable).with_name("chroma")
-    return str(beside) if beside.exists() else shutil.which("chroma")
 
 
 class ChromaServer:

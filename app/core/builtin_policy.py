@@ -24,7 +24,7 @@ from app.core.ports import Embedder
 
 @dataclass(frozen=True)
 class BuiltinParams:
-    """Weights and thresholds; tuned on R2R train/val_seen only (see bench/tune_builtin.py)."""
+    """Weights and thresholds; tuned on R2R train/val_seen only (`sevln bench run --no-reflection --param NAME=VALUE`)."""
 
     w_text: float = 1.0
     w_next: float = 0.35

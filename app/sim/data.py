@@ -1,7 +1,7 @@
 """The R2R / REVERIE / Matterport3D data folder: its default location, a check of what app.sim.r2r reads from it
 (each problem said in one sentence with its fix), and `sevln data check`.
 
-Layout (the data README has the formats): `connectivity/<scan>_connectivity.json` and `connectivity/scans.txt`;
+Layout (docs/data.md has the formats and sources): `connectivity/<scan>_connectivity.json` and `connectivity/scans.txt`;
 `r2r/R2R_{train,val_seen,val_unseen,test}.json` and `r2r/MapGPT_72_scenes_processed.json`;
 `reverie/REVERIE_{val_seen,val_unseen}.json` and `reverie/BBoxes.json`; per scan under `navgpt_observations/`:
 `observations_list/`, `observations_list_summarized/` and `objects_list/<scan>.json`,
@@ -42,7 +42,7 @@ _SPLIT_FIELDS: dict[str, tuple[str, ...]] = {
 }
 FOLDER_FIX = (
     "pass --data-dir /path/to/data or set SEVLN_DATA_DIR to the folder that holds connectivity/, r2r/, "
-    "reverie/ and navgpt_observations/ (the data README describes it)."
+    "reverie/ and navgpt_observations/ (docs/data.md describes it and where to get it)."
 )
 
 
@@ -95,7 +95,7 @@ class DataDirError(ValueError):
 
 
 def _copy_fix(rel: str) -> str:
-    return f"copy {rel} again from a complete data folder (the data README names where each file comes from)."
+    return f"copy {rel} again from a complete data folder (docs/data.md says where each file comes from)."
 
 
 class _Checker:
@@ -200,7 +200,9 @@ class _Checker:
             self.shape(BBOXES, value, dict, 'an object keyed by "<scan>_<viewpoint>"')
 
 
-def check_data_dir(path: Path, *, splits: Iterable[str] | None = None, quick: bool = False) -> list[DataProblem]:
+def check_data_dir(
+    path: Path, *, splits: Iterable[str] | None = None, quick: bool = False
+) -> list[DataProblem]:
     """Every problem of a data folder, in a stable order (empty when it is fine).
 
     `splits` limits the check to what those splits need (their files, the scans they name and those scans'
@@ -287,7 +289,8 @@ def check_command(
         Path | None, typer.Option(help="the data folder (default SEVLN_DATA_DIR, else ./data)")
     ] = None,
     quick: Annotated[
-        bool, typer.Option(help="per-scan files: presence only, no parsing (milliseconds instead of a second)")
+        bool,
+        typer.Option(help="per-scan files: presence only, no parsing (milliseconds instead of a second)"),
     ] = False,
 ) -> None:
     """Check the data folder: prints OK, or each problem with its fix and exits 1."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -14,22 +13,10 @@ import typer
 
 from app.core.agent import NavigationAgent
 from app.core.episode import AgentConfig
+from app.sim.data import DataDirError, exit_on_data_problems
 from app.sim.runner import EpisodeReport, EpisodeRunner, summary
 from app.sim.world import NavigationWorld
-
-DEFAULT_DATA_DIR = Path("../shared/data")
-
-
-def open_world(dataset: str, data_dir: Path | None) -> NavigationWorld:
-    """The synthetic world for `synthetic:*`, else the R2R/REVERIE text world read from the data directory."""
-    if dataset.startswith("synthetic"):
-        from app.sim.synthetic import SyntheticWorld
-
-        return SyntheticWorld()
-    from app.sim.r2r import R2RTextWorld
-
-    folder = data_dir or Path(os.environ.get("SEVLN_DATA_DIR", DEFAULT_DATA_DIR))
-    return R2RTextWorld(folder)
+from app.sim.worlds import open_world
 
 
 def in_process_agent() -> NavigationAgent:
@@ -95,7 +82,7 @@ def run_command(
     ] = True,
     shots: Annotated[int, typer.Option(min=0, max=10, help="experiences retrieved per episode (N-shot)")] = 2,
     data_dir: Annotated[
-        Path | None, typer.Option(help="data directory (default SEVLN_DATA_DIR or ../shared/data)")
+        Path | None, typer.Option(help="data directory (default SEVLN_DATA_DIR, else ./data)")
     ] = None,
     out: Annotated[
         Path | None, typer.Option(help="write report.json (per-episode trajectories) here")
@@ -105,7 +92,13 @@ def run_command(
     from rich.console import Console
     from rich.table import Table
 
-    world = open_world(dataset, data_dir)
+    with exit_on_data_problems():
+        try:
+            world = open_world(dataset, data_dir)
+        except DataDirError:
+            raise
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--dataset") from exc
     config = AgentConfig(shots=shots if reflection else 0, reflection=reflection)
     t0 = time.perf_counter()
     reports = asyncio.run(run_in_process(world, dataset, limit=limit, config=config))

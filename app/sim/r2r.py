@@ -1,6 +1,7 @@
-"""R2R / REVERIE as a text world: Matterport3D graphs plus NavGPT's captions, read from the shared data folder.
+"""R2R / REVERIE as a text world: Matterport3D graphs plus NavGPT's captions, read from the data folder
+(app.sim.data: --data-dir, else SEVLN_DATA_DIR, else ./data; app.sim.data.check_data_dir validates it).
 
-Layout (see the data README): `connectivity/<scan>_connectivity.json`, `navgpt_observations/*`, `r2r/*.json`,
+Layout (docs/data.md): `connectivity/<scan>_connectivity.json`, `navgpt_observations/*`, `r2r/*.json`,
 `reverie/*.json`, `reverie/BBoxes.json`. Everything is loaded lazily per scan and cached, and each viewpoint's
 observation is built once; `observe()` then only copies it with the requested heading.
 

@@ -13,7 +13,8 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.servers import ChromaServer, chroma_executable
+from bench.processes import chroma_executable
+from tests.servers import ChromaServer
 from tests.service import AppFactory, error_of, resources_of, running
 
 

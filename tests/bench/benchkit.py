@@ -12,9 +12,9 @@ from typing import Any
 import httpx
 import pytest
 
-from app.bench.config import BenchConfig
-from app.bench.harness import BenchResult, run_bench
 from app.sim.synthetic import SyntheticWorld
+from bench.config import BenchConfig
+from bench.harness import BenchResult, run_bench
 
 LIMIT = 9
 

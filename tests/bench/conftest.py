@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from benchkit import LIMIT, run_http, run_in_process
 
-from app.bench.config import BenchConfig
-from app.bench.harness import BenchResult
 from app.sim.synthetic import SyntheticWorld
+from bench.config import BenchConfig
+from bench.harness import BenchResult
+from tests.bench.benchkit import LIMIT, run_http, run_in_process
 
 
 @pytest.fixture(scope="session")

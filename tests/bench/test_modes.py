@@ -10,14 +10,14 @@ from typing import Any
 
 import httpx
 import pytest
-from benchkit import LIMIT, run_http, run_in_process
 
-from app.bench.config import BenchConfig, LLMEndpoint
-from app.bench.fake_llm import FakeLLMServer, answer
-from app.bench.harness import BenchResult
-from app.bench.report import summary
 from app.core.prompts import decision_schema, reflection_schema
 from app.sim.synthetic import SyntheticWorld
+from bench.config import BenchConfig, LLMEndpoint
+from bench.fake_llm import FakeLLMServer, answer
+from bench.harness import BenchResult
+from bench.report import summary
+from tests.bench.benchkit import LIMIT, run_http, run_in_process
 
 
 def test_http_and_in_process_walk_identical_trajectories(
@@ -94,6 +94,20 @@ def test_no_evaluator_builtin_reflects_nothing(world: SyntheticWorld, embedder: 
     assert all(set(r.metrics) >= {"sr", "spl"} for r in result.records)  # scored by the harness all the same
 
 
+def test_builtin_params_tune_the_in_process_policy(world: SyntheticWorld, embedder: Any) -> None:
+    from bench.config import parse_builtin_params
+
+    assert parse_builtin_params(["w_turn=0.6", "max_moves=1"]) == {"w_turn": 0.6, "max_moves": 1}
+    with pytest.raises(ValueError, match="NAME one of"):
+        parse_builtin_params(["nonsense=1"])
+    with pytest.raises(ValueError, match="--in-process"):
+        BenchConfig(builtin_params={"max_moves": 1})
+    cfg = BenchConfig(limit=3, mode="in-process", reflection=False, builtin_params={"max_moves": 1})
+    result = run_in_process(cfg, world, embedder)
+    assert result.error is None and all(len(r.trajectory) <= 2 for r in result.records)
+    assert "max_moves=1" in cfg.describe()
+
+
 def test_fake_llm_answers_are_schema_valid() -> None:
     letters = ["A", "B", "C"]
     prompt = "Instruction: go\nAction options (step 2):\nA. stop"
@@ -152,11 +166,11 @@ def test_llm_policy_end_to_end_over_http_and_in_process(
 def test_fresh_store_refuses_a_server_that_holds_experience(
     world: SyntheticWorld, embedder: Any, tmp_path: Path
 ) -> None:
-    from app.bench.http_robot import BenchError
+    from bench.http_robot import RobotError
 
     first = run_http(BenchConfig(limit=2), world, embedder, tmp_path)
     assert first.store_end == 2
-    with pytest.raises(BenchError, match="not a fresh store"):
+    with pytest.raises(RobotError, match="not a fresh store"):
         run_http(BenchConfig(limit=2), world, embedder, tmp_path)
     kept = run_http(BenchConfig(limit=2, fresh_store=False), world, embedder, tmp_path)
     assert kept.store_start == 2 and kept.store_end == 4
@@ -166,9 +180,8 @@ def test_fresh_store_refuses_a_server_that_holds_experience(
 
 def test_embedded_server_subprocess(world: SyntheticWorld, tmp_path: Path) -> None:
     """The harness starts `sevln serve`'s app itself (uvicorn subprocess, fresh var dir) and plays over TCP."""
-    from benchkit import app_import_error
-
-    from app.bench.harness import run_bench
+    from bench.harness import run_bench
+    from tests.bench.benchkit import app_import_error
 
     if app_import_error():
         pytest.skip(str(app_import_error()))
@@ -183,7 +196,7 @@ def test_embedded_server_subprocess(world: SyntheticWorld, tmp_path: Path) -> No
 
 
 def test_embedded_server_environment_sets_the_embedder_processes_only_when_asked(tmp_path: Path) -> None:
-    from app.bench.server import EmbeddedServer
+    from bench.server import EmbeddedServer
 
     assert EmbeddedServer(embedder_processes=0).environment(tmp_path)["SEVLN_EMBEDDER_PROCESSES"] == "0"
     assert "SEVLN_EMBEDDER_PROCESSES" not in EmbeddedServer().environment(tmp_path)

@@ -1,40 +1,35 @@
-"""bench/paper.py writes one results document whose rows are the runs' own report summaries."""
+"""`sevln bench paper` writes one results document whose rows are the runs' own report summaries."""
 
 from __future__ import annotations
 
-import argparse
-import asyncio
-import importlib.util
 import json
 from pathlib import Path
 
-from app.bench.report import load_report
+from typer.testing import CliRunner
 
-REPO = Path(__file__).resolve().parents[2]
+from bench.cli import bench_app
+from bench.report import load_report
 
 
-def test_paper_script_writes_every_table(tmp_path: Path) -> None:
-    spec = importlib.util.spec_from_file_location("sevln_paper", REPO / "bench" / "paper.py")
-    assert spec is not None and spec.loader is not None
-    paper = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(paper)
-    args = argparse.Namespace(
-        dataset="synthetic:test",
-        limit=6,
-        data_dir=None,
-        http=False,
-        policy="builtin",
-        llm_base_url=None,
-        llm_model=None,
-        llm_api_key=None,
-        seed=0,
-        torch_threads=1,
-        only="shots,entries,baseline",
-        entries=[0, 4],
-        out=tmp_path,
-    )
-    asyncio.run(paper.main_async(args))
+def test_paper_writes_every_table(tmp_path: Path) -> None:
+    args = [
+        "paper",
+        "--limit",
+        "6",
+        "--only",
+        "shots,entries,baseline",
+        "--entries",
+        "0,4",
+        "--out",
+        str(tmp_path),
+    ]
+    result = CliRunner().invoke(bench_app, args)
+    assert result.exit_code == 0, result.output
+    assert f"wrote {tmp_path / 'results.md'}" in result.output
     text = (tmp_path / "results.md").read_text()
+    assert (
+        "paper --limit 6 --only shots,entries,baseline --entries 0,4 --out" in text
+    )  # the command, in the doc
     assert "## Fig. 2: number of retrieved experiences" in text
     assert "## Fig. 4: experience entries in the store" in text
     assert "## Baseline: random walk through the same harness" in text

@@ -4,21 +4,23 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from benchkit import LIMIT, run_in_process
 from typer.testing import CliRunner
 
-from app.bench.cli import bench_app
-from app.bench.config import BenchConfig
-from app.bench.harness import BenchResult
-from app.bench.plots import rolling
-from app.bench.report import compare, load_report, percentiles, recompute, write_outputs
 from app.core.metrics import OutcomeEvaluator, summarize
 from app.sim.synthetic import SyntheticWorld
+from bench.cli import bench_app
+from bench.config import BenchConfig
+from bench.distribution import distribution
+from bench.harness import BenchResult
+from bench.plots import rolling
+from bench.report import compare, load_report, recompute, write_outputs
+from tests.bench.benchkit import LIMIT, run_in_process
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -105,6 +107,20 @@ def test_summary_markdown_and_plots(written: tuple[Path, dict[str, Any]]) -> Non
         assert data.startswith(PNG) and len(data) > 5000
 
 
+def test_without_matplotlib_a_run_writes_its_report_and_says_the_plots_were_skipped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # `import matplotlib` now raises ImportError
+    out = tmp_path / "no-plots"
+    result = CliRunner().invoke(bench_app, ["--in-process", "--limit", "2", "--quiet", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["summary"]["episodes"] == 2 and (out / "summary.md").exists()
+    assert report["plots"] == [] and "matplotlib is not installed" in report["plots_skipped"]
+    assert "plots skipped: matplotlib is not installed" in result.output
+    assert not (out / "evolution.png").exists()
+
+
 def test_compare_shows_deltas(
     written: tuple[Path, dict[str, Any]], world: SyntheticWorld, embedder: Any, tmp_path: Path
 ) -> None:
@@ -140,8 +156,10 @@ def test_cli_rejects_bad_switches(tmp_path: Path) -> None:
     assert result.exit_code != 0 and "OpenAI-compatible endpoint" in result.output
 
 
-def test_percentiles_and_rolling() -> None:
-    stats = percentiles([5.0, 1.0, 3.0, 2.0, 4.0])
-    assert (stats["n"], stats["p50"], stats["p90"], stats["max"], stats["mean"]) == (5, 3.0, 5.0, 5.0, 3.0)
-    assert percentiles([])["n"] == 0
+def test_distribution_is_numpys_linear_percentile_and_rolling() -> None:
+    values = [5.0, 1.0, 3.0, 2.0, 4.0]
+    stats = distribution(values)
+    assert (stats["n"], stats["p50"], stats["max"], stats["mean"]) == (5, 3.0, 5.0, 3.0)
+    assert stats["p90"] == round(float(np.percentile(values, 90)), 3) == 4.6  # linear, not nearest rank
+    assert distribution([])["n"] == 0
     assert rolling(np.array([1.0, 0.0, 1.0, 1.0]), 2).tolist() == [1.0, 0.5, 0.5, 1.0]

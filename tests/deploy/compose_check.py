@@ -317,7 +317,21 @@ def _check_build(
     for src in dockerfile.copy_sources:
         if not (context / src).exists():
             problems.append(f"{path.name} copies {src}, which is not in the build context {context.name}")
+    for package in _packages(root):
+        if package not in dockerfile.copy_sources:
+            problems.append(
+                f"{path.name} does not copy the package {package}/, which `pip install .` installs (and whose "
+                "entry points the image's sevln loads)"
+            )
     return dockerfile
+
+
+def _packages(root: Path) -> list[str]:
+    """Top-level packages the wheel installs ([tool.setuptools.packages.find] include patterns)."""
+    import tomllib
+
+    find = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    return sorted({pattern.rstrip("*").split(".")[0] for pattern in find.get("include", [])})
 
 
 def _console_scripts(root: Path) -> dict[str, str]:

@@ -74,7 +74,7 @@ def test_the_dockerfile_is_parsed_for_what_compose_relies_on() -> None:
     assert df.healthcheck
     assert "TORCH_INDEX_URL" in df.args
     assert df.env["SEVLN_PORT"] == "8000" and df.env["SEVLN_HOST"] == "0.0.0.0"
-    assert df.copy_sources == ["pyproject.toml", "README.md", "app"]
+    assert {"pyproject.toml", "app", "bench"} <= set(df.copy_sources)
 
 
 # -- each mutation breaks one thing; the checker must say so -------------------------------------------------------
@@ -303,3 +303,13 @@ def test_a_dockerfile_that_copies_a_missing_path_is_reported(compose: dict[str, 
     assert any(
         p.startswith("Dockerfile copies sevln, which is not in the build context") for p in problems
     ), problems
+
+
+def test_a_dockerfile_that_leaves_out_an_installed_package_is_reported(compose: dict[str, Any]) -> None:
+    real = (REPO_ROOT / "Dockerfile").read_text()
+    broken = real.replace("COPY bench ./bench\n", "")
+    assert broken != real
+    problems = check_compose(
+        compose, read=lambda path: broken if path.name == "Dockerfile" else path.read_text()
+    )
+    assert any(p.startswith("Dockerfile does not copy the package bench/") for p in problems), problems

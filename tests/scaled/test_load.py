@@ -1,4 +1,4 @@
-"""A short run of the load benchmark (app/bench/load.py) against a fresh scaled topology of processes."""
+"""A short run of the load benchmark (`sevln bench load`, bench/load.py) against a fresh scaled topology of processes."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from app.bench.load import LoadConfig, markdown, run_load
-from app.bench.topology import LOCAL_POSTGRES, ScaledTopology, missing_requirements
+from bench.load import LoadConfig, markdown, run_load
+from bench.topology import LOCAL_POSTGRES, ScaledTopology, missing_requirements
 
 pytestmark = pytest.mark.scaled
 REDIS_URL = "redis://127.0.0.1:6379/14"  # a database of the local Redis of its own (flushed)

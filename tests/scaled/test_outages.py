@@ -21,9 +21,10 @@ import httpx
 import pytest
 
 from app.sim.synthetic import SyntheticWorld
-from tests.api.conftest import make_settings, running
-from tests.api.robot import drive, register
-from tests.api.servers import ChromaServer, chroma_executable, free_port
+from bench.processes import chroma_executable, free_port
+from tests.robot import drive, register
+from tests.servers import ChromaServer
+from tests.service import make_settings, running
 
 pytestmark = pytest.mark.scaled
 WORLD = SyntheticWorld(seed=11, houses=2)

@@ -20,8 +20,9 @@ import httpx
 import pytest
 
 from app.sim.synthetic import SyntheticWorld
-from tests.api.robot import drive, register
-from tests.api.servers import ChromaServer, PostgresServer, chroma_executable, free_port, postgres_server
+from bench.processes import chroma_executable, free_port
+from tests.robot import drive, register
+from tests.servers import ChromaServer, PostgresServer, postgres_server
 
 pytestmark = pytest.mark.scaled
 WORLD = SyntheticWorld(seed=5, houses=2)
@@ -289,7 +290,7 @@ async def test_worker_killed_mid_job_completes_exactly_once_after_restart(topolo
     from sqlalchemy.ext.asyncio import create_async_engine
 
     from app.db.engine import Database
-    from app.db.repositories import jobs as jobs_repo
+    from app.services.jobs import repository as jobs_repo
 
     assert topology.worker is not None
     async with httpx.AsyncClient(base_url=topology.api1, timeout=30) as api1:

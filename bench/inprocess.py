@@ -10,9 +10,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from app.bench.config import BenchConfig, LLMEndpoint
-from app.bench.protocols import CURRENT_EXCLUDE, FilteringIndex, exclusion
-from app.bench.records import EpisodeRecord, RetrievedRef, StepTiming
 from app.core.agent import NavigationAgent, StepResult
 from app.core.episode import AgentConfig, EpisodeState, Feedback
 from app.core.experience import Experience
@@ -22,6 +19,9 @@ from app.core.policy import Policy
 from app.core.ports import ChatModel, Embedder, ExperienceIndex
 from app.sim.runner import EpisodeRunner
 from app.sim.world import Episode, NavigationWorld
+from bench.config import BenchConfig, LLMEndpoint, builtin_param_types
+from bench.protocols import CURRENT_EXCLUDE, FilteringIndex, exclusion
+from bench.records import EpisodeRecord, RetrievedRef, StepTiming
 
 
 @dataclass
@@ -125,15 +125,23 @@ def make_index(embedder: Embedder, store_dir: Path) -> ExperienceIndex:
     return ChromaExperienceIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
 
 
-def build_agent(embedder: Embedder, index: ExperienceIndex, llm: ChatModel | None) -> BenchAgent:
-    """The agent the embedded service builds (app.main.build_agent), over a filtering index."""
-    from app.core.builtin_policy import BuiltinPolicy
+def build_agent(
+    embedder: Embedder,
+    index: ExperienceIndex,
+    llm: ChatModel | None,
+    builtin_params: Mapping[str, float] | None = None,
+) -> BenchAgent:
+    """The agent the embedded service builds (app.bootstrap.build_agent), over a filtering index; `builtin_params`
+    overrides the built-in policy's weights and thresholds (tuning)."""
+    from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
     from app.core.corrector import ExperienceCorrector
     from app.core.landmarks import LandmarkMatcher
     from app.core.retrieval import ExperienceRetriever
     from app.core.scene import SceneDescriber
 
-    policies: dict[str, Policy] = {"builtin": BuiltinPolicy(embedder)}
+    types = builtin_param_types()
+    params = BuiltinParams(**{k: types[k](v) for k, v in builtin_params.items()}) if builtin_params else None
+    policies: dict[str, Policy] = {"builtin": BuiltinPolicy(embedder, params)}
     if llm is not None:
         from app.core.decider import MultiStepDecider
         from app.core.prompting import PromptGenerator
@@ -176,7 +184,7 @@ class InProcessBackend:
             store = Path(scratch.name)
         else:
             store = cfg.store_dir
-        agent = build_agent(embedder, make_index(embedder, store), llm)
+        agent = build_agent(embedder, make_index(embedder, store), llm, cfg.builtin_params)
         return cls(world, agent, llm=llm, scratch=scratch)
 
     async def prepare(self, cfg: BenchConfig) -> None:

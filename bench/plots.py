@@ -1,4 +1,7 @@
-"""PNG plots of a report (matplotlib, Agg): the self-evolution curve and the step latency histogram."""
+"""PNG plots of a report (matplotlib, Agg): the self-evolution curve and the step latency histogram.
+
+matplotlib comes with the optional `bench` extra and is imported only when plotting, so a run without it still
+writes report.json and summary.md."""
 
 from __future__ import annotations
 
@@ -6,6 +9,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+PLOTTING_EXTRA = "pip install 'sevln[bench]'"
+
+
+class PlotsUnavailable(RuntimeError):
+    """matplotlib is not installed, so no plots can be drawn."""
 
 
 def rolling(values: np.ndarray, window: int) -> np.ndarray:
@@ -22,8 +31,11 @@ def evolution_window(n: int) -> int:
 
 
 def write_plots(report: dict[str, Any], out: Path) -> list[str]:
-    """evolution.png and latency.png into `out`; returns their file names."""
-    import matplotlib
+    """evolution.png and latency.png into `out`; returns their file names (PlotsUnavailable without matplotlib)."""
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise PlotsUnavailable(f"matplotlib is not installed ({PLOTTING_EXTRA} adds it)") from exc
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -1,12 +1,11 @@
-"""Start the service the way `sevln serve` runs it (uvicorn, app.main:create_app) on a free loopback port."""
+"""The embedded service for a benchmark: what `sevln serve` runs (uvicorn, app.main:create_app) as a child process
+on a free loopback port, with SQLite and Chroma in its own var dir."""
 
 from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -14,37 +13,12 @@ from types import TracebackType
 
 import httpx
 
-from app.bench.config import LLMEndpoint
+from bench.config import LLMEndpoint
+from bench.processes import SOURCE_ROOT, free_port, uvicorn_command
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 # Settings that would point the embedded server at something other than its own fresh folder.
 _SCALED = ("DATABASE_URL", "CHROMA_URL", "CHROMA_PATH", "QUEUE_URL", "EVENTS_URL", "API_KEYS", "VAR_DIR")
 _LLM = ("LLM_BASE_URL", "LLM_MODEL", "LLM_API_KEY", "LLM_TIMEOUT_S", "LLM_VISION")
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def uvicorn_command(port: int) -> list[str]:
-    """What `sevln serve` runs, as a child process on 127.0.0.1:`port`."""
-    return [
-        sys.executable,
-        "-m",
-        "uvicorn",
-        "--factory",
-        "app.main:create_app",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--log-level",
-        "warning",
-        "--no-access-log",
-    ]
 
 
 class EmbeddedServer:
@@ -123,7 +97,7 @@ class EmbeddedServer:
         self._log = log
         self.log_path = log_path
         self._proc = subprocess.Popen(
-            cmd, cwd=REPO_ROOT, env=self.environment(var_dir), stdout=log, stderr=subprocess.STDOUT
+            cmd, cwd=SOURCE_ROOT, env=self.environment(var_dir), stdout=log, stderr=subprocess.STDOUT
         )
         try:
             self._wait_ready()

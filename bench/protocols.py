@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.bench.config import LeakProtocol
 from app.core.experience import Experience
 from app.core.ports import ExperienceIndex
 from app.sim.world import Episode
+from bench.config import LeakProtocol
 
 
 @dataclass(frozen=True)

@@ -8,14 +8,15 @@ import os
 import platform
 import statistics
 import subprocess
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from app.bench.harness import BenchResult
-from app.bench.records import EpisodeRecord
 from app.core.metrics import EpisodeMetrics, OutcomeEvaluator, summarize
 from app.sim.world import NavigationWorld
+from bench.distribution import distribution
+from bench.harness import BenchResult
+from bench.records import EpisodeRecord
 
 SCHEMA = "sevln-bench/1"
 METRIC_KEYS = ("ne", "osr", "sr", "spl", "ndtw", "sdtw", "cls", "tl")
@@ -38,41 +39,22 @@ PAPER_GPT4O: dict[str, dict[str, float]] = {
 TOLERANCE = 1e-9
 
 
-def percentiles(values: Iterable[float]) -> dict[str, float]:
-    """p50/p90/p99/mean/max (nearest rank) of a sample, rounded to 0.001; zeros for an empty one."""
-    data = sorted(values)
-    if not data:
-        return {"n": 0, "p50": 0.0, "p90": 0.0, "p99": 0.0, "mean": 0.0, "max": 0.0}
-
-    def rank(q: float) -> float:
-        return data[min(len(data) - 1, max(0, math.ceil(q / 100.0 * len(data)) - 1))]
-
-    return {
-        "n": len(data),
-        "p50": round(rank(50), 3),
-        "p90": round(rank(90), 3),
-        "p99": round(rank(99), 3),
-        "mean": round(statistics.fmean(data), 3),
-        "max": round(data[-1], 3),
-    }
-
-
 def latency(records: Sequence[EpisodeRecord]) -> dict[str, dict[str, float]]:
     """Per-step split (wall, http, service, policy, llm) and per-episode phases, in milliseconds."""
     steps = [t for r in records for t in r.step_timings]
     return {
-        "step_wall": percentiles(t.wall_ms for t in steps),
-        "step_http": percentiles(t.http_ms for t in steps),
-        "step_service": percentiles(t.service_ms for t in steps),
-        "step_policy": percentiles(t.policy_ms for t in steps),
-        "step_llm": percentiles(t.llm_ms for t in steps),
-        "retrieval": percentiles(r.retrieval_ms for r in records),
-        "session_start": percentiles(r.start_ms for r in records),
-        "protocol_guard": percentiles(r.protocol_ms for r in records),
-        "finish": percentiles(r.finish_ms for r in records),
-        "reflection": percentiles(r.reflection_ms for r in records),
-        "reflection_job": percentiles(r.job_ms for r in records if r.job_ms is not None),
-        "episode": percentiles(r.wall_ms for r in records),
+        "step_wall": distribution(t.wall_ms for t in steps),
+        "step_http": distribution(t.http_ms for t in steps),
+        "step_service": distribution(t.service_ms for t in steps),
+        "step_policy": distribution(t.policy_ms for t in steps),
+        "step_llm": distribution(t.llm_ms for t in steps),
+        "retrieval": distribution(r.retrieval_ms for r in records),
+        "session_start": distribution(r.start_ms for r in records),
+        "protocol_guard": distribution(r.protocol_ms for r in records),
+        "finish": distribution(r.finish_ms for r in records),
+        "reflection": distribution(r.reflection_ms for r in records),
+        "reflection_job": distribution(r.job_ms for r in records if r.job_ms is not None),
+        "episode": distribution(r.wall_ms for r in records),
     }
 
 
@@ -336,12 +318,17 @@ def compare_markdown(a: dict[str, Any], b: dict[str, Any]) -> str:
 
 
 def write_outputs(result: BenchResult, out: Path) -> dict[str, Any]:
-    """report.json, summary.md and the PNG plots into `out`; returns the report."""
-    from app.bench.plots import write_plots
+    """report.json, summary.md and the PNG plots into `out`; returns the report. Without matplotlib (the
+    `bench` extra) the plots are skipped and `plots_skipped` says why."""
+    from bench.plots import PlotsUnavailable, write_plots
 
     out.mkdir(parents=True, exist_ok=True)
     report = build_report(result)
-    report["plots"] = write_plots(report, out)
+    try:
+        report["plots"] = write_plots(report, out)
+    except PlotsUnavailable as exc:
+        report["plots"] = []
+        report["plots_skipped"] = str(exc)
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "summary.md").write_text(markdown(report))
     return report

@@ -18,15 +18,16 @@ from typing import Any
 
 import numpy as np
 
-from app.bench.config import BenchConfig
-from app.bench.harness import load_embedder, open_backend, open_world, play, set_torch_threads
-from app.bench.records import EpisodeRecord
-from app.bench.report import percentiles
 from app.core.decision import Action, Decision
 from app.core.policy import DecisionContext, Policy
 from app.core.ports import Embedder
 from app.settings import default_embedder_workers
 from app.sim.world import Episode, NavigationWorld
+from app.sim.worlds import open_world
+from bench.config import BenchConfig
+from bench.distribution import distribution
+from bench.harness import load_embedder, open_backend, play, set_torch_threads
+from bench.records import EpisodeRecord
 
 PROMPT_STEPS = (1, 5, 10, 15)
 Log = Callable[[str], None]
@@ -61,14 +62,14 @@ def _rate(records: Sequence[EpisodeRecord], wall: float) -> dict[str, Any]:
         "steps": steps,
         "wall_s": round(wall, 3),
         "steps_per_s": round(steps / max(wall, 1e-9), 3),
-        "step_wall_ms": percentiles(t.wall_ms for r in records for t in r.step_timings),
+        "step_wall_ms": distribution(t.wall_ms for r in records for t in r.step_timings),
         "step_split_mean_ms": {
             part: round(
                 statistics.fmean(getattr(t, f"{part}_ms") for r in records for t in r.step_timings), 2
             )
             for part in ("http", "service", "policy", "llm")
         },
-        "session_start_ms": percentiles(r.start_ms for r in records),
+        "session_start_ms": distribution(r.start_ms for r in records),
     }
 
 
@@ -88,7 +89,7 @@ async def throughput(opts: PerfOptions, world: NavigationWorld, *, llm: bool, lo
     profits from embeddings another one cached), after one warm-up episode from the end of the split. LLM
     policy (fake server, fixed delay): one server, N·k episodes per robot count; the policy does no embedding.
     """
-    from app.bench.fake_llm import FakeLLMServer
+    from bench.fake_llm import FakeLLMServer
 
     counts = sorted(set(opts.concurrency))
     fake = FakeLLMServer(delay_ms=opts.llm_delay_ms, mode="fixed", stop_at=6) if llm else None
@@ -292,9 +293,9 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
             rows[str(size)] = {
                 "count": index.count(),
                 "load_s": round(load_s, 2),
-                "index_query_ms": percentiles(idx_ms),
-                "unfiltered_query_ms": percentiles(raw_ms),
-                "retriever_ms": percentiles(full_ms),
+                "index_query_ms": distribution(idx_ms),
+                "unfiltered_query_ms": distribution(raw_ms),
+                "retriever_ms": distribution(full_ms),
             }
             log(
                 f"retrieval at {size}: index p50 {rows[str(size)]['index_query_ms']['p50']} ms, "
@@ -341,7 +342,7 @@ async def prompt_sizes(
 ) -> dict[str, Any]:
     """Prompt size of the LLM decider (PromptGenerator, S_R + user message, 2 shots) at steps 1/5/10/15."""
     from app.adapters.memory_index import InMemoryExperienceIndex
-    from app.bench.inprocess import InProcessBackend, build_agent
+    from bench.inprocess import InProcessBackend, build_agent
 
     agent = build_agent(embedder, InMemoryExperienceIndex(), None)
     backend = InProcessBackend(world, agent)
@@ -382,9 +383,11 @@ async def prompt_sizes(
     }
 
 
-async def run_perf(opts: PerfOptions, *, log: Log = print) -> dict[str, Any]:
-    """The selected parts, in one document."""
-    world = open_world(BenchConfig.model_validate({"dataset": opts.dataset, "data_dir": opts.data_dir}))
+async def run_perf(
+    opts: PerfOptions, *, world: NavigationWorld | None = None, log: Log = print
+) -> dict[str, Any]:
+    """The selected parts, in one document (`world`: the dataset's, when the caller opened it already)."""
+    world = world or open_world(opts.dataset, opts.data_dir)
     set_torch_threads(opts.torch_threads)
     embedder = await asyncio.to_thread(load_embedder)
     result: dict[str, Any] = {

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -27,16 +26,10 @@ from typing import IO
 import httpx
 from sqlalchemy.engine import URL, make_url
 
-from app.bench.server import REPO_ROOT, free_port, uvicorn_command
+from bench.processes import SOURCE_ROOT, chroma_executable, free_port, uvicorn_command
 
 LOCAL_POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 DEFAULT_REDIS = "redis://127.0.0.1:6379/12"
-
-
-def chroma_executable() -> str | None:
-    """The `chroma` CLI installed beside this Python (chromadb's console script), else the one on PATH."""
-    beside = Path(sys.executable).with_name("chroma")
-    return str(beside) if beside.exists() else shutil.which("chroma")
 
 
 def conninfo_of(url: str | URL) -> str:
@@ -123,10 +116,6 @@ class ScaledTopology:
         """psycopg connection string of the benchmark's own database."""
         return conninfo_of(self.database_url)
 
-    @property
-    def worker_pid(self) -> int | None:
-        return None if self._worker is None else self._worker.pid
-
     # -- pieces -------------------------------------------------------------------------------------------
     def _admin(self, sql: str) -> None:
         import psycopg
@@ -146,7 +135,7 @@ class ScaledTopology:
     def _spawn(self, name: str, cmd: list[str], env: dict[str, str] | None) -> subprocess.Popen[bytes]:
         log = (self.logs / f"{name}.log").open("ab")
         self._log_files.append(log)
-        return subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        return subprocess.Popen(cmd, cwd=SOURCE_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
 
     def _log_tail(self, name: str, chars: int = 3000) -> str:
         path = self.logs / f"{name}.log"

@@ -12,14 +12,15 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import httpx
-from httpx_aiohttp import AiohttpTransport
 
-from app.bench.config import BenchConfig
-from app.bench.http_robot import HttpBackend
-from app.bench.protocols import FilteringIndex
-from app.bench.records import EpisodeRecord
 from app.core.ports import Embedder
 from app.sim.world import Episode, NavigationWorld
+from app.sim.worlds import open_world
+from bench.config import BenchConfig
+from bench.http_backend import HttpBackend
+from bench.http_robot import http_client
+from bench.protocols import FilteringIndex
+from bench.records import EpisodeRecord
 
 
 class Backend(Protocol):
@@ -55,17 +56,6 @@ class BenchResult:
     planned: int = 0
 
 
-def open_world(cfg: BenchConfig) -> NavigationWorld:
-    """SyntheticWorld(seed) for synthetic:*, else the R2R/REVERIE text world from the data directory."""
-    if cfg.dataset.startswith("synthetic"):
-        from app.sim.synthetic import SyntheticWorld
-
-        return SyntheticWorld(seed=cfg.seed)
-    from app.sim.r2r import R2RTextWorld
-
-    return R2RTextWorld(cfg.resolved_data_dir())
-
-
 def select_episodes(world: NavigationWorld, cfg: BenchConfig) -> list[Episode]:
     """Dataset order (the paper's protocol), or a seeded shuffle with --shuffle; then the first --limit."""
     episodes = world.episodes(cfg.dataset)
@@ -88,22 +78,6 @@ def set_torch_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def http_client(base_url: str, *, api_key: str | None, concurrency: int) -> httpx.AsyncClient:
-    """The robots' client: httpx's API over aiohttp's connection handling, which costs about half as much CPU
-    per request on loopback as httpcore's (0.28 vs 0.55 ms per GET here); the harness is the robot, so its
-    client's cost is part of every HTTP episode it times."""
-    headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
-    limits = httpx.Limits(
-        max_connections=max(concurrency * 2, 10), max_keepalive_connections=max(concurrency, 10)
-    )
-    return httpx.AsyncClient(
-        base_url=base_url,
-        headers=headers,
-        timeout=httpx.Timeout(300.0),
-        transport=AiohttpTransport(limits=limits),
-    )
-
-
 @asynccontextmanager
 async def open_backend(
     cfg: BenchConfig,
@@ -118,7 +92,7 @@ async def open_backend(
     if problem:
         raise ValueError(problem)
     if cfg.mode == "in-process":
-        from app.bench.inprocess import InProcessBackend
+        from bench.inprocess import InProcessBackend
 
         set_torch_threads(cfg.torch_threads)
         model = embedder if embedder is not None else await asyncio.to_thread(load_embedder)
@@ -142,7 +116,7 @@ async def open_backend(
             await backend.prepare(cfg)
             yield backend, {"mode": "http", "server": cfg.server, "embedded": False}
         return
-    from app.bench.server import EmbeddedServer
+    from bench.server import EmbeddedServer
 
     var_dir = None if cfg.fresh_store else cfg.store_dir
     log_path = log_dir / "server.log" if log_dir is not None else None
@@ -228,14 +202,22 @@ async def run_bench(
     client: httpx.AsyncClient | None = None,
     log_dir: Path | None = None,
     show_progress: bool = True,
+    warmup: BenchConfig | None = None,
 ) -> BenchResult:
-    """One benchmark run end to end, with a rich progress bar showing the live SR/OSR/SPL."""
+    """One benchmark run end to end, with a rich progress bar showing the live SR/OSR/SPL.
+
+    With `warmup`, its episodes are played first on the same backend (filling the store, e.g. for the paper's
+    experience-size sweep); the run's figures start after them."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    world = world or open_world(cfg)
+    world = world or open_world(cfg.dataset, cfg.data_dir, seed=cfg.seed)
     episodes = select_episodes(world, cfg)
     started_at = time.time()
     async with open_backend(cfg, world, embedder=embedder, client=client, log_dir=log_dir) as (backend, info):
+        if warmup is not None:
+            _warm, warm_error = await play(backend, select_episodes(world, warmup), warmup)
+            if warm_error:
+                raise RuntimeError(f"the warm-up stopped: {warm_error}")
         store_start = await backend.store_size()
         columns = (
             TextColumn("{task.description}"),

@@ -9,7 +9,7 @@ scene) gets a usable reply. Decisions (a schema with an `action` enum of option 
   drawn (per instruction) uniformly from 3 to 7. This is the random-walk baseline played through the same
   harness.
 
-Run: `python -m app.bench.fake_llm --port 8123 --delay-ms 500 [--mode random]`. It speaks HTTP/1.1 with
+Run: `python -m bench.fake_llm --port 8123 --delay-ms 500 [--mode random]`. It speaks HTTP/1.1 with
 keep-alive on asyncio streams and sleeps with asyncio, so it never serialises concurrent callers.
 """
 
@@ -30,7 +30,7 @@ from typing import Any
 
 import httpx
 
-from app.bench.server import REPO_ROOT, free_port
+from bench.processes import SOURCE_ROOT, free_port
 
 _STEP = re.compile(r"Action options \(step (\d+)\)")
 _INSTRUCTION = re.compile(r"^Instruction: (.*)$", re.MULTILINE)
@@ -212,7 +212,7 @@ class FakeLLMServer:
         cmd = [
             sys.executable,
             "-m",
-            "app.bench.fake_llm",
+            "bench.fake_llm",
             "--port",
             str(self.port),
             "--delay-ms",
@@ -224,7 +224,7 @@ class FakeLLMServer:
             "--seed",
             str(self.seed),
         ]
-        self._proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        self._proc = subprocess.Popen(cmd, cwd=SOURCE_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline:
             if self._proc.poll() is not None:

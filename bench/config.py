@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import os
+import dataclasses
 from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, Field, model_validator
 
 from app.core.episode import AgentConfig
+from app.sim.data import default_data_dir
 
 DATASETS = ("r2r:val_unseen", "r2r:val_seen", "r2r:train", "mapgpt72", "reverie:val_unseen", "synthetic:test")
 # Extra splits the worlds also know (accepted, not advertised): warm-up sets for the experience-size sweep.
@@ -17,7 +18,26 @@ EXTRA_DATASETS = ("synthetic:train", "reverie:val_seen", "r2r:test")
 Mode = Literal["http", "in-process"]
 LeakProtocol = Literal["dataset-order", "other-paths", "other-scans"]
 PolicyName = Literal["builtin", "llm"]
-DEFAULT_DATA_DIR = Path("../shared/data")
+
+
+def builtin_param_types() -> dict[str, type]:
+    """The tunable fields of app.core.builtin_policy.BuiltinParams, with their types (int or float)."""
+    from app.core.builtin_policy import BuiltinParams
+
+    return {f.name: int if f.type in ("int", int) else float for f in dataclasses.fields(BuiltinParams)}
+
+
+def parse_builtin_params(pairs: list[str]) -> dict[str, int | float]:
+    """`NAME=VALUE` pairs (as --param takes them) as BuiltinParams overrides; ValueError names a bad one."""
+    types = builtin_param_types()
+    out: dict[str, int | float] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        name = name.strip()
+        if not sep or name not in types:
+            raise ValueError(f"--param takes NAME=VALUE with NAME one of {', '.join(types)}; got {pair!r}")
+        out[name] = types[name](value)
+    return out
 
 
 class LLMEndpoint(BaseModel):
@@ -57,6 +77,8 @@ class BenchConfig(BaseModel):
     # Embedding worker processes of the embedded server; None = one robot: 0 (the model in the server process,
     # as --in-process runs it), more robots: the server's default. Fixed by runs that compare robot counts.
     embedder_processes: int | None = Field(default=None, ge=0, le=64)
+    # Overrides of the built-in policy's weights and thresholds (BuiltinParams), for tuning in-process.
+    builtin_params: dict[str, int | float] = Field(default_factory=dict)
     label: str | None = None
 
     def server_embedder_processes(self) -> int | None:
@@ -76,6 +98,14 @@ class BenchConfig(BaseModel):
                 "the llm policy needs an OpenAI-compatible endpoint: --llm-base-url and --llm-model "
                 "(or SEVLN_LLM_BASE_URL / SEVLN_LLM_MODEL), or --fake-llm"
             )
+        if self.builtin_params:
+            unknown = sorted(set(self.builtin_params) - set(builtin_param_types()))
+            if unknown:
+                raise ValueError(f"unknown built-in policy parameters: {', '.join(unknown)}")
+            if self.mode != "in-process":
+                raise ValueError(
+                    "--param tunes the in-process policy: add --in-process (a server builds its own)"
+                )
         return self
 
     def store_problem(self, *, external_server: bool) -> str | None:
@@ -95,8 +125,8 @@ class BenchConfig(BaseModel):
         )
 
     def resolved_data_dir(self) -> Path:
-        """--data-dir, else SEVLN_DATA_DIR, else ../shared/data."""
-        return self.data_dir or Path(os.environ.get("SEVLN_DATA_DIR", DEFAULT_DATA_DIR))
+        """--data-dir, else SEVLN_DATA_DIR, else ./data."""
+        return self.data_dir or default_data_dir()
 
     def describe(self) -> str:
         """A one-line human label of the run."""
@@ -107,4 +137,5 @@ class BenchConfig(BaseModel):
         parts += [] if self.reflection else ["no-reflection"]
         parts += [] if self.evaluator else ["no-evaluator"]
         parts += [] if self.protocol == "dataset-order" else [self.protocol]
+        parts += [f"{k}={v:g}" for k, v in sorted(self.builtin_params.items())]
         return " · ".join(parts)

@@ -1,0 +1,457 @@
+"""`sevln bench`: run (the default), compare A B, verify REPORT, perf, load, paper, overhead.
+
+app.cli mounts `bench_app` from the `sevln.commands` entry point; `python -m bench` runs it alone. Every command
+imports what it runs when it runs, so `sevln` itself starts fast.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shlex
+import time
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from app.sim.data import exit_on_data_problems
+from app.sim.worlds import open_world
+from bench.config import DATASETS, BenchConfig, LLMEndpoint, parse_builtin_params
+
+bench_app = typer.Typer(
+    help="The benchmark: play R2R / MapGPT-72 / REVERIE / synthetic episodes through the service (or in-process).",
+    add_completion=False,
+)
+
+Dataset = Annotated[str, typer.Option(help=" | ".join(DATASETS))]
+DataDir = Annotated[Path | None, typer.Option(help="default SEVLN_DATA_DIR, else ./data")]
+
+
+def default_out(dataset: str, mode: str) -> Path:
+    return Path("bench-out") / f"{dataset.replace(':', '-')}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def fake_endpoint(base_url: str) -> LLMEndpoint:
+    return LLMEndpoint(base_url=base_url, model="fake", timeout_s=60.0)
+
+
+def command_line(ctx: typer.Context) -> str:
+    """The command that was run, rebuilt from its parsed options (those at their default left out), for the
+    results documents."""
+    parts = ctx.command_path.split()
+    for param in ctx.command.params:
+        value = ctx.params.get(param.name or "")
+        if param.param_type_name != "option" or value is None or value == param.default or value == []:
+            continue
+        opts = list(param.opts)
+        if getattr(param, "is_flag", False):
+            parts.append(opts[0] if value else list(param.secondary_opts)[0])
+        elif isinstance(value, list | tuple):
+            for item in value:
+                parts += [opts[0], str(item)]
+        else:
+            parts += [opts[0], str(value)]
+    return shlex.join(parts)
+
+
+@bench_app.callback(invoke_without_command=True)
+@bench_app.command("run")
+def run(
+    ctx: typer.Context,
+    dataset: Dataset = "synthetic:test",
+    limit: Annotated[
+        int | None, typer.Option(min=1, help="first N episodes (default: the whole split)")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="synthetic world seed; the --shuffle order")] = 0,
+    shuffle: Annotated[bool, typer.Option(help="seeded shuffle before --limit (not dataset order)")] = False,
+    concurrency: Annotated[int, typer.Option(min=1, max=256, help="robots in parallel")] = 1,
+    policy: Annotated[str, typer.Option(help="builtin | llm")] = "builtin",
+    shots: Annotated[int, typer.Option(min=0, max=10, help="experiences retrieved per episode")] = 2,
+    cot: Annotated[bool, typer.Option(help="chain of thought (thinking/planning) in the decider")] = True,
+    reflection: Annotated[
+        bool, typer.Option(help="reflect after each episode and store the experience")
+    ] = True,
+    evaluator: Annotated[
+        bool, typer.Option(help="finish with the reference path (metrics); --no-evaluator reflects without")
+    ] = True,
+    protocol: Annotated[
+        str, typer.Option(help="dataset-order | other-paths | other-scans")
+    ] = "dataset-order",
+    fresh_store: Annotated[
+        bool, typer.Option("--fresh-store/--keep-store", help="start from an empty experience store")
+    ] = True,
+    store_dir: Annotated[Path | None, typer.Option(help="where a kept store lives (--keep-store)")] = None,
+    in_process: Annotated[
+        bool, typer.Option("--in-process", help="drive the core directly, no HTTP")
+    ] = False,
+    server: Annotated[str | None, typer.Option(help="service URL (default: start the embedded one)")] = None,
+    api_key: Annotated[
+        str | None, typer.Option(envvar="SEVLN_BENCH_API_KEY", help="bearer key for --server")
+    ] = None,
+    max_steps: Annotated[int, typer.Option(min=1, max=100)] = 15,
+    data_dir: DataDir = None,
+    llm_base_url: Annotated[str | None, typer.Option(envvar="SEVLN_LLM_BASE_URL")] = None,
+    llm_model: Annotated[str | None, typer.Option(envvar="SEVLN_LLM_MODEL")] = None,
+    llm_api_key: Annotated[str | None, typer.Option(envvar="SEVLN_LLM_API_KEY")] = None,
+    fake_llm: Annotated[
+        str | None, typer.Option(help="start the fake OpenAI-compatible server: fixed | random (random walk)")
+    ] = None,
+    fake_llm_delay_ms: Annotated[float, typer.Option(min=0)] = 500.0,
+    job_timeout_s: Annotated[float, typer.Option(min=1)] = 300.0,
+    torch_threads: Annotated[
+        int, typer.Option(min=0, help="torch threads for the embedder (0 = torch default); server env too")
+    ] = 1,
+    param: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="NAME=VALUE: override a built-in policy weight or threshold (BuiltinParams; tuning, with "
+            "--in-process); repeatable"
+        ),
+    ] = None,
+    label: Annotated[str | None, typer.Option(help="name of the run in reports")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="output folder (default bench-out/<dataset>-<mode>-<time>)")
+    ] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+) -> None:
+    """Run the benchmark and write report.json, summary.md, evolution.png and latency.png."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from rich.console import Console
+
+    from bench.fake_llm import FakeLLMServer
+    from bench.harness import run_bench
+    from bench.report import write_outputs
+
+    console = Console()
+    with ExitStack() as stack:
+        llm = None
+        if fake_llm is not None:
+            if fake_llm not in ("fixed", "random"):
+                raise typer.BadParameter("--fake-llm is fixed or random")
+            fake = stack.enter_context(FakeLLMServer(delay_ms=fake_llm_delay_ms, mode=fake_llm, seed=seed))
+            llm = fake_endpoint(fake.base_url)
+            policy = "llm"
+        elif llm_base_url and llm_model:
+            llm = LLMEndpoint(base_url=llm_base_url, model=llm_model, api_key=llm_api_key)
+        try:
+            builtin_params = parse_builtin_params(param or [])
+            cfg = BenchConfig.model_validate(
+                {
+                    "dataset": dataset,
+                    "limit": limit,
+                    "seed": seed,
+                    "shuffle": shuffle,
+                    "mode": "in-process" if in_process else "http",
+                    "server": server,
+                    "api_key": api_key,
+                    "concurrency": concurrency,
+                    "policy": policy,
+                    "shots": shots,
+                    "cot": cot,
+                    "reflection": reflection,
+                    "evaluator": evaluator,
+                    "protocol": protocol,
+                    "fresh_store": fresh_store,
+                    "store_dir": store_dir,
+                    "max_steps": max_steps,
+                    "data_dir": data_dir,
+                    "llm": llm,
+                    "job_timeout_s": job_timeout_s,
+                    "torch_threads": torch_threads,
+                    "builtin_params": builtin_params,
+                    "label": label,
+                }
+            )
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from exc
+        problem = cfg.store_problem(external_server=cfg.server is not None)
+        if problem:
+            raise typer.BadParameter(problem)
+        with exit_on_data_problems():
+            world = open_world(cfg.dataset, cfg.data_dir, seed=cfg.seed)
+        folder = out or default_out(dataset, cfg.mode)
+        folder.mkdir(parents=True, exist_ok=True)
+        result = asyncio.run(run_bench(cfg, world=world, log_dir=folder, show_progress=not quiet))
+    report = write_outputs(result, folder)
+    typer.echo(Path(folder / "summary.md").read_text())
+    if report.get("plots_skipped"):
+        console.print(f"wrote {folder}/report.json and summary.md; plots skipped: {report['plots_skipped']}")
+    else:
+        console.print(f"wrote {folder}/report.json, summary.md, {', '.join(report['plots'])}")
+    if result.error:
+        console.print(f"[red]the run stopped early: {result.error}[/red]")
+        raise typer.Exit(code=1)
+
+
+@bench_app.command("compare")
+def compare_cmd(
+    a: Annotated[Path, typer.Argument(help="report.json (or its folder) A")],
+    b: Annotated[Path, typer.Argument(help="report.json (or its folder) B")],
+    markdown: Annotated[bool, typer.Option(help="print a Markdown table instead")] = False,
+) -> None:
+    """Side-by-side table of two runs with deltas (B − A)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from bench.report import compare, compare_markdown, load_report
+
+    ra, rb = load_report(a), load_report(b)
+    if markdown:
+        typer.echo(compare_markdown(ra, rb), nl=False)
+        return
+    table = Table(title="sevln bench compare")
+    table.add_column("")
+    table.add_column(f"A: {ra['label']}", justify="right")
+    table.add_column(f"B: {rb['label']}", justify="right")
+    table.add_column("B − A", justify="right")
+    for row in compare(ra, rb):
+        table.add_row(*row)
+    Console(width=160).print(table)
+
+
+@bench_app.command("verify")
+def verify_cmd(
+    report_path: Annotated[Path, typer.Argument(help="report.json (or its folder)")],
+    data_dir: DataDir = None,
+) -> None:
+    """Recompute every metric from the report's trajectories (OutcomeEvaluator) and check they match."""
+    from bench.report import load_report, recompute
+
+    report = load_report(report_path)
+    cfg = BenchConfig.model_validate(
+        {**report["config"], "data_dir": data_dir or report["config"]["data_dir"]}
+    )
+    with exit_on_data_problems():
+        world = open_world(cfg.dataset, cfg.data_dir, seed=cfg.seed)
+    problems = recompute(report, world)
+    if problems:
+        for p in problems[:50]:
+            typer.echo(p, err=True)
+        typer.echo(f"{len(problems)} disagreements", err=True)
+        raise typer.Exit(code=1)
+    typer.echo(f"all metrics of {len(report['episodes'])} episodes and the summary recomputed identically")
+
+
+@bench_app.command("perf")
+def perf_cmd(
+    out: Annotated[Path, typer.Option(help="folder for perf.json and perf.md")] = Path("bench-out/perf"),
+    dataset: Dataset = "synthetic:test",
+    data_dir: DataDir = None,
+    concurrency: Annotated[str, typer.Option(help="robot counts for the throughput figure")] = "1,8,32",
+    episodes_per_robot: Annotated[int, typer.Option(min=1)] = 2,
+    retrieval_sizes: Annotated[
+        str, typer.Option(help="store sizes for retrieval latency")
+    ] = "1000,10000,100000",
+    llm_delay_ms: Annotated[float, typer.Option(min=0, help="fake LLM answer delay")] = 500.0,
+    prompt_episodes: Annotated[int, typer.Option(min=1)] = 10,
+    overhead_episodes: Annotated[int, typer.Option(min=1, help="episodes for HTTP vs in-process")] = 30,
+    torch_threads: Annotated[int, typer.Option(min=0)] = 1,
+    only: Annotated[str, typer.Option(help="comma list of: throughput, llm, retrieval, prompt, overhead")] = (
+        "throughput,llm,retrieval,prompt,overhead"
+    ),
+) -> None:
+    """Performance figures: steps/s at 1/8/32 robots (built-in and fake-LLM), retrieval latency, prompt size."""
+    from rich.console import Console
+
+    from bench.perf import PerfOptions, perf_markdown, run_perf
+
+    opts = PerfOptions(
+        dataset=dataset,
+        data_dir=data_dir,
+        concurrency=[int(x) for x in concurrency.split(",") if x.strip()],
+        episodes_per_robot=episodes_per_robot,
+        retrieval_sizes=[int(x) for x in retrieval_sizes.split(",") if x.strip()],
+        llm_delay_ms=llm_delay_ms,
+        prompt_episodes=prompt_episodes,
+        overhead_episodes=overhead_episodes,
+        torch_threads=torch_threads,
+        parts={p.strip() for p in only.split(",") if p.strip()},
+    )
+    with exit_on_data_problems():
+        world = open_world(dataset, data_dir)
+    result = asyncio.run(run_perf(opts, world=world, log=Console(stderr=True).print))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "perf.json").write_text(json.dumps(result, indent=1) + "\n")
+    text = perf_markdown(result)
+    (out / "perf.md").write_text(text)
+    typer.echo(text)
+    typer.echo(f"wrote {out}/perf.json and perf.md (cpu_count {os.cpu_count()})")
+
+
+@bench_app.command("load")
+def load_cmd(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option(help="folder for load.json, load.md and the logs")],
+    robots: Annotated[int, typer.Option(min=1)] = 50,
+    duration: Annotated[float, typer.Option(help="seconds during which episodes start")] = 120.0,
+    dataset: Dataset = "synthetic:test",
+    data_dir: DataDir = None,
+    seed: int = 0,
+    api: Annotated[
+        list[str] | None,
+        typer.Option(metavar="URL", help="a running API (give two); omit to start the topology"),
+    ] = None,
+    database_url: Annotated[
+        str | None,
+        typer.Option(help="with --api: the servers' database (SQLAlchemy URL; default SEVLN_DATABASE_URL)"),
+    ] = None,
+    postgres_url: Annotated[
+        str | None,
+        typer.Option(help="server on which the topology's database is made (default: the local PostgreSQL)"),
+    ] = None,
+    redis_url: Annotated[
+        str | None,
+        typer.Option(
+            help="Redis database for the topology, flushed (default: database 12 of the local Redis)"
+        ),
+    ] = None,
+    embedder_processes: Annotated[
+        int | None, typer.Option(help="SEVLN_EMBEDDER_PROCESSES of the topology's processes")
+    ] = None,
+    reflection_timeout: float = 120.0,
+    request_timeout: float = 60.0,
+) -> None:
+    """Load benchmark of the scaled deployment, checked in PostgreSQL afterwards.
+
+    N concurrent robots across two API processes for a while: zero 5xx, zero lost or duplicated steps, every
+    finished session reflected. Without --api it starts the scaled topology as processes (two uvicorn APIs, one `sevln worker`, `chroma
+    run`, a fresh database on the local PostgreSQL, a flushed database of the local Redis) and stops it
+    afterwards. Writes OUT/load.json and OUT/load.md and prints the Markdown; exits 1 when any check fails."""
+    from bench.load import LoadConfig, run_load, write_report
+    from bench.topology import (
+        DEFAULT_REDIS,
+        LOCAL_POSTGRES,
+        ScaledTopology,
+        conninfo_of,
+        missing_requirements,
+    )
+
+    if duration <= 0:
+        raise typer.BadParameter("--duration must be positive", param_hint="--duration")
+    apis = list(api or [])
+    if apis and len(apis) < 2:
+        raise typer.BadParameter("give --api twice (robot i uses API i % 2)", param_hint="--api")
+    with exit_on_data_problems():
+        open_world(dataset, data_dir, seed=seed)
+    cfg = LoadConfig(
+        robots=robots,
+        duration_s=duration,
+        dataset=dataset,
+        data_dir=data_dir,
+        seed=seed,
+        reflection_timeout_s=reflection_timeout,
+        request_timeout_s=request_timeout,
+    )
+
+    def say(line: str) -> None:
+        typer.echo(line, err=True)
+
+    if apis:
+        database = database_url or os.environ.get("SEVLN_DATABASE_URL")
+        if not database:
+            say("with --api, give --database-url (or SEVLN_DATABASE_URL) to check the database")
+            raise typer.Exit(code=2)
+        report = asyncio.run(run_load(cfg, apis, conninfo_of(database)))
+    else:
+        postgres, redis = postgres_url or LOCAL_POSTGRES, redis_url or DEFAULT_REDIS
+        why = missing_requirements(postgres, redis)
+        if why:
+            say(f"cannot start the scaled topology: {why}")
+            raise typer.Exit(code=2)
+        topo = ScaledTopology(
+            out / "topology", postgres_url=postgres, redis_url=redis, embedder_processes=embedder_processes
+        )
+        say("[load] starting the scaled topology ...")
+        with topo:
+            say(f"[load] APIs {', '.join(topo.api_urls)}; database {topo.db_name}")
+            report = asyncio.run(run_load(cfg, topo.api_urls, topo.conninfo, alive=topo.check_alive))
+    typer.echo(write_report(report, out, command_line(ctx)))
+    if not report["ok"]:
+        say("FAILED:\n" + "\n".join(f"  - {f}" for f in report["failures"]))
+        for line in (report["details"]["check_failures"] + report["details"]["robot_errors"])[:20]:
+            say(f"    {line}")
+        raise typer.Exit(code=1)
+
+
+@bench_app.command("paper")
+def paper_cmd(
+    ctx: typer.Context,
+    dataset: Dataset = "synthetic:test",
+    limit: Annotated[int, typer.Option(min=1)] = 24,
+    data_dir: DataDir = None,
+    http: Annotated[bool, typer.Option("--http", help="every run through a fresh embedded server")] = False,
+    policy: Annotated[str, typer.Option(help="builtin | llm")] = "builtin",
+    llm_base_url: str | None = None,
+    llm_model: str | None = None,
+    llm_api_key: str | None = None,
+    seed: Annotated[int, typer.Option(help="the random-walk baseline's seed")] = 0,
+    torch_threads: Annotated[int, typer.Option(min=0)] = 1,
+    only: Annotated[str, typer.Option(help="comma list of: table1, shots, entries, baseline")] = (
+        "table1,shots,entries,baseline"
+    ),
+    entries: Annotated[str, typer.Option(help="store sizes for the Fig. 4 sweep")] = "0,10,30,50",
+    out: Annotated[Path, typer.Option(help="folder for results.md, results.json and runs/")] = Path(
+        "bench-out/paper"
+    ),
+) -> None:
+    """The paper's experiments in shape (Table 1, Fig. 2, Fig. 4, random walk) into OUT/results.md.
+
+    Every row is one `sevln bench` run with its own report under OUT/runs/."""
+    from bench.paper import PARTS, PaperOptions, run_paper
+
+    if policy not in ("builtin", "llm"):
+        raise typer.BadParameter("--policy is builtin or llm", param_hint="--policy")
+    parts = {p.strip() for p in only.split(",") if p.strip()}
+    if parts - set(PARTS):
+        raise typer.BadParameter(f"--only takes {', '.join(PARTS)}", param_hint="--only")
+    llm = None
+    if llm_base_url and llm_model:
+        llm = LLMEndpoint(base_url=llm_base_url, model=llm_model, api_key=llm_api_key)
+    opts = PaperOptions(
+        dataset=dataset,
+        limit=limit,
+        data_dir=data_dir,
+        http=http,
+        policy=policy,
+        llm=llm,
+        seed=seed,
+        torch_threads=torch_threads,
+        parts=parts,
+        entries=[int(x) for x in entries.split(",") if x.strip()],
+        out=out,
+        command=command_line(ctx),
+    )
+    try:
+        opts.base_config()
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    with exit_on_data_problems():
+        results = asyncio.run(run_paper(opts))
+    typer.echo(f"wrote {results}")
+
+
+@bench_app.command("overhead")
+def overhead_cmd(
+    episodes: Annotated[int, typer.Option(min=1)] = 40,
+    experiences: Annotated[int, typer.Option(min=0)] = 1000,
+    shots: Annotated[int, typer.Option(min=0, max=10)] = 2,
+    seed: int = 0,
+    out: Annotated[Path, typer.Option(help="where the JSON report goes")] = Path(
+        "bench-out/service_overhead.json"
+    ),
+) -> None:
+    """Service overhead per step over HTTP (server total − the agent's own time) with a filled store.
+
+    Against the embedded server with N imported experiences; prints the JSON report and writes it to --out."""
+    from bench.overhead import OverheadOptions, measure_overhead
+
+    opts = OverheadOptions(episodes=episodes, experiences=experiences, shots=shots, seed=seed)
+    report = asyncio.run(measure_overhead(opts))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(report, indent=2) + "\n"
+    out.write_text(text)
+    typer.echo(text, nl=False)
