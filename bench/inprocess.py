@@ -6,14 +6,13 @@ import contextvars
 import tempfile
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from app.core.agent import NavigationAgent, StepResult
-from app.core.episode import AgentConfig, EpisodeState, Feedback
+from app.core.episode import AgentConfig, EpisodeState, ReflectionInput
 from app.core.experience import Experience
-from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
 from app.core.policy import Policy
 from app.core.ports import ChatModel, Embedder, ExperienceIndex
@@ -78,30 +77,12 @@ class BenchAgent(NavigationAgent):
             probe.stopped = result.decision.action.type == "stop"
         return result
 
-    async def reflect(
-        self,
-        state: EpisodeState,
-        *,
-        session_id: str,
-        environment_id: str | None = None,
-        graph: NavigationGraph | None = None,
-        reference_path: list[str] | None = None,
-        metrics: Mapping[str, float] | None = None,
-        feedback: Feedback | None = None,
-    ) -> Experience | None:
+    async def reflect(self, inputs: ReflectionInput) -> Experience | None:
         probe = _PROBE.get()
         if probe is not None and not probe.evaluator:
-            graph, reference_path, metrics = None, None, None
+            inputs = replace(inputs, graph=None, reference_path=None, metrics=None)
         t0 = time.perf_counter()
-        exp = await super().reflect(
-            state,
-            session_id=session_id,
-            environment_id=environment_id,
-            graph=graph,
-            reference_path=reference_path,
-            metrics=metrics,
-            feedback=feedback,
-        )
+        exp = await super().reflect(inputs)
         if probe is not None:
             probe.reflection_ms = (time.perf_counter() - t0) * 1000.0
         return exp

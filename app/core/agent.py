@@ -14,7 +14,7 @@ from app.core.episode import (
     AgentConfig,
     CandidateRecord,
     EpisodeState,
-    Feedback,
+    ReflectionInput,
     RetrievedExperience,
     StepRecord,
 )
@@ -173,30 +173,19 @@ class NavigationAgent:
         """Metrics of the trajectory against the reference path on the environment graph."""
         return OutcomeEvaluator(graph).evaluate(state.trajectory(), reference_path).as_dict()
 
-    async def reflect(
-        self,
-        state: EpisodeState,
-        *,
-        session_id: str,
-        environment_id: str | None = None,
-        graph: NavigationGraph | None = None,
-        reference_path: list[str] | None = None,
-        metrics: Mapping[str, float] | None = None,
-        feedback: Feedback | None = None,
-    ) -> Experience | None:
+    async def reflect(self, inputs: ReflectionInput) -> Experience | None:
         """The reflection module: evaluate, find the first wrong decision, return the new experience."""
+        state = inputs.state
         if not state.config.reflection or not state.steps:
             return None
+        metrics = inputs.metrics
+        graph, reference_path = inputs.graph, inputs.reference_path
         if graph is not None and reference_path:
             metrics = metrics or self.evaluate(state, graph, reference_path)
-        use_llm = self.corrector.llm is not None and state.config.policy == "llm"
-        if use_llm:
+        sid, env = inputs.session_id, inputs.environment_id
+        if self.corrector.llm is not None and state.config.policy == "llm":
             exp = await self.corrector.with_llm(
-                state,
-                metrics=metrics,
-                feedback=feedback,
-                session_id=session_id,
-                environment_id=environment_id,
+                state, metrics=metrics, feedback=inputs.feedback, session_id=sid, environment_id=env
             )
             if exp is not None:
                 return exp
@@ -206,18 +195,18 @@ class NavigationAgent:
                 graph=graph,
                 reference_path=reference_path,
                 metrics=metrics,
-                session_id=session_id,
-                environment_id=environment_id,
+                session_id=sid,
+                environment_id=env,
             )
-        if feedback is not None:
+        if inputs.feedback is not None:
             return self.corrector.from_feedback(
-                state, feedback=feedback, session_id=session_id, environment_id=environment_id
+                state, feedback=inputs.feedback, session_id=sid, environment_id=env
             )
         if metrics:
             return self.corrector.build_experience(
                 state,
-                session_id=session_id,
-                environment_id=environment_id,
+                session_id=sid,
+                environment_id=env,
                 revised=None,
                 outcome=metrics,
                 method="metrics_only",

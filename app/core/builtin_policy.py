@@ -65,6 +65,33 @@ class _Guide:
     match: float
 
 
+@dataclass(frozen=True)
+class _View:
+    """What one step looks at, embedded: sub-instructions, candidates, the scene, and how well each
+    sub-instruction's target matches what is seen here."""
+
+    subs: list[SubInstruction]
+    lines: list[CandidateLine]
+    sub_vecs: np.ndarray
+    cand_vecs: np.ndarray
+    scene_vec: np.ndarray
+    here_sim: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Progress:
+    """Where the agent is in the instruction: moves made, the sub-instruction followed and when it began."""
+
+    moves: int
+    index: int
+    started: int
+    advanced: bool
+
+    @property
+    def first_of_sub(self) -> bool:
+        return self.moves == self.started
+
+
 @dataclass
 class _Scored:
     line: CandidateLine
@@ -86,17 +113,35 @@ class BuiltinPolicy:
 
     # ---------------------------------------------------------------------------------------------------
     def decide_sync(self, ctx: DecisionContext) -> Decision:
-        p = self.params
-        obs = ctx.observation
-        subs = split_instruction(ctx.instruction)
-        state = ctx.policy_state
-        moves = sum(1 for d in ctx.map.decisions if d.action.type == "move")
-        idx = min(int(state.get("sub_index", 0)), len(subs) - 1)
-        started = int(state.get("sub_started", 0))
-        lines = [ln for ln in candidate_lines(obs)]
-        here_texts = self._here_texts(ctx)
+        """Look (embed what matters), work out which sub-instruction is being followed, score the candidates,
+        let retrieved experience vote, then stop or move, explaining why."""
+        view = self._look(ctx)
+        progress = self._progress(ctx, view)
+        sub = view.subs[progress.index]
+        scored = [
+            self._score(ctx, ln, view.cand_vecs[i], view.sub_vecs, progress.index, sub, progress.first_of_sub)
+            for i, ln in enumerate(view.lines)
+        ]
+        notes: list[str] = []
+        guides = self._guidance(ctx, view.scene_vec) if ctx.experiences else []
+        stop_bias = self._apply_guidance(guides, scored, view.cand_vecs, notes)
+        final_sim = float(view.here_sim[-1])
+        stop_reason = self._stop_reason(
+            progress.moves, progress.index, len(view.subs), final_sim, stop_bias, view.lines, ctx
+        )
+        scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
+        ctx.policy_state["sub_index"] = progress.index
+        ctx.policy_state["sub_started"] = progress.started
+        if stop_reason or not scored:
+            return self._stop(ctx, view, progress, stop_reason, final_sim, notes)
+        return self._move(ctx, view, progress, scored, notes)
 
-        scene = scene_key(scene_description(obs))
+    def _look(self, ctx: DecisionContext) -> _View:
+        """Embed the sub-instructions' targets, what is seen here, each candidate's text and the scene, at once."""
+        subs = split_instruction(ctx.instruction)
+        lines = candidate_lines(ctx.observation)
+        here_texts = self._here_texts(ctx)
+        scene = scene_key(scene_description(ctx.observation))
         texts = (
             [s.target_text for s in subs] + here_texts + [ln.text or ln.direction for ln in lines] + [scene]
         )
@@ -107,64 +152,76 @@ class BuiltinPolicy:
         here_vecs = vecs[len(subs) : len(subs) + len(here_texts)]
         cand_vecs = vecs[len(subs) + len(here_texts) :]
         here_sim = (sub_vecs @ here_vecs.T).max(axis=1) if len(here_texts) else np.zeros(len(subs))
+        return _View(subs, lines, sub_vecs, cand_vecs, scene_vec, here_sim)
 
+    def _progress(self, ctx: DecisionContext, view: _View) -> _Progress:
+        """Which sub-instruction is followed now: move on when its landmark is seen here, or when the moves we
+        expect to spend on it are spent."""
+        p = self.params
+        state = ctx.policy_state
+        moves = sum(1 for d in ctx.map.decisions if d.action.type == "move")
+        idx = min(int(state.get("sub_index", 0)), len(view.subs) - 1)
+        started = int(state.get("sub_started", 0))
         advanced = False
         if (
-            idx < len(subs) - 1
+            idx < len(view.subs) - 1
             and moves > started
-            and (here_sim[idx] >= p.advance_similarity or moves - started >= self._budget(len(subs), idx))
+            and (
+                view.here_sim[idx] >= p.advance_similarity
+                or moves - started >= self._budget(len(view.subs), idx)
+            )
         ):
             idx += 1
             started = moves
             advanced = True
-        sub = subs[idx]
-        first_of_sub = moves == started
+        return _Progress(moves=moves, index=idx, started=started, advanced=advanced)
 
-        experience_notes: list[str] = []
-        scored = [
-            self._score(ctx, ln, cand_vecs[i], sub_vecs, idx, sub, first_of_sub) for i, ln in enumerate(lines)
-        ]
-        guides = self._guidance(ctx, scene_vec) if ctx.experiences else []
-        stop_bias = self._apply_guidance(guides, scored, cand_vecs, experience_notes)
-        final_sim = float(here_sim[-1])
-        stop_reason = self._stop_reason(moves, idx, len(subs), final_sim, stop_bias, lines, ctx)
-        scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
+    def _stop(
+        self,
+        ctx: DecisionContext,
+        view: _View,
+        progress: _Progress,
+        stop_reason: str | None,
+        final_sim: float,
+        notes: list[str],
+    ) -> Decision:
+        sub, subs = view.subs[progress.index], view.subs
+        reason = stop_reason or "no navigable candidate is listed"
+        thinking = (
+            f"I have made {progress.moves} moves and I am on '{sub.text}'. {reason}. "
+            f"The final target '{subs[-1].target_text}' matches this place with similarity {final_sim:.2f}."
+        )
+        if notes:
+            thinking += " " + " ".join(notes)
+        return Decision(
+            step_index=ctx.step_index,
+            viewpoint_id=ctx.observation.viewpoint_id,
+            thinking=thinking,
+            planning=self._planning(subs, progress.index, progress.moves) + " I stop here.",
+            action=Action.stop(),
+        )
 
-        state["sub_index"] = idx
-        state["sub_started"] = started
-        plan = self._planning(subs, idx, moves)
-        if stop_reason or not scored:
-            reason = stop_reason or "no navigable candidate is listed"
-            thinking = (
-                f"I have made {moves} moves and I am on '{sub.text}'. {reason}. "
-                f"The final target '{subs[-1].target_text}' matches this place with similarity {final_sim:.2f}."
-            )
-            if experience_notes:
-                thinking += " " + " ".join(experience_notes)
-            return Decision(
-                step_index=ctx.step_index,
-                viewpoint_id=obs.viewpoint_id,
-                thinking=thinking,
-                planning=plan + " I stop here.",
-                action=Action.stop(),
-            )
-
+    def _move(
+        self, ctx: DecisionContext, view: _View, progress: _Progress, scored: list[_Scored], notes: list[str]
+    ) -> Decision:
+        sub = view.subs[progress.index]
         best = scored[0]
         runner = scored[1] if len(scored) > 1 else None
         why = ", ".join(f"{k} {v:+.2f}" for k, v in best.parts.items() if abs(v) >= 0.01)
         thinking = (
-            f"{'I reached the landmark of the previous step, so now' if advanced else 'Now'} I follow "
+            f"{'I reached the landmark of the previous step, so now' if progress.advanced else 'Now'} I follow "
             f"'{sub.text}'. The best option is {best.line.render() or best.line.direction} "
             f"(score {best.score:.2f}: {why})"
         )
         if runner is not None:
             thinking += f"; the runner-up was {runner.line.direction} ({runner.score:.2f})"
         thinking += "."
-        if experience_notes:
-            thinking += " " + " ".join(experience_notes)
+        if notes:
+            thinking += " " + " ".join(notes)
+        plan = self._planning(view.subs, progress.index, progress.moves)
         return Decision(
             step_index=ctx.step_index,
-            viewpoint_id=obs.viewpoint_id,
+            viewpoint_id=ctx.observation.viewpoint_id,
             thinking=thinking,
             planning=plan + f" Next I move {best.line.direction} toward '{best.line.text[:80]}'.",
             action=Action.move(best.line.viewpoint_id),

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
 from app.core.decision import Decision
 from app.core.experience import Experience
+from app.core.navgraph import NavigationGraph
 
 
 class AgentConfig(BaseModel):
@@ -70,3 +73,22 @@ class EpisodeState(BaseModel):
         if self.steps and self.steps[-1].decision.action.type == "move":
             traj.append(str(self.steps[-1].decision.action.viewpoint_id))
         return traj
+
+
+@dataclass(frozen=True)
+class ReflectionInput:
+    """What reflection knows of a finished episode: the episode, where it ran, and how it ended (the reference
+    path on the environment's graph, metrics, or a person's feedback; any of them may be missing)."""
+
+    state: EpisodeState
+    session_id: str
+    environment_id: str | None = None
+    graph: NavigationGraph | None = None
+    reference_path: list[str] | None = None
+    metrics: Mapping[str, float] | None = None
+    feedback: Feedback | None = None
+
+    @property
+    def scored(self) -> bool:
+        """The reference path is known on the graph: every step can be judged, not only the outcome."""
+        return self.graph is not None and bool(self.reference_path)

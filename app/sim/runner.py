@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from app.core.agent import NavigationAgent
-from app.core.episode import AgentConfig
+from app.core.episode import AgentConfig, ReflectionInput
 from app.core.metrics import EpisodeMetrics, OutcomeEvaluator, summarize
 from app.core.retrieval import MAX_SHOTS
 from app.sim.world import Episode, NavigationWorld
@@ -91,12 +91,14 @@ class EpisodeRunner:
         exp_id = None
         if self.config.reflection:
             exp = await agent.reflect(
-                state,
-                session_id=f"{episode.dataset}:{episode.id}",
-                environment_id=episode.scan,
-                graph=world.graph(episode.scan),
-                reference_path=episode.path,
-                metrics=metrics,
+                ReflectionInput(
+                    state,
+                    session_id=f"{episode.dataset}:{episode.id}",
+                    environment_id=episode.scan,
+                    graph=world.graph(episode.scan),
+                    reference_path=episode.path,
+                    metrics=metrics,
+                )
             )
             if exp is not None:
                 exp.metadata.update({"episode_id": episode.id, "path_id": str(episode.path_id)})

@@ -12,8 +12,8 @@ import logging
 from datetime import datetime
 from typing import TYPE_CHECKING
 
+from app.core.episode import ReflectionInput
 from app.db.models import JobRow
-from app.services.jobs.queue import ReflectionHandover
 from app.workers.reflection import Lease, ReflectionJobRunner, job_runner
 
 if TYPE_CHECKING:
@@ -105,7 +105,7 @@ class EmbeddedWorker:
         """Lease a job row that is being created (attempt 1) to this worker."""
         self.runner.lease_new(job, now)
 
-    def hand_over(self, job: JobRow | None, inputs: ReflectionHandover | None = None) -> None:
+    def hand_over(self, job: JobRow | None, inputs: ReflectionInput | None = None) -> None:
         """End a reservation: run the committed `job` next, with its reflection inputs (None: the creating
         transaction failed, there is nothing to run). A worker that stopped meanwhile queues the job again."""
         self._reserved = False

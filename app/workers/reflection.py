@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.core.agent import NavigationAgent
-from app.core.episode import EpisodeState, Feedback
+from app.core.episode import EpisodeState, Feedback, ReflectionInput
 from app.core.experience import Experience
 from app.core.ports import StoreUnavailable
 from app.db.engine import Database
@@ -32,7 +32,7 @@ from app.services.environments.graphs import EnvironmentGraphs
 from app.services.events.service import EventService, Outbox
 from app.services.experiences.service import ExperienceService
 from app.services.jobs import repository as jobs_repo
-from app.services.jobs.queue import ReflectionHandover, reflection_handover
+from app.services.jobs.queue import reflection_input
 from app.services.sessions import repository as sessions_repo
 
 if TYPE_CHECKING:
@@ -53,8 +53,8 @@ class Lease:
     session_id: str
     attempt: int
     max_attempts: int
-    inputs: ReflectionHandover | None = field(default=None, compare=False, repr=False)
-    """What agent.reflect needs, read in the leasing transaction (None: read it when the job runs)."""
+    inputs: ReflectionInput | None = field(default=None, compare=False, repr=False)
+    """What reflection needs, read in the leasing transaction (None: read it when the job runs)."""
 
 
 Outcome = Literal["done", "lost", "released", "retry", "failed"]
@@ -181,7 +181,7 @@ class ReflectionJobRunner:
         heartbeat = asyncio.create_task(self._heartbeat(lease, beat_stop))
         try:
             inputs = lease.inputs if lease.inputs is not None else await self._inputs(lease)
-            experience = await self._until_stopped(self.agent.reflect(**inputs), heartbeat)
+            experience = await self._until_stopped(self.agent.reflect(inputs), heartbeat)
             beat_stop.set()
             await heartbeat  # raises LeaseLost if the lease went to another worker meanwhile
             await self._complete(lease, experience)
@@ -235,7 +235,7 @@ class ReflectionJobRunner:
                     raise LeaseLost(lease.job_id)
                 job.lease_until = utcnow() + timedelta(seconds=self.lease_s)
 
-    async def _inputs(self, lease: Lease) -> ReflectionHandover:
+    async def _inputs(self, lease: Lease) -> ReflectionInput:
         """Everything agent.reflect needs, read from SQL."""
         async with self.db() as db:
             session = await sessions_repo.get(db, lease.session_id)
@@ -243,10 +243,10 @@ class ReflectionJobRunner:
                 raise RuntimeError(f"session {lease.session_id} no longer exists")
             return await self._inputs_of(db, session)
 
-    async def _inputs_of(self, db: AsyncSession, session: SessionRow) -> ReflectionHandover:
+    async def _inputs_of(self, db: AsyncSession, session: SessionRow) -> ReflectionInput:
         """agent.reflect's arguments from a session row read with its state."""
         graph = await self.graphs.get(db, session.environment_id) if session.environment_id else None
-        return reflection_handover(
+        return reflection_input(
             state=EpisodeState.model_validate(session.state),
             session_id=session.id,
             environment_id=session.environment_id,

@@ -16,7 +16,7 @@ from app.core.agent import (
 )
 from app.core.builtin_policy import BuiltinPolicy
 from app.core.decision import Action, Decision
-from app.core.episode import AgentConfig, EpisodeState, Feedback
+from app.core.episode import AgentConfig, EpisodeState, Feedback, ReflectionInput
 from app.core.experience import experience_id
 from app.core.instruction import split_instruction
 from app.core.landmarks import LandmarkMatcher
@@ -350,7 +350,9 @@ async def test_reflect_on_a_failed_episode(embedder, world, episode) -> None:
     state = await _drive(agent, world, episode)
     graph = world.graph(episode.scan)
     exp = await agent.reflect(
-        state, session_id="sess-1", environment_id=episode.scan, graph=graph, reference_path=episode.path
+        ReflectionInput(
+            state, session_id="sess-1", environment_id=episode.scan, graph=graph, reference_path=episode.path
+        )
     )
     assert exp is not None
     assert exp.id == experience_id("sess-1", None)
@@ -369,7 +371,9 @@ async def test_reflect_on_a_failed_episode(embedder, world, episode) -> None:
     assert [s.viewpoint_id for s in exp.scenes] == [episode.start]
     assert exp.scenes[0].description == state.steps[0].description
     # same session -> same id (a re-run reflection job upserts)
-    again = await agent.reflect(state, session_id="sess-1", graph=graph, reference_path=episode.path)
+    again = await agent.reflect(
+        ReflectionInput(state, session_id="sess-1", graph=graph, reference_path=episode.path)
+    )
     assert again is not None and again.id == exp.id and again.revised == exp.revised
 
 
@@ -381,7 +385,7 @@ async def test_reflect_on_a_wrong_turn_finds_the_first_mistake(embedder, world, 
     assert graph.distance(off, episode.goal) > graph.distance(path[1], episode.goal)
     agent = _agent(embedder, ScriptedPolicy([path[1], off, None]))
     state = await _drive(agent, world, episode)
-    exp = await agent.reflect(state, session_id="s", graph=graph, reference_path=path)
+    exp = await agent.reflect(ReflectionInput(state, session_id="s", graph=graph, reference_path=path))
     assert exp is not None and exp.revised is not None
     assert exp.revised.step_index == 1
     assert "moved away" in exp.revised.reason
@@ -393,7 +397,7 @@ async def test_reflect_on_a_successful_episode_has_no_revision(embedder, world, 
     agent = _agent(embedder, ScriptedPolicy(episode.path[1:] + [None]))
     state = await _drive(agent, world, episode)
     exp = await agent.reflect(
-        state, session_id="ok", graph=world.graph(episode.scan), reference_path=episode.path
+        ReflectionInput(state, session_id="ok", graph=world.graph(episode.scan), reference_path=episode.path)
     )
     assert exp is not None and exp.revised is None and exp.outcome["sr"] == 1.0
     assert len(exp.decisions) == len(episode.path)
@@ -404,11 +408,13 @@ async def test_reflect_returns_none_when_reflection_is_off(embedder, world, epis
     agent = _agent(embedder, ScriptedPolicy([None]))
     state = await _drive(agent, world, episode, AgentConfig(reflection=False))
     exp = await agent.reflect(
-        state,
-        session_id="s",
-        graph=world.graph(episode.scan),
-        reference_path=episode.path,
-        feedback=Feedback(success=False),
+        ReflectionInput(
+            state,
+            session_id="s",
+            graph=world.graph(episode.scan),
+            reference_path=episode.path,
+            feedback=Feedback(success=False),
+        )
     )
     assert exp is None
 
@@ -416,14 +422,18 @@ async def test_reflect_returns_none_when_reflection_is_off(embedder, world, epis
 async def test_reflect_without_steps_returns_none(embedder) -> None:
     agent = _agent(embedder)
     state = await agent.start(INSTRUCTION)
-    assert await agent.reflect(state, session_id="s", feedback=Feedback(success=False)) is None
+    assert (
+        await agent.reflect(ReflectionInput(state, session_id="s", feedback=Feedback(success=False))) is None
+    )
 
 
 async def test_reflect_with_only_feedback_uses_the_feedback_path(embedder, world, episode) -> None:
     agent = _agent(embedder, ScriptedPolicy([None]))
     state = await _drive(agent, world, episode)
     exp = await agent.reflect(
-        state, session_id="fb", feedback=Feedback(success=False, comment="stopped one room short")
+        ReflectionInput(
+            state, session_id="fb", feedback=Feedback(success=False, comment="stopped one room short")
+        )
     )
     assert exp is not None
     assert exp.metadata["reflection"] == "feedback"
@@ -435,25 +445,25 @@ async def test_reflect_with_only_feedback_uses_the_feedback_path(embedder, world
     assert rev.action.viewpoint_id in listed
     assert rev.correct_text == listed[str(rev.action.viewpoint_id)].text
     assert "stopped one room short" in rev.reason
-    ok = await agent.reflect(state, session_id="fb2", feedback=Feedback(success=True))
+    ok = await agent.reflect(ReflectionInput(state, session_id="fb2", feedback=Feedback(success=True)))
     assert ok is not None and ok.revised is None and ok.outcome == {"sr": 1.0}
 
 
 async def test_reflect_with_only_metrics_keeps_the_episode_without_revision(embedder, world, episode) -> None:
     agent = _agent(embedder, ScriptedPolicy([None]))
     state = await _drive(agent, world, episode)
-    exp = await agent.reflect(state, session_id="m", metrics={"sr": 0.0, "ne": 9.5})
+    exp = await agent.reflect(ReflectionInput(state, session_id="m", metrics={"sr": 0.0, "ne": 9.5}))
     assert exp is not None and exp.revised is None
     assert exp.metadata["reflection"] == "metrics_only"
     assert exp.outcome == {"sr": 0.0, "ne": 9.5}
-    assert await agent.reflect(state, session_id="none") is None
+    assert await agent.reflect(ReflectionInput(state, session_id="none")) is None
 
 
 async def test_reflected_experience_is_retrievable_for_the_next_episode(embedder, world, episode) -> None:
     agent = _agent(embedder, ScriptedPolicy([None]))
     state = await _drive(agent, world, episode)
     exp = await agent.reflect(
-        state, session_id="s", graph=world.graph(episode.scan), reference_path=episode.path
+        ReflectionInput(state, session_id="s", graph=world.graph(episode.scan), reference_path=episode.path)
     )
     assert exp is not None
     agent.retriever.add([exp])

@@ -13,7 +13,7 @@ from app.core.agent import NavigationAgent
 from app.core.builtin_policy import BuiltinPolicy
 from app.core.corrector import ExperienceCorrector
 from app.core.decision import Action, Decision
-from app.core.episode import AgentConfig, EpisodeState, Feedback
+from app.core.episode import AgentConfig, EpisodeState, Feedback, ReflectionInput
 from app.core.experience import experience_id
 from app.core.policy import DecisionContext
 from app.core.ports import LLMError, LLMTimeout
@@ -268,7 +268,9 @@ async def test_agent_reflect_llm_garbage_falls_back_to_ground_truth(
     llm = ScriptedLLM(["no idea, sorry"])
     agent = _llm_agent(embedder, llm)
     graph = world.graph(episode.scan)
-    exp = await agent.reflect(two_steps, session_id="s-gt", graph=graph, reference_path=episode.path)
+    exp = await agent.reflect(
+        ReflectionInput(two_steps, session_id="s-gt", graph=graph, reference_path=episode.path)
+    )
     assert len(llm.calls) == 1  # the LLM was asked first
     assert exp is not None
     assert exp.metadata["reflection"] == "ground_truth"
@@ -283,7 +285,7 @@ async def test_agent_reflect_llm_garbage_falls_back_to_ground_truth(
 async def test_agent_reflect_llm_timeout_falls_back_to_feedback(embedder, two_steps) -> None:
     llm = ScriptedLLM([LLMTimeout("slow")])
     exp = await _llm_agent(embedder, llm).reflect(
-        two_steps, session_id="s-fb", feedback=Feedback(success=False, comment="wrong room")
+        ReflectionInput(two_steps, session_id="s-fb", feedback=Feedback(success=False, comment="wrong room"))
     )
     assert len(llm.calls) == 1
     assert exp is not None and exp.metadata["reflection"] == "feedback"
@@ -295,7 +297,9 @@ async def test_agent_reflect_uses_the_llm_answer_when_it_is_valid(
 ) -> None:
     llm = ScriptedLLM([_answer(0, "stop", reason="the landing was the wrong way")])
     exp = await _llm_agent(embedder, llm).reflect(
-        two_steps, session_id="s-llm", graph=world.graph(episode.scan), reference_path=episode.path
+        ReflectionInput(
+            two_steps, session_id="s-llm", graph=world.graph(episode.scan), reference_path=episode.path
+        )
     )
     assert exp is not None and exp.metadata["reflection"] == "llm"
     assert exp.revised is not None and exp.revised.step_index == 0 and exp.revised.action == Action.stop()
@@ -309,7 +313,7 @@ async def test_agent_reflect_builtin_policy_never_asks_the_llm(embedder, world, 
     state = await _played(embedder, world, episode, [episode.path[1], None], policy_key="builtin")
     llm = ScriptedLLM([])
     exp = await _llm_agent(embedder, llm).reflect(
-        state, session_id="s", graph=world.graph(episode.scan), reference_path=episode.path
+        ReflectionInput(state, session_id="s", graph=world.graph(episode.scan), reference_path=episode.path)
     )
     assert llm.calls == []
     assert exp is not None and exp.metadata["reflection"] == "ground_truth"

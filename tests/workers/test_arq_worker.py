@@ -13,6 +13,7 @@ import pytest
 from sqlalchemy import func, select
 
 from app.core.agent import NavigationAgent
+from app.core.episode import ReflectionInput
 from app.db.models import EventRow, ExperienceHistoryRow, ExperienceRow
 from app.services.jobs import repository as jobs_repo
 from app.settings import Settings
@@ -120,11 +121,11 @@ async def test_failed_attempt_is_retried_after_backoff(
     real = NavigationAgent.reflect
     calls: list[float] = []
 
-    async def flaky(self: NavigationAgent, **kwargs: Any) -> Any:
+    async def flaky(self: NavigationAgent, inputs: ReflectionInput) -> Any:
         calls.append(asyncio.get_running_loop().time())
         if len(calls) == 1:
             raise RuntimeError("the LLM timed out")
-        return await real(self, **kwargs)
+        return await real(self, inputs)
 
     monkeypatch.setattr(NavigationAgent, "reflect", flaky)
     app = app_factory(embedded_worker=False, queue_url=redis_url, job_retry_backoff_s=0.8, job_max_attempts=3)

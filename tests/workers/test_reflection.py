@@ -10,6 +10,7 @@ import httpx
 import pytest
 from sqlalchemy import func, select
 
+from app.core.episode import ReflectionInput
 from app.db.models import EventRow, ExperienceHistoryRow, ExperienceRow, JobRow, utcnow
 from app.services.jobs import repository as jobs_repo
 from app.sim.synthetic import SyntheticWorld
@@ -278,10 +279,10 @@ async def test_a_busy_worker_leaves_the_next_job_queued_for_its_next_lease(
         original = agent.reflect
         entered, release = asyncio.Event(), asyncio.Event()
 
-        async def held(**kwargs: Any) -> Any:
+        async def held(inputs: ReflectionInput) -> Any:
             entered.set()
             await release.wait()
-            return await original(**kwargs)
+            return await original(inputs)
 
         monkeypatch.setattr(agent, "reflect", held)
         _, first = await _finished_episode(client, 0)

@@ -5,12 +5,9 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Protocol
 
-from app.core.episode import EpisodeState, Feedback
+from app.core.episode import EpisodeState, Feedback, ReflectionInput
 from app.core.navgraph import NavigationGraph
 from app.db.models import JobRow
-
-ReflectionHandover = dict[str, Any]
-"""agent.reflect's arguments for a finished episode, handed to an in-process worker with its job."""
 
 
 class JobQueue(Protocol):
@@ -29,10 +26,10 @@ class JobHandoff(Protocol):
 
     def lease_new(self, job: JobRow, now: datetime) -> None: ...
 
-    def hand_over(self, job: JobRow | None, inputs: ReflectionHandover | None = None) -> None: ...
+    def hand_over(self, job: JobRow | None, inputs: ReflectionInput | None = None) -> None: ...
 
 
-def reflection_handover(
+def reflection_input(
     *,
     state: EpisodeState,
     session_id: str,
@@ -41,16 +38,16 @@ def reflection_handover(
     reference_path: list[str] | None,
     metrics: dict[str, Any] | None,
     feedback: Feedback | None,
-) -> ReflectionHandover:
-    """agent.reflect's arguments for a finished episode."""
+) -> ReflectionInput:
+    """What reflection gets for a finished session (the graph only while it still holds the reference path)."""
     if graph is not None and reference_path and any(vp not in graph for vp in reference_path):
         graph = None  # the environment was replaced since finish; fall back to the stored metrics
-    return {
-        "state": state,
-        "session_id": session_id,
-        "environment_id": environment_id,
-        "graph": graph,
-        "reference_path": reference_path,
-        "metrics": metrics,
-        "feedback": feedback,
-    }
+    return ReflectionInput(
+        state=state,
+        session_id=session_id,
+        environment_id=environment_id,
+        graph=graph,
+        reference_path=reference_path,
+        metrics=metrics,
+        feedback=feedback,
+    )

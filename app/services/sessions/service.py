@@ -34,7 +34,7 @@ from app.services.errors import (
 )
 from app.services.events import repository as events_repo
 from app.services.events.service import EventService, Outbox
-from app.services.jobs.queue import JobHandoff, JobQueue, reflection_handover
+from app.services.jobs.queue import JobHandoff, JobQueue, reflection_input
 from app.services.paging import BadCursor, Page, encode_cursor
 from app.services.principal import Principal
 from app.services.sessions import repository as repo
@@ -464,7 +464,7 @@ class SessionService:
         if handoff is not None:
             handoff.hand_over(
                 job,
-                reflection_handover(
+                reflection_input(
                     state=closed.state,
                     session_id=closed.row.id,
                     environment_id=closed.row.environment_id,
