@@ -13,6 +13,7 @@ from typing import Any
 from sqlalchemy.ext.asyncio import AsyncEngine
 
 from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+from app.adapters.chroma_lessons import ChromaLessonIndex
 from app.core.agent import NavigationAgent
 from app.core.builtin_policy import BuiltinPolicy
 from app.core.corrector import ExperienceCorrector
@@ -28,6 +29,7 @@ from app.services.environments.graphs import EnvironmentGraphs
 from app.services.environments.service import EnvironmentService
 from app.services.events.bus import EventBus
 from app.services.events.service import EventFanout, EventService
+from app.services.events.tail import TICK_S
 from app.services.experiences.service import ExperienceService
 from app.services.jobs.queue import JobQueue
 from app.services.jobs.service import JobService
@@ -106,8 +108,10 @@ async def open_resources(
     *,
     embedder: Embedder | None = None,
     llm: ChatModel | None = None,
+    follow_events: bool = True,
 ) -> Resources:
-    """Create and connect everything the service needs (migrating SQL to head first)."""
+    """Create and connect everything the service needs (migrating SQL to head first). `follow_events=False`
+    (`sevln worker`, which serves no stream) writes and rings events but does not tail the log."""
     engine = create_engine(settings.sql_url)
     await upgrade_head(engine)
     db = Database(engine)
@@ -123,13 +127,15 @@ async def open_resources(
     index = await asyncio.to_thread(
         ChromaExperienceIndex, chroma, model_name=embedder.model_name, dimension=embedder.dimension
     )
+    lessons = await asyncio.to_thread(
+        ChromaLessonIndex, chroma, model_name=embedder.model_name, dimension=embedder.dimension
+    )
     llm = llm if llm is not None else build_llm(settings)
-    retriever = ExperienceRetriever(embedder, index)
+    retriever = ExperienceRetriever(embedder, index, lessons)
     agent = build_agent(retriever, embedder, llm)
     bus = EventBus(settings.ws_queue_size)
     events = EventService(bus, metrics, db)
-    fanout = await open_fanout(settings, bus, events)
-    events.fanout = fanout
+    fanout = await open_fanout(settings, bus, events, follow=follow_events)
     wakeup = asyncio.Event()
     queue = await open_queue(settings, wakeup)
     graphs = EnvironmentGraphs()
@@ -167,19 +173,29 @@ async def open_resources(
     )
 
 
-async def open_fanout(settings: Settings, bus: EventBus, events: EventService) -> EventFanout | None:
-    """Redis pub/sub between processes when SEVLN_EVENTS_URL is set (else events stay on this process)."""
+async def open_fanout(
+    settings: Settings, bus: EventBus, events: EventService, *, follow: bool = True
+) -> EventFanout | None:
+    """Start the tail that feeds this process's bus from the SQL event log (`follow`), and, when
+    SEVLN_EVENTS_URL is set, the Redis doorbell between processes (rung after every commit; a ring makes the
+    tail read the log at once, else it reads it every second)."""
+    if follow:
+        # Other processes write events when a queue worker runs the jobs (or another API does); on the embedded
+        # default nobody does, and the log is read only when a local commit leaves a gap.
+        shared = bool(settings.events_url or settings.queue_url)
+        await events.follow(tick_s=TICK_S if shared else None)
     if not settings.events_url:
         return None
     from app.adapters.redis_events import RedisEventFanout
 
-    def deliver(messages: list[dict[str, Any]]) -> None:
-        before = bus.dropped
-        bus.publish(messages)
-        events.count_dropped(bus.dropped - before)
-
-    fanout = RedisEventFanout(settings.events_url, deliver)
-    await fanout.start()
+    fanout = RedisEventFanout(settings.events_url, events.wake if follow else None)
+    try:
+        await fanout.start()
+    except BaseException:
+        await fanout.close()
+        await events.close()
+        raise
+    events.fanout = fanout
     return fanout
 
 
@@ -214,6 +230,8 @@ async def close_resources(resources: Resources, *, owns_llm: bool) -> None:
     if resources.fanout is not None:
         with contextlib.suppress(Exception):
             await resources.fanout.close()
+    with contextlib.suppress(Exception):
+        await resources.events.close()
     resources.bus.close()
     if resources.queue is not None:
         with contextlib.suppress(Exception):

@@ -35,6 +35,8 @@ class Settings(BaseSettings):
     llm_api_key: str | None = None
     llm_timeout_s: float = Field(default=60.0, gt=0)
     llm_vision: bool = False
+    # The policy of a session whose config names none; "llm" needs SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL.
+    default_policy: Literal["builtin", "llm"] = "builtin"
 
     embedding_model_path: Path | None = None
     # Worker processes that run the embedding model; None = auto (one per CPU, at most 4; none on one CPU),
@@ -50,6 +52,8 @@ class Settings(BaseSettings):
     worker_poll_s: float = Field(default=1.0, gt=0)
     job_retry_backoff_s: float = Field(default=1.0, gt=0)
     worker_concurrency: int = Field(default=2, ge=1)
+    # How long one attempt of a job may run (its heartbeat keeps the lease, which only detects a dead worker).
+    job_timeout_s: float = Field(default=600.0, gt=0)
 
     ws_queue_size: int = Field(default=256, ge=1)
     max_image_chars: int = Field(default=2_000_000, ge=1)
@@ -91,6 +95,11 @@ class Settings(BaseSettings):
     @property
     def llm_configured(self) -> bool:
         return bool(self.llm_base_url and self.llm_model)
+
+    @property
+    def session_default_policy(self) -> Literal["builtin", "llm"]:
+        """SEVLN_DEFAULT_POLICY, except that without an LLM the default stays builtin."""
+        return self.default_policy if self.llm_configured else "builtin"
 
 
 def default_embedder_workers() -> int:

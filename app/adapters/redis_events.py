@@ -1,11 +1,11 @@
-"""Event fan-out across API (and worker) processes over Redis pub/sub (SEVLN_EVENTS_URL).
+"""The doorbell between processes over Redis pub/sub (SEVLN_EVENTS_URL).
 
-Every process publishes its committed events to one channel and hands what the channel carries to its own
-`deliver` callback (the in-process event bus), so a dashboard connected to any API process sees every session.
-Pub/sub is fire-and-forget: a message lost while Redis is away is not replayed by Redis — session streams fill any
-gap in `seq` from SQL (the system of record) as soon as the next message arrives, and a reconnect with
-`after_seq` replays everything. `publish` never blocks a request: messages wait in a bounded local queue for the
-sender task.
+SQL is the event log; Redis carries no events, only the news that there are new ones. A process that commits
+events rings (publishes the newest event id it committed on one channel); every process that follows the log
+hears it and reads SQL (app/services/events/tail.py). Nothing is lost when Redis is: a ring that cannot be sent
+is sent again once Redis answers (rings coalesce: only the newest id is kept), every (re)subscription is
+reported to `on_ring(None)` so the follower reads whatever it missed, and followers read the log on a timer of
+their own anyway. `ring` never blocks a request.
 """
 
 from __future__ import annotations
@@ -17,95 +17,118 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-Message = dict[str, Any]
-
-
 log = logging.getLogger(__name__)
 CHANNEL = "sevln:events"
-RECONNECT_S = 1.0
+RETRY_MIN_S = 0.1
+RETRY_CAP_S = 2.0
+
+
+def parse_ring(data: bytes | str) -> int | None:
+    """The event id a doorbell message carries (None when it carries none: just read the log)."""
+    text = data.decode() if isinstance(data, bytes) else data
+    with contextlib.suppress(ValueError):
+        return int(text)
+    with contextlib.suppress(ValueError, TypeError, AttributeError):
+        value = json.loads(text)
+        if isinstance(value, dict) and isinstance(value.get("id"), int):
+            return int(value["id"])  # an event message as older versions published them
+    return None
 
 
 class RedisEventFanout:
-    """Publishes to and listens on one Redis channel; hands received messages to `deliver`."""
+    """Rings (publishes) on one Redis channel and, with `on_ring`, listens to it."""
 
     def __init__(
         self,
         url: str,
-        deliver: Callable[[list[Message]], None],
+        on_ring: Callable[[int | None], None] | None = None,
         *,
         channel: str = CHANNEL,
-        max_pending: int = 10_000,
     ) -> None:
         self.url = url
-        self.deliver = deliver
+        self.on_ring = on_ring
         self.channel = channel
-        self.lost = 0
-        self._pending: asyncio.Queue[str] = asyncio.Queue(max_pending)
+        self.rung = 0  # rings published
+        self.failed = 0  # publish attempts that failed (each retried)
+        self.subscriptions = 0  # successful (re)subscriptions
+        self._pending: int | None = None
+        self._ringing = asyncio.Event()
         self._redis: Any = None
         self._tasks: list[asyncio.Task[None]] = []
         self._subscribed = asyncio.Event()
 
     async def start(self, timeout: float = 10.0) -> None:
-        """Connect, subscribe, and start the sender and listener; waits until the subscription is live."""
+        """Connect and start the sender (and the listener); waits until the subscription is live."""
         import redis.asyncio as aioredis
 
         self._redis = aioredis.Redis.from_url(self.url, socket_connect_timeout=5, health_check_interval=15)
         await self._redis.ping()
-        self._tasks = [
-            asyncio.create_task(self._listen(), name="events-listen"),
-            asyncio.create_task(self._send(), name="events-send"),
-        ]
+        self._tasks = [asyncio.create_task(self._send(), name="events-ring")]
+        if self.on_ring is None:
+            return
+        self._tasks.append(asyncio.create_task(self._listen(), name="events-listen"))
         await asyncio.wait_for(self._subscribed.wait(), timeout=timeout)
 
-    def publish(self, messages: list[Message]) -> None:
-        """Queue messages for Redis without waiting (a full queue loses them; SQL still has them)."""
-        for message in messages:
-            try:
-                self._pending.put_nowait(json.dumps(message, separators=(",", ":")))
-            except asyncio.QueueFull:
-                self.lost += 1
+    def ring(self, last_id: int) -> None:
+        """Tell the other processes that events up to `last_id` are committed (without waiting)."""
+        self._pending = last_id if self._pending is None else max(self._pending, last_id)
+        self._ringing.set()
 
     async def _send(self) -> None:
+        pause = RETRY_MIN_S
         while True:
-            payload = await self._pending.get()
+            await self._ringing.wait()
+            self._ringing.clear()
+            last = self._pending
+            if last is None:
+                continue
             try:
-                await self._redis.publish(self.channel, payload)
-            except Exception:  # noqa: BLE001 - Redis away: this message is lost live; SQL keeps it
-                self.lost += 1
-                log.warning("could not publish an event to Redis", exc_info=True)
-                await asyncio.sleep(RECONNECT_S)
+                await self._redis.publish(self.channel, str(last))
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # noqa: BLE001 - Redis away: ring again once it answers
+                self.failed += 1
+                if self.failed == 1 or pause >= RETRY_CAP_S:
+                    log.warning("could not ring the event doorbell on Redis; retrying", exc_info=True)
+                self._ringing.set()
+                await asyncio.sleep(pause)
+                pause = min(pause * 2, RETRY_CAP_S)
+                continue
+            pause = RETRY_MIN_S
+            self.rung += 1
+            if self._pending == last:
+                self._pending = None
 
     async def _listen(self) -> None:
+        assert self.on_ring is not None
+        pause = RETRY_MIN_S
         while True:
             pubsub = self._redis.pubsub(ignore_subscribe_messages=True)
             try:
                 await pubsub.subscribe(self.channel)
+                self.subscriptions += 1
                 self._subscribed.set()
+                pause = RETRY_MIN_S
+                self.on_ring(None)  # rings sent while we were away are lost: read the log now
                 while True:
                     message = await pubsub.get_message(timeout=1.0)
                     if message is not None and message.get("type") == "message":
-                        self._receive(message["data"])
+                        self.on_ring(parse_ring(message["data"]))
             except asyncio.CancelledError:
                 raise
             except Exception:  # noqa: BLE001 - reconnect and resubscribe
-                log.warning("the Redis event subscription failed; reconnecting", exc_info=True)
-                await asyncio.sleep(RECONNECT_S)
+                log.warning("the Redis event doorbell failed; resubscribing in %.1f s", pause, exc_info=True)
+                await asyncio.sleep(pause)
+                pause = min(pause * 2, RETRY_CAP_S)
             finally:
                 with contextlib.suppress(Exception):
                     await pubsub.aclose()
 
-    def _receive(self, data: bytes | str) -> None:
-        try:
-            message = json.loads(data)
-        except ValueError:
-            log.warning("ignored a malformed event message on %s", self.channel)
-            return
-        self.deliver([message])
-
     async def close(self) -> None:
-        deadline = asyncio.get_running_loop().time() + 2.0
-        while not self._pending.empty() and asyncio.get_running_loop().time() < deadline:
-            await asyncio.sleep(0.01)  # let the sender flush what was committed
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 1.0
+        while self._pending is not None and loop.time() < deadline:
+            await asyncio.sleep(0.01)  # let the sender ring for what was committed last
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Collection
 from typing import Annotated
 
 from fastapi import APIRouter, Query, WebSocket
@@ -50,25 +51,45 @@ async def _replay_session(websocket: WebSocket, events: EventService, session_id
     return last
 
 
-async def _replay_all(websocket: WebSocket, events: EventService, last: int) -> int:
-    async for message in events.replay_all(last):
+async def _replay_all(
+    websocket: WebSocket,
+    events: EventService,
+    last: int,
+    *,
+    upto: int | None = None,
+    skip: Collection[int] = (),
+) -> int:
+    """Send the stored events with last < id <= upto (default: as far as the tail has delivered), a page at a
+    time; returns the last id read."""
+    async for message in events.replay_all(last, upto=upto, skip=skip):
         await websocket.send_json(message)
         last = message["id"]
-    return last
+    return max(last, upto) if upto is not None else last
 
 
 async def _pump(
-    websocket: WebSocket, sub: Subscription, events: EventService, *, session_id: str | None, last: int
+    websocket: WebSocket,
+    sub: Subscription,
+    events: EventService,
+    *,
+    session_id: str | None,
+    last: int,
+    late: set[int] | None = None,
 ) -> None:
-    """Send live messages; fill gaps of a session stream from SQL; stop when the subscription ends."""
+    """Send live messages; fill gaps of a session stream from SQL; stop when the subscription ends.
+
+    The bus brings every event once, in id order (the tail). A session stream sends the seqs after `last`
+    (its replay) and fills a gap from SQL should one ever show; the all-sessions stream sends the ids after
+    `last` (where it started: the tail's watermark) and the `late` ids it was told to expect."""
+    late = late if late is not None else set()
     while True:
         message = await sub.queue.get()
         if message is None or sub.overflowed or sub.closed.is_set():
             return
         if session_id is None:
-            if message["id"] <= last:
-                continue
-            await websocket.send_json(message)
+            if message["id"] > last or message["id"] in late:
+                late.discard(message["id"])
+                await websocket.send_json(message)
             continue
         if message["seq"] <= last:
             continue
@@ -81,27 +102,38 @@ async def _pump(
 
 
 async def _serve(websocket: WebSocket, session_id: str | None, after: int | None) -> None:
+    """A session stream subscribes, replays from SQL after `after` and goes live. The all-sessions stream with
+    `after` first replays, unsubscribed, page by page up to what the tail has delivered (so a long replay
+    holds no live backlog), then subscribes, replays the few events delivered meanwhile, and goes live."""
     resources: Resources = websocket.app.state.resources
     events = resources.events
-    sub = events.bus.subscribe(session_id)
+    sub: Subscription | None = None
     resources.metrics.ws_subscribers.inc()
     watcher: asyncio.Task[None] | None = None
     try:
         await websocket.accept()
-        watcher = asyncio.create_task(_watch_disconnect(websocket, sub, events))
+        late: set[int] = set()
         if session_id is not None:
+            sub = events.bus.subscribe(session_id)
+            watcher = asyncio.create_task(_watch_disconnect(websocket, sub, events))
             last = await _replay_session(websocket, events, session_id, after or 0)
-        elif after is not None:
-            last = await _replay_all(websocket, events, after)
         else:
-            last = await events.latest_id()
-        await _pump(websocket, sub, events, session_id=session_id, last=last)
+            caught_up = await _replay_all(websocket, events, after) if after is not None else None
+            sub = events.bus.subscribe(None)
+            position = await events.position()  # taken with the subscription: nothing falls in between
+            watcher = asyncio.create_task(_watch_disconnect(websocket, sub, events))
+            if caught_up is not None and caught_up < position.watermark:
+                await _replay_all(websocket, events, caught_up, upto=position.watermark, skip=position.late)
+            last = position.watermark
+            late = {i for i in position.late if after is None or i > after}
+        await _pump(websocket, sub, events, session_id=session_id, last=last, late=late)
         if sub.overflowed and websocket.client_state == WebSocketState.CONNECTED:
             await websocket.close(code=TOO_SLOW, reason="too slow: reconnect with after_seq to catch up")
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
-        events.bus.unsubscribe(sub)
+        if sub is not None:
+            events.bus.unsubscribe(sub)
         resources.metrics.ws_subscribers.dec()
         if watcher is not None:
             watcher.cancel()

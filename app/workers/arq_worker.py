@@ -3,7 +3,9 @@
 The job function leases the delivered job id in SQL and runs it through `ReflectionJobRunner.run_leased`, the
 embedded worker's own code path, so the deterministic experience id and the fenced, single-transaction completion are
 the same. A failure with attempts left is retried by arq after an exponential backoff; a job still leased by a
-live worker (a duplicate delivery) is deferred until that lease ends. A sweep re-enqueues queued jobs and jobs
+live worker (a duplicate delivery) is deferred until that lease ends. How long a reflection may run is the runner's
+SEVLN_JOB_TIMEOUT_S (arq's own timeout is longer, a backstop); while it runs, the heartbeat renews the SQL lease and
+arq's in-progress key together, so either notices a dead worker within a lease. A sweep re-enqueues queued jobs and jobs
 whose lease expired, so a job whose enqueue was lost (Redis down at finish) or whose worker died still runs.
 `supervise` keeps the process alive through a Redis outage (at start-up too): arq's worker exits when its
 connection drops, so it is rebuilt, with a growing pause, until Redis answers again.
@@ -33,6 +35,10 @@ HEALTHY_RUN_S = 30.0
 # ~0.1 s each, a worker would sit idle 80% of the time under load (~4 reflections/s at most).
 POLL_DELAY_S = 0.05
 BACKOFF_CAP_S = 60.0
+QUEUE_TIMEOUT_MARGIN_S = 60.0  # arq's job timeout = SEVLN_JOB_TIMEOUT_S + this
+IN_PROGRESS_EXTRA_S = 10.0  # arq's hold on a running job outlives its SQL lease by this much
+SWEEP_TIMEOUT_S = 60.0
+OUTAGE_DRAIN_S = 60.0  # how long running jobs may go on after Redis went away, before the worker is rebuilt
 
 
 def backoff_s(base_s: float, job_try: int) -> float:
@@ -51,10 +57,33 @@ async def reflect(ctx: dict[str, Any], job_id: str) -> str:
         if busy_s > 0:
             raise Retry(defer=busy_s + 0.5)
         return "nothing to do"
-    outcome = await worker.run_leased(lease)
+    outcome = await worker.run_leased(lease, keepalive=_in_progress_keepalive(ctx, settings))
     if outcome in ("retry", "released"):
         raise Retry(defer=backoff_s(settings.job_retry_backoff_s, int(ctx.get("job_try", 1))))
     return str(outcome)
+
+
+def _in_progress_keepalive(ctx: dict[str, Any], settings: Settings) -> Any:
+    """Keep arq's in-progress key of this job alive for one lease (+10 s) at a time, renewed with the SQL
+    lease. arq sets it for the whole job timeout, which is generous (SEVLN_JOB_TIMEOUT_S + a margin); held
+    that long, a job whose worker died would wait for it before arq hands it to another worker."""
+    from arq.constants import in_progress_key_prefix
+
+    redis, key = ctx.get("redis"), in_progress_key_prefix + str(ctx.get("job_id", ""))
+    ttl_ms = int((settings.job_lease_s + IN_PROGRESS_EXTRA_S) * 1000)
+    if redis is None or "job_id" not in ctx:
+        return None
+
+    async def keepalive() -> None:
+        await redis.pexpire(key, ttl_ms)
+
+    return keepalive
+
+
+def queue_timeout_s(settings: Settings) -> float:
+    """arq's timeout for one reflection: longer than an attempt may run (the runner's own SEVLN_JOB_TIMEOUT_S
+    ends it first and records why), so arq never cancels a slow reflection whose heartbeat keeps its lease."""
+    return settings.job_timeout_s + QUEUE_TIMEOUT_MARGIN_S
 
 
 async def sweep(ctx: dict[str, Any]) -> int:
@@ -77,7 +106,7 @@ def build_worker(
     from arq import Worker, cron, func
 
     async def startup(ctx: dict[str, Any]) -> None:
-        resources = await open_resources(settings, ServiceMetrics(), embedder=embedder)
+        resources = await open_resources(settings, ServiceMetrics(), embedder=embedder, follow_events=False)
         freeze_startup_objects()
         ctx["resources"] = resources
         ctx["settings"] = settings
@@ -91,13 +120,22 @@ def build_worker(
             await close_resources(resources, owns_llm=True)
 
     return Worker(
-        functions=[func(reflect, name=JOB_FUNCTION, max_tries=max(settings.job_max_attempts * 4, 10))],
-        cron_jobs=[cron(sweep, second=set(range(0, 60, SWEEP_EVERY_S)), run_at_startup=True)],
+        functions=[
+            func(
+                reflect,
+                name=JOB_FUNCTION,
+                max_tries=max(settings.job_max_attempts * 4, 10),
+                timeout=queue_timeout_s(settings),
+            )
+        ],
+        cron_jobs=[
+            cron(sweep, second=set(range(0, 60, SWEEP_EVERY_S)), run_at_startup=True, timeout=SWEEP_TIMEOUT_S)
+        ],
         redis_settings=redis_settings(str(settings.queue_url)),
         queue_name=QUEUE_NAME,
         on_startup=startup,
         on_shutdown=shutdown,
-        job_timeout=settings.job_lease_s,
+        job_timeout=queue_timeout_s(settings),
         keep_result=0,
         max_jobs=settings.worker_concurrency,
         poll_delay=POLL_DELAY_S,
@@ -143,6 +181,8 @@ async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedd
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await main
             failure = None if main.cancelled() else main.exception()
+            if failure is not None and is_redis_outage(failure):
+                await _let_running_jobs_finish(worker, stopping)
             await _close(worker)
             if failure is None:
                 if burst:
@@ -161,6 +201,25 @@ async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedd
             close = getattr(model, "close", None)
             if close is not None:
                 await asyncio.to_thread(close)
+
+
+async def _let_running_jobs_finish(worker: Any, stopping: asyncio.Event) -> None:
+    """Redis went away under running jobs. They need only SQL, so they may finish (for up to
+    OUTAGE_DRAIN_S, or until the process is asked to stop) instead of being cancelled with the worker, which
+    would cost each an attempt (and fail one on its last)."""
+    worker.allow_pick_jobs = False
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + OUTAGE_DRAIN_S
+    stop = asyncio.ensure_future(stopping.wait())
+    try:
+        while not stopping.is_set():
+            running = [t for t in worker.tasks.values() if not t.done()]
+            left = deadline - loop.time()
+            if not running or left <= 0:
+                return
+            await asyncio.wait([*running, stop], timeout=left, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        stop.cancel()
 
 
 async def _close(worker: Any) -> None:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 from app.core.episode import ReflectionInput
 from app.db.models import JobRow
-from app.workers.reflection import Lease, ReflectionJobRunner, job_runner
+from app.workers.reflection import Lease, Outcome, ReflectionJobRunner, job_runner
 
 if TYPE_CHECKING:
     from app.bootstrap import Resources
@@ -33,7 +33,7 @@ class EmbeddedWorker:
         self._waiting = False
         self._reserved = False
         self._handed: Lease | None = None
-        self._pending_release: asyncio.Future[None] | None = None
+        self._pending_release: asyncio.Future[Outcome] | None = None
 
     @property
     def worker_id(self) -> str:
@@ -63,7 +63,7 @@ class EmbeddedWorker:
             self._running = False
             handed, self._handed = self._handed, None
             if handed is not None:  # stopped before running it: queue it again for the next worker
-                await asyncio.shield(self.runner.release(handed))
+                await asyncio.shield(self.runner.release(handed, ran=False))
 
     async def _work_once(self, *, check_first: bool) -> bool:
         """Run the job handed over, else lease and run the next due one; False when there was none."""
@@ -113,7 +113,7 @@ class EmbeddedWorker:
             return
         lease = Lease(job.id, str(job.session_id), job.attempts, job.max_attempts, inputs)
         if not self._running:
-            self._pending_release = asyncio.ensure_future(self.runner.release(lease))
+            self._pending_release = asyncio.ensure_future(self.runner.release(lease, ran=False))
             return
         self._handed = lease
         if self._wakeup is not None:

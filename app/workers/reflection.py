@@ -15,6 +15,7 @@ import logging
 import os
 import socket
 import uuid
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import TYPE_CHECKING, Any, Literal
@@ -41,6 +42,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 RETRY_CAP_S = 60.0
 STORE_RETRY_CAP_S = 10.0  # a store coming back is noticed within this long
+KEEPALIVE_TIMEOUT_S = 1.0  # a queue engine's keepalive never delays the next lease renewal by more
 
 
 def worker_name() -> str:
@@ -70,10 +72,22 @@ class _Stopped(Exception):
     """The worker is shutting down."""
 
 
+class ReflectionTimeout(Exception):
+    """One attempt ran longer than the job timeout (SEVLN_JOB_TIMEOUT_S); it was abandoned."""
+
+
+Keepalive = Callable[[], Awaitable[None]]
+"""Called after every renewal of the lease (and once when the job starts): a queue engine's own hold on the job
+(arq's in-progress key) is extended with it, so the queue too notices a dead worker within a lease."""
+
+
 class ReflectionJobRunner:
     """Leases reflection jobs and runs each to one outcome; many runners (processes) may share one database.
 
-    `stop`, once set, abandons a running reflection and hands its lease back (cooperative shutdown)."""
+    `stop`, once set, abandons a running reflection and hands its lease back (cooperative shutdown). The lease
+    (`lease_s`, renewed every third of it by a heartbeat) only tells a live worker from a dead one; how long one
+    attempt may run is `attempt_timeout_s`, after which the reflection is abandoned and the attempt counts as
+    failed (retried, or failed for good on the last attempt). Every job therefore ends done or failed."""
 
     def __init__(
         self,
@@ -88,8 +102,10 @@ class ReflectionJobRunner:
         worker_id: str | None = None,
         graphs: EnvironmentGraphs | None = None,
         stop: asyncio.Event | None = None,
+        attempt_timeout_s: float | None = None,
     ) -> None:
         self.db = db
+        self.attempt_timeout_s = attempt_timeout_s
         self.graphs = graphs or EnvironmentGraphs()
         self.agent = agent
         self.experiences = experiences
@@ -153,7 +169,13 @@ class ReflectionJobRunner:
 
     async def _fail_exhausted(self, db: AsyncSession, outbox: Outbox) -> None:
         for dead in await jobs_repo.expired_exhausted(db):
-            dead.error = f"the lease expired on all {dead.attempts} attempts (the worker stopped mid-job)"
+            if dead.status == "running":
+                dead.error = f"the lease expired on all {dead.attempts} attempts (the worker stopped mid-job)"
+            else:  # handed back on its last attempt by an older version, which left it queued
+                dead.error = (
+                    f"Interrupted: the job was handed back on its last attempt ({dead.attempts} of "
+                    f"{dead.max_attempts}); it is not retried"
+                )
             await self._fail_for_good(db, outbox, dead)
 
     async def _fail_for_good(self, db: AsyncSession, outbox: Outbox, job: JobRow) -> None:
@@ -174,14 +196,14 @@ class ReflectionJobRunner:
         jobs_repo.assign_lease(job, worker_id=self.worker_id, lease_s=self.lease_s, now=now)
 
     # -- running ----------------------------------------------------------------------------------------
-    async def run_leased(self, lease: Lease) -> Outcome:
+    async def run_leased(self, lease: Lease, *, keepalive: Keepalive | None = None) -> Outcome:
         """Run a leased job to one of its outcomes (the same path for the embedded and the queue worker)."""
         outcome: Outcome = "done"
         beat_stop = asyncio.Event()
-        heartbeat = asyncio.create_task(self._heartbeat(lease, beat_stop))
+        heartbeat = asyncio.create_task(self._heartbeat(lease, beat_stop, keepalive))
         try:
             inputs = lease.inputs if lease.inputs is not None else await self._inputs(lease)
-            experience = await self._until_stopped(self.agent.reflect(inputs), heartbeat)
+            experience = await self._until_stopped(self.agent.reflect(inputs), heartbeat, lease)
             beat_stop.set()
             await heartbeat  # raises LeaseLost if the lease went to another worker meanwhile
             await self._complete(lease, experience)
@@ -189,13 +211,16 @@ class ReflectionJobRunner:
             log.warning("lost the lease of job %s (attempt %s)", lease.job_id, lease.attempt)
             outcome = "lost"
         except _Stopped:
-            await self.release(lease)
-            outcome = "released"
+            outcome = await self.release(lease, why="the worker stopped")
         except asyncio.CancelledError:
-            await asyncio.shield(self.release(lease))  # cancelled by a queue engine shutting down
+            # cancelled by a queue engine shutting down
+            await asyncio.shield(self.release(lease, why="the job was cancelled (its queue worker stopped)"))
             raise
         except Exception as exc:  # noqa: BLE001 - the failure is recorded on the job
-            log.exception("reflection job %s failed", lease.job_id)
+            if isinstance(exc, ReflectionTimeout):
+                log.warning("reflection job %s: %s", lease.job_id, exc)
+            else:
+                log.exception("reflection job %s failed", lease.job_id)
             outcome = "failed" if await self._fail(lease, exc) else "retry"
         finally:
             beat_stop.set()
@@ -203,12 +228,19 @@ class ReflectionJobRunner:
                 await heartbeat
         return outcome
 
-    async def _until_stopped(self, work: Any, heartbeat: asyncio.Task[None]) -> Experience | None:
-        """Run the reflection; abandon it when the worker stops or the lease is lost."""
+    async def _until_stopped(
+        self, work: Any, heartbeat: asyncio.Task[None], lease: Lease
+    ) -> Experience | None:
+        """Run the reflection; abandon it when the worker stops, the lease is lost or the attempt times out."""
         task: asyncio.Task[Experience | None] = asyncio.ensure_future(work)
         stop = asyncio.ensure_future(self.stop.wait())
         try:
-            await asyncio.wait([task, stop, heartbeat], return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait(
+                [task, stop, heartbeat], timeout=self.attempt_timeout_s, return_when=asyncio.FIRST_COMPLETED
+            )
+        except asyncio.CancelledError:
+            task.cancel()
+            raise
         finally:
             stop.cancel()
         if task.done():
@@ -218,22 +250,44 @@ class ReflectionJobRunner:
             await task
         if heartbeat.done():
             heartbeat.result()  # raises LeaseLost
-        raise _Stopped()
+        if self.stop.is_set():
+            raise _Stopped()
+        raise ReflectionTimeout(
+            f"the reflection did not finish within {self.attempt_timeout_s:g} s (SEVLN_JOB_TIMEOUT_S) on "
+            f"attempt {lease.attempt} of {lease.max_attempts}; it was abandoned"
+        )
 
-    async def _heartbeat(self, lease: Lease, done: asyncio.Event) -> None:
-        """Extend the lease while the job runs; raise LeaseLost when it is no longer ours."""
+    async def _heartbeat(self, lease: Lease, done: asyncio.Event, keepalive: Keepalive | None = None) -> None:
+        """Extend the lease while the job runs; raise LeaseLost when it is no longer ours. A renewal that fails
+        (the database briefly away) is tried again until the lease we last got has run out."""
+        loop = asyncio.get_running_loop()
+        held_until = loop.time() + self.lease_s * 0.9  # the lease was granted a moment ago
+        interval = self.lease_s / 3
+        await _call_quietly(keepalive)
         while True:
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(done.wait(), timeout=self.lease_s / 3)
+                await asyncio.wait_for(done.wait(), timeout=interval)
             if done.is_set():
                 return
-            async with self.db.begin() as db:
-                job = await jobs_repo.get_fenced(
-                    db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
-                )
-                if job is None:
-                    raise LeaseLost(lease.job_id)
-                job.lease_until = utcnow() + timedelta(seconds=self.lease_s)
+            try:
+                async with self.db.begin() as db:
+                    job = await jobs_repo.get_fenced(
+                        db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
+                    )
+                    if job is None:
+                        raise LeaseLost(lease.job_id)
+                    job.lease_until = utcnow() + timedelta(seconds=self.lease_s)
+            except LeaseLost:
+                raise
+            except Exception as exc:
+                if loop.time() >= held_until:
+                    raise LeaseLost(lease.job_id) from exc
+                log.warning("could not renew the lease of job %s; retrying", lease.job_id, exc_info=True)
+                interval = min(self.lease_s / 10, 1.0)
+                continue
+            held_until = loop.time() + self.lease_s * 0.9
+            interval = self.lease_s / 3
+            await _call_quietly(keepalive)
 
     async def _inputs(self, lease: Lease) -> ReflectionInput:
         """Everything agent.reflect needs, read from SQL."""
@@ -254,6 +308,7 @@ class ReflectionJobRunner:
             reference_path=list(session.reference_path) if session.reference_path else None,
             metrics=session.metrics,
             feedback=Feedback.model_validate(session.feedback) if session.feedback else None,
+            tags=session.meta,
         )
 
     async def _complete(self, lease: Lease, experience: Experience | None) -> None:
@@ -327,20 +382,52 @@ class ReflectionJobRunner:
         self.metrics.jobs.labels("reflection", "failed" if final else "retried").inc()
         return final
 
-    async def release(self, lease: Lease) -> None:
-        """On shutdown: hand the job back so the next worker need not wait for the lease to expire."""
-        with contextlib.suppress(Exception):
+    async def release(self, lease: Lease, *, why: str = "the worker stopped", ran: bool = True) -> Outcome:
+        """Hand the job back (shutdown, cancellation) so the next worker need not wait for the lease to expire:
+        "released". On its last attempt there is no next one, so the job is failed, saying why ("failed"). A
+        job that never started (`ran=False`) gets its attempt back (`max_attempts` + 1; attempts stays the
+        fencing token). "lost" when the lease is no longer ours."""
+        outbox = Outbox()
+        outcome: Outcome = "released"
+        try:
             async with self.db.begin() as db:
                 job = await jobs_repo.get_fenced(
                     db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
                 )
-                if job is not None:
+                if job is None:
+                    return "lost"
+                if not ran:
+                    job.max_attempts += 1
+                if job.attempts >= job.max_attempts:
+                    job.error = (
+                        f"Interrupted: {why} during the last attempt ({job.attempts} of {job.max_attempts}); "
+                        "it is not retried"
+                    )
+                    await self._fail_for_good(db, outbox, job)
+                    outcome = "failed"
+                else:
                     job.status, job.lease_until, job.leased_by, job.updated_at = (
                         "queued",
                         None,
                         None,
                         utcnow(),
                     )
+        except Exception:  # noqa: BLE001 - the lease will expire instead
+            log.warning("could not hand job %s back", lease.job_id, exc_info=True)
+            return "released"
+        self.events.publish(outbox)
+        if outcome == "failed":
+            self.metrics.jobs.labels("reflection", "failed").inc()
+        return outcome
+
+
+async def _call_quietly(keepalive: Keepalive | None) -> None:
+    if keepalive is None:
+        return
+    try:
+        await asyncio.wait_for(keepalive(), timeout=KEEPALIVE_TIMEOUT_S)
+    except Exception:  # noqa: BLE001 - the queue's hold is a convenience; the SQL lease is what counts
+        log.debug("keepalive failed", exc_info=True)
 
 
 def _store_down(exc: BaseException | None) -> bool:
@@ -374,4 +461,5 @@ def job_runner(resources: Resources, *, stop: asyncio.Event | None = None) -> Re
         retry_backoff_s=s.job_retry_backoff_s,
         graphs=resources.graphs,
         stop=stop,
+        attempt_timeout_s=s.job_timeout_s,
     )

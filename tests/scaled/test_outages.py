@@ -2,14 +2,15 @@
 
 Steps keep answering (retrieval degrades to zero-shot and the session says so), nothing is lost (every step,
 event, job and experience is in SQL, the system of record), and the system recovers by itself once the store is
-back: a parked reflection job completes, live events flow again, retrieval returns experiences again."""
+back: a parked reflection job completes, retrieval returns experiences again. Live events never stop: a subscriber
+of the whole run receives every stored event once, in id order, Redis outage or not (SQL is the event log; Redis
+only rings a doorbell). Five Redis restarts under ten robots: tests/scaled/test_event_delivery.py."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -21,8 +22,9 @@ import httpx
 import pytest
 
 from app.sim.synthetic import SyntheticWorld
-from bench.processes import chroma_executable, free_port
+from bench.processes import chroma_executable
 from tests.robot import drive, register
+from tests.scaled.redis_server import RedisServer, require_redis_server
 from tests.servers import ChromaServer
 from tests.service import make_settings, running
 
@@ -54,6 +56,34 @@ async def _episode(client: httpx.AsyncClient, index: int) -> tuple[dict[str, Any
     assert fin.status_code == 202, fin.text
     assert time.monotonic() - t0 < 5.0, "finish must not wait for a store that is down"
     return session, steps, fin.json()["reflection_job"]["id"]
+
+
+async def _stored(app: Any) -> list[tuple[int, str, int, str]]:
+    """(id, session_id, seq, type) of every stored event, in id order."""
+    from sqlalchemy import select
+
+    from app.db.models import EventRow
+
+    async with app.state.resources.db() as db:
+        rows = (await db.execute(select(EventRow).order_by(EventRow.id))).scalars().all()
+    return [(r.id, r.session_id, r.seq, r.type) for r in rows]
+
+
+async def _drain_until(sub: Any, count: int, timeout: float) -> list[dict[str, Any]]:
+    """Messages of a bus subscription until `count` have come (or `timeout` passes), then a moment more (so
+    that a duplicate would show)."""
+    got: list[dict[str, Any]] = []
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while loop.time() < deadline and len(got) < count:
+        with contextlib.suppress(TimeoutError):
+            message = await asyncio.wait_for(sub.queue.get(), timeout=0.2)
+            assert message is not None, "the bus ended the subscription"
+            got.append(message)
+    await asyncio.sleep(1.5)
+    while not sub.queue.empty():
+        got.append(sub.queue.get_nowait())
+    return got
 
 
 # -- Chroma ------------------------------------------------------------------------------------------------
@@ -112,42 +142,9 @@ async def test_chroma_down_steps_answer_zero_shot_and_reflection_waits_for_it(
 
 
 # -- Redis -------------------------------------------------------------------------------------------------
-class RedisServer:
-    """A throwaway redis-server on a free loopback port (the shared one on 6379 is left alone)."""
-
-    def __init__(self, workdir: Path) -> None:
-        self.port = free_port()
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-        self.workdir = workdir
-        self.process: subprocess.Popen[bytes] | None = None
-
-    def start(self) -> RedisServer:
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        self.process = subprocess.Popen(
-            ["redis-server", "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
-             "--dir", str(self.workdir)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        import redis
-
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            with contextlib.suppress(redis.exceptions.ConnectionError):
-                if redis.Redis(port=self.port, socket_connect_timeout=1).ping():
-                    return self
-            time.sleep(0.1)
-        raise RuntimeError(f"redis-server did not start on port {self.port}")
-
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.kill()
-            self.process.wait(timeout=10)
-
-
 @pytest.fixture
 def redis_server(tmp_path: Path) -> Iterator[RedisServer]:
-    if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed (Debian package redis-server)")
+    require_redis_server()
     server = RedisServer(tmp_path / "redis").start()
     yield server
     server.stop()
@@ -201,22 +198,18 @@ async def test_redis_down_steps_answer_and_queue_and_events_recover(
             assert job["status"] == "done", job
             assert worker.poll() is None
 
-            # Live events flow again through Redis, and nothing is missing from SQL.
+            # Live events flow again, and the bus subscriber of the whole run got every event in SQL — those
+            # written while Redis was down and the worker process's reflection events included — once each,
+            # in global id order.
             _, _, third = await _episode(client, 2)
             assert (await _wait_done(client, third, 60))["status"] == "done"
+            stored_events = await _stored(app)
+            got = await _drain_until(live, len(stored_events), timeout=10.0)
+            assert [m["id"] for m in got] == [e[0] for e in stored_events]  # nothing missing, nothing twice
+            assert [(m["session_id"], m["seq"], m["type"]) for m in got] == [e[1:] for e in stored_events]
             third_session = (await client.get(f"/v1/jobs/{third}")).json()["session_id"]
-            # The worker process's events come through Redis after its commit; give them up to 10 s.
-            got: list[dict[str, Any]] = []
-            deadline = asyncio.get_running_loop().time() + 10.0
-            while asyncio.get_running_loop().time() < deadline:
-                with contextlib.suppress(TimeoutError):
-                    message = await asyncio.wait_for(live.queue.get(), timeout=0.2)
-                    if message is not None:
-                        got.append(message)
-                types = [m["type"] for m in got if m["session_id"] == third_session]
-                if types and types[-1] == "experience.created":
-                    break
             assert [m["type"] for m in got if m["session_id"] == third_session][-1] == "experience.created"
+            assert sum(m["type"] == "reflection.done" for m in got) == 3
             stored = (await client.get(f"/v1/sessions/{session['id']}")).json()
             assert stored["status"] == "finished" and stored["step_count"] == len(steps)
         finally:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -20,6 +21,7 @@ from app.settings import Settings
 from app.sim.synthetic import SyntheticWorld
 from app.workers.arq_worker import backoff_s, build_worker
 from tests.robot import drive, register
+from tests.scaled.redis_server import RedisServer, require_redis_server
 from tests.service import AppFactory, resources_of, running, wait_job
 
 WORLD = SyntheticWorld(seed=5, houses=2)
@@ -174,3 +176,158 @@ async def test_a_lost_enqueue_is_swept_from_sql(
         async with arq_worker(resources_of(client).settings, embedder):
             job = await wait_job(client, job_id, timeout=30.0)
         assert job["status"] == "done" and job["attempts"] == 1
+
+
+# -- jobs always end on the queue worker too ----------------------------------------------------------------
+async def test_a_reflection_longer_than_its_lease_is_not_cancelled_by_the_queue(
+    app_factory: AppFactory, embedder: Any, redis_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A slow LLM: 2.5 s of reflection on a 1 s lease. arq's timeout is the job timeout plus a margin (it used to
+    be the lease, so arq cancelled such a job on every attempt), the heartbeat renews the SQL lease and arq's
+    in-progress key together: done at attempt 1, and arq's hold stays one lease (+10 s) long."""
+    from arq.constants import in_progress_key_prefix
+
+    real = NavigationAgent.reflect
+    entered = asyncio.Event()
+
+    async def slow(self: NavigationAgent, inputs: ReflectionInput) -> Any:
+        entered.set()
+        await asyncio.sleep(2.5)
+        return await real(self, inputs)
+
+    monkeypatch.setattr(NavigationAgent, "reflect", slow)
+    app = app_factory(embedded_worker=False, queue_url=redis_url, job_lease_s=1.0, job_timeout_s=30.0)
+    async with running(app) as client:
+        _, job_id = await _finish(client)
+        async with arq_worker(resources_of(client).settings, embedder) as worker:
+            assert worker.functions["reflect"].timeout_s == 90.0  # job timeout + margin, not the lease
+            await asyncio.wait_for(entered.wait(), 30)
+            await asyncio.sleep(0.5)
+            ttl_ms = await worker.pool.pttl(in_progress_key_prefix + job_id)
+            assert 0 < ttl_ms <= 11_000  # one lease + 10 s, renewed by the heartbeat (arq set 100 s)
+            job = await wait_job(client, job_id, timeout=30.0)
+        assert job["status"] == "done" and job["attempts"] == 1 and job["error"] is None
+        assert await _count(client, ExperienceRow) == 1
+
+
+async def test_a_reflection_that_hangs_on_the_queue_fails_with_the_timeout(
+    app_factory: AppFactory, embedder: Any, redis_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls: list[float] = []
+
+    async def hang(self: NavigationAgent, inputs: ReflectionInput) -> Any:
+        calls.append(asyncio.get_running_loop().time())
+        await asyncio.sleep(3600)
+
+    monkeypatch.setattr(NavigationAgent, "reflect", hang)
+    app = app_factory(
+        embedded_worker=False,
+        queue_url=redis_url,
+        job_lease_s=1.0,
+        job_timeout_s=0.8,
+        job_max_attempts=2,
+        job_retry_backoff_s=0.2,
+    )
+    async with running(app) as client:
+        sid, job_id = await _finish(client)
+        async with arq_worker(resources_of(client).settings, embedder):
+            job = await wait_job(client, job_id, timeout=40.0)
+        assert job["status"] == "failed" and job["attempts"] == 2 and len(calls) == 2, job
+        assert job["error"] == (
+            "ReflectionTimeout: the reflection did not finish within 0.8 s (SEVLN_JOB_TIMEOUT_S) on attempt 2 "
+            "of 2; it was abandoned"
+        )
+        assert (await _event_types(client, sid))[-1] == "reflection.failed"
+
+
+async def test_a_queue_job_cancelled_on_its_last_attempt_is_failed(
+    app_factory: AppFactory, embedder: Any, redis_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The worker shuts down (arq cancels the job) during the job's only attempt: failed with the reason, not
+    handed back as queued with no attempts left (where nothing would ever run it)."""
+    entered = asyncio.Event()
+
+    async def hang(self: NavigationAgent, inputs: ReflectionInput) -> Any:
+        entered.set()
+        await asyncio.sleep(3600)
+
+    monkeypatch.setattr(NavigationAgent, "reflect", hang)
+    app = app_factory(embedded_worker=False, queue_url=redis_url, job_max_attempts=1)
+    async with running(app) as client:
+        sid, job_id = await _finish(client)
+        worker = build_worker(resources_of(client).settings, embedder=embedder, handle_signals=False)
+        task = asyncio.create_task(worker.async_run())
+        try:
+            await asyncio.wait_for(entered.wait(), 30)
+        finally:
+            await worker.close()  # cancels what runs
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        job = (await client.get(f"/v1/jobs/{job_id}")).json()
+        assert job["status"] == "failed" and job["attempts"] == 1
+        assert job["error"] == (
+            "Interrupted: the job was cancelled (its queue worker stopped) during the last attempt (1 of 1); "
+            "it is not retried"
+        )
+        assert (await _event_types(client, sid))[-1] == "reflection.failed"
+
+
+async def test_a_redis_outage_does_not_interrupt_a_running_reflection(
+    app_factory: AppFactory, embedder: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Redis dies while a (slow) reflection runs: `sevln worker` rebuilds its arq worker, but lets the running
+    job, which needs only SQL, finish first instead of cancelling it — done at attempt 1, no attempt lost."""
+    from app.workers.arq_worker import supervise
+
+    require_redis_server()
+    redis = RedisServer(tmp_path / "redis").start()
+    real = NavigationAgent.reflect
+    entered = asyncio.Event()
+
+    async def slow(self: NavigationAgent, inputs: ReflectionInput) -> Any:
+        entered.set()
+        await asyncio.sleep(2.5)
+        return await real(self, inputs)
+
+    monkeypatch.setattr(NavigationAgent, "reflect", slow)
+    try:
+        async with running(
+            app_factory(embedded_worker=False, queue_url=redis.url, job_lease_s=2.0)
+        ) as client:
+            _, job_id = await _finish(client)
+            worker = asyncio.create_task(supervise(resources_of(client).settings, embedder=embedder))
+            try:
+                await asyncio.wait_for(entered.wait(), 60)
+                redis.stop()
+                await asyncio.sleep(1.0)
+                redis.start()
+                job = await wait_job(client, job_id, timeout=30.0)
+            finally:
+                worker.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await worker
+        assert job["status"] == "done" and job["attempts"] == 1, job
+    finally:
+        redis.stop()
+
+
+async def test_the_queue_workers_events_reach_the_api_through_the_log_without_an_events_url(
+    app_factory: AppFactory, embedder: Any, redis_url: str
+) -> None:
+    """SEVLN_QUEUE_URL without SEVLN_EVENTS_URL: no doorbell, but the worker writes its events to the shared log
+    and the API's tail reads it every second, so a dashboard there still sees reflection.* live, once each."""
+    async with running(app_factory(embedded_worker=False, queue_url=redis_url)) as client:
+        live = resources_of(client).bus.subscribe(None)
+        sid, job_id = await _finish(client)
+        async with arq_worker(resources_of(client).settings, embedder):
+            job = await wait_job(client, job_id)
+            got: list[dict[str, Any]] = []
+            async with asyncio.timeout(10):
+                while not got or got[-1]["type"] != "experience.created":
+                    message = await live.queue.get()
+                    assert message is not None
+                    got.append(message)
+        assert job["status"] == "done"
+        ours = [(m["seq"], m["type"]) for m in got if m["session_id"] == sid]
+        stored = await _event_types(client, sid)
+        assert [t for _, t in ours] == stored and [s for s, _ in ours] == list(range(1, len(stored) + 1))

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from sqlalchemy import func, select
+from sqlalchemy import func, or_, select, text
 from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.db.models import EventRow, utcnow
@@ -46,11 +46,48 @@ async def after_seq(db: AsyncSession, session_id: str, seq: int, limit: int = 10
     return (await db.execute(stmt)).scalars().all()
 
 
-async def after_id(db: AsyncSession, event_id: int, limit: int = 1000) -> Sequence[EventRow]:
-    stmt = select(EventRow).where(EventRow.id > event_id).order_by(EventRow.id).limit(limit)
+async def after_id(
+    db: AsyncSession, event_id: int, limit: int = 1000, *, upto: int | None = None
+) -> Sequence[EventRow]:
+    """Events with `event_id < id` (and `id <= upto`), oldest first."""
+    stmt = select(EventRow).where(EventRow.id > event_id)
+    if upto is not None:
+        stmt = stmt.where(EventRow.id <= upto)
+    return (await db.execute(stmt.order_by(EventRow.id).limit(limit))).scalars().all()
+
+
+async def tail(db: AsyncSession, after: int, also: Collection[int], limit: int) -> Sequence[EventRow]:
+    """What a follower of the log reads: events with id > `after` (at most `limit`), plus those of `also`
+    (ids it is still waiting for below `after`), oldest first."""
+    cond = EventRow.id > after
+    if also:
+        cond = or_(cond, EventRow.id.in_(sorted(also)))
+    stmt = select(EventRow).where(cond).order_by(EventRow.id).limit(limit + len(also))
     return (await db.execute(stmt)).scalars().all()
+
+
+async def ids_between(db: AsyncSession, low: int, high: int) -> set[int]:
+    """The ids present in (low, high]."""
+    stmt = select(EventRow.id).where(EventRow.id > low, EventRow.id <= high)
+    return set((await db.execute(stmt)).scalars().all())
 
 
 async def max_id(db: AsyncSession) -> int:
     """The newest global event id (0 when there are none)."""
     return int((await db.execute(select(func.max(EventRow.id)))).scalar_one_or_none() or 0)
+
+
+async def oldest_running_xid(db: AsyncSession) -> int:
+    """PostgreSQL only: the snapshot xmin, i.e. the oldest transaction id still running (every older one
+    has committed or rolled back)."""
+    return int(
+        (await db.execute(text("SELECT pg_snapshot_xmin(pg_current_snapshot())::text::bigint"))).scalar_one()
+    )
+
+
+async def xid_marker(db: AsyncSession) -> int:
+    """PostgreSQL only: a transaction id assigned now, to this (read-only) transaction. Every transaction that
+    had an id before this call has a smaller one, so once `oldest_running_xid` has passed the marker, they
+    have all ended. (A snapshot's xmax would not do: it is one past the newest *completed* id, and a running
+    transaction may hold a larger one.)"""
+    return int((await db.execute(text("SELECT pg_current_xact_id()::text::bigint"))).scalar_one())

@@ -1,8 +1,9 @@
-"""Events: written to SQL inside the caller's transaction, published to the bus after commit, replayed from SQL."""
+"""Events: written to SQL inside the caller's transaction; after commit handed to the tail that feeds the bus (in
+global id order, once each, SQL being the log), and the other processes' doorbell rung; replayed from SQL."""
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Collection
 from typing import Any, Protocol
 
 from sqlalchemy.ext.asyncio import AsyncSession
@@ -13,6 +14,7 @@ from app.observability import ServiceMetrics
 from app.services.events import repository as events_repo
 from app.services.events.bus import EventBus, Message
 from app.services.events.repository import Sequenced
+from app.services.events.tail import TICK_S, EventTail, Position
 from app.services.sessions import repository as sessions_repo
 
 REPLAY_BATCH = 500
@@ -53,14 +55,17 @@ class Outbox:
 
 
 class EventFanout(Protocol):
-    """Carries committed events to the buses of every process (the scaled deployment: Redis pub/sub)."""
+    """Rings the doorbell of every other process (the scaled deployment: Redis pub/sub) when this one has
+    committed events; what they deliver they read from SQL (the tail)."""
 
-    def publish(self, messages: list[Message]) -> None: ...
+    def ring(self, last_id: int) -> None: ...
+
+    async def close(self) -> None: ...
 
 
 class EventService:
-    """Appends events to SQL and publishes them after the transaction commits: on this process's bus, or
-    through a fan-out that delivers them to every process's bus (this one's included)."""
+    """Appends events to SQL and, once the transaction commits, hands them to the tail that feeds this
+    process's bus (in global id order, once each), and rings the other processes' doorbell (the fan-out)."""
 
     def __init__(
         self, bus: EventBus, metrics: ServiceMetrics, db: Database, fanout: EventFanout | None = None
@@ -69,10 +74,43 @@ class EventService:
         self.db = db
         self.metrics = metrics
         self.fanout = fanout
+        self.tail: EventTail | None = None
 
     def count_dropped(self, dropped: int) -> None:
         if dropped > 0:
             self.metrics.ws_dropped.inc(dropped)
+
+    # -- following the log ----------------------------------------------------------------------------------
+    async def follow(self, *, tick_s: float | None = TICK_S) -> EventTail:
+        """Start the tail: from now on this process's bus gets every committed event of every process. With
+        `tick_s=None` (no other process writes events) it reads the log only when a local commit leaves a gap."""
+        if self.tail is None:
+            tail = EventTail(
+                self.db,
+                self._deliver,
+                to_message,
+                tick_s=tick_s,
+                on_read=lambda outcome: self.metrics.event_reads.labels(outcome).inc(),
+                on_gap=lambda resolution: self.metrics.event_gaps.labels(resolution).inc(),
+            )
+            await tail.start()
+            self.tail = tail
+        return self.tail
+
+    def wake(self, last_id: int | None = None) -> None:
+        """A doorbell: another process committed events up to `last_id` (None: unknown)."""
+        if self.tail is not None:
+            self.tail.wake(last_id)
+
+    async def close(self) -> None:
+        tail, self.tail = self.tail, None
+        if tail is not None:
+            await tail.close()
+
+    def _deliver(self, messages: list[Message]) -> None:
+        before = self.bus.dropped
+        self.bus.publish(messages)
+        self.count_dropped(self.bus.dropped - before)
 
     async def emit(
         self, db: AsyncSession, outbox: Outbox, session: Sequenced, type_: str, data: dict[str, Any]
@@ -82,18 +120,21 @@ class EventService:
         outbox.rows.append(events_repo.append(db, session, type_, data))
 
     def publish(self, outbox: Outbox) -> None:
-        """Call after commit; never blocks (slow subscribers are dropped by the bus)."""
+        """Call after commit; never blocks (slow subscribers are dropped by the bus). The events go to this
+        process's bus at once when nothing is missing before them (no SQL read), else once the tail has read
+        what is missing; other processes learn of them through the doorbell (or their tail's tick)."""
         messages = outbox.messages
         outbox.rows = []
+        if not messages:
+            return
         for message in messages:
             self.metrics.events.labels(message["type"]).inc()
+        if self.tail is not None:
+            self.tail.offer(messages)
+        else:
+            self._deliver(messages)
         if self.fanout is not None:
-            self.fanout.publish(messages)
-            return
-        before = self.bus.dropped
-        self.bus.publish(messages)
-        if self.bus.dropped > before:
-            self.metrics.ws_dropped.inc(self.bus.dropped - before)
+            self.fanout.ring(max(int(m["id"]) for m in messages))
 
     # -- replay from SQL ------------------------------------------------------------------------------------
     async def session_exists(self, session_id: str) -> bool:
@@ -112,19 +153,39 @@ class EventService:
             if len(rows) < REPLAY_BATCH:
                 return
 
-    async def replay_all(self, after_id: int) -> AsyncIterator[Message]:
-        """Every session's events with a global id > after_id, oldest first, read in batches."""
+    async def replay_all(
+        self, after_id: int, *, upto: int | None = None, skip: Collection[int] = ()
+    ) -> AsyncIterator[Message]:
+        """Every session's events with after_id < id <= upto, oldest first, one page of REPLAY_BATCH rows
+        in memory at a time (a short read transaction per page), leaving out the ids of `skip`. Without
+        `upto`, each page goes as far as the tail has delivered (`replay_bound`): a replay never runs ahead of
+        ids that may still be committing."""
         last = after_id
         while True:
+            bound = upto if upto is not None else self.replay_bound()
+            if bound is not None and last >= bound:
+                return
             async with self.db() as db:
-                rows = await events_repo.after_id(db, last, REPLAY_BATCH)
+                rows = await events_repo.after_id(db, last, REPLAY_BATCH, upto=bound)
             for row in rows:
                 last = row.id
-                yield to_message(row)
+                if row.id not in skip:
+                    yield to_message(row)
             if len(rows) < REPLAY_BATCH:
                 return
 
+    def replay_bound(self) -> int | None:
+        """How far a replay may read before its stream subscribes (None: no tail, as far as SQL goes)."""
+        return self.tail.replay_bound() if self.tail is not None else None
+
+    async def position(self) -> Position:
+        """Where a live stream of every session starts; call right after subscribing to the bus (with the
+        tail, nothing is awaited before the position is taken, so no event falls between the two)."""
+        if self.tail is not None:
+            return self.tail.position()
+        return Position(await self.latest_id(), frozenset())
+
     async def latest_id(self) -> int:
-        """The newest global event id (0 when there are none): where a live-only stream starts."""
+        """The newest global event id (0 when there are none)."""
         async with self.db() as db:
             return await events_repo.max_id(db)

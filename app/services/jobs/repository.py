@@ -71,11 +71,18 @@ async def _take(db: AsyncSession, job: JobRow, *, worker_id: str, lease_s: float
 
 
 async def expired_exhausted(db: AsyncSession, *, now: datetime | None = None) -> list[JobRow]:
-    """Running jobs whose lease expired with no attempts left (their workers died every time)."""
+    """Jobs with no attempts left that nobody will finish: running under an expired lease (their workers died
+    every time), or queued (handed back on the last attempt by a version that left them so)."""
     now = now or utcnow()
     stmt = (
         select(JobRow)
-        .where(JobRow.status == "running", JobRow.lease_until < now, JobRow.attempts >= JobRow.max_attempts)
+        .where(
+            or_(
+                and_(JobRow.status == "running", JobRow.lease_until < now),
+                JobRow.status == "queued",
+            ),
+            JobRow.attempts >= JobRow.max_attempts,
+        )
         .with_for_update(skip_locked=True)
     )
     return list((await db.execute(stmt)).scalars().all())
