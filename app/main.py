@@ -11,7 +11,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from app.api import environments, events, experiences, jobs, ops, sessions
+from app.api import dashboard, environments, events, experiences, jobs, ops, overview, sessions
 from app.api.errors import install_error_handlers
 from app.api.middleware import RequestMetricsMiddleware
 from app.bootstrap import close_resources, freeze_startup_objects, open_resources
@@ -66,6 +66,6 @@ def create_app(
         )
 
     app.add_middleware(RequestMetricsMiddleware, metrics=metrics, max_body_bytes=settings.max_body_bytes)
-    for module in (sessions, environments, jobs, experiences, events, ops):
+    for module in (sessions, environments, jobs, experiences, events, ops, overview, dashboard):
         app.include_router(module.router)
     return app

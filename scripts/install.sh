@@ -13,6 +13,17 @@ command -v "$PYTHON" >/dev/null || PYTHON=python3
 PIP_CONSTRAINT="" .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q "torch==2.13.0"
 .venv/bin/python -m pip install -q -e ".[dev,bench]"
+# Headless Chromium for the dashboard's browser tests (tests/dashboard, driven by Playwright with
+# executable_path=/usr/bin/chromium; `playwright install` is never run): Debian's package, installed once.
+if [ -x /usr/bin/chromium ]; then
+  :
+elif command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } \
+    || echo "install.sh: apt-get could not install chromium; the dashboard's browser tests will skip" >&2
+else
+  echo "install.sh: skipping chromium (/usr/bin/chromium is missing and apt-get as root is not available);" \
+    "the dashboard's browser tests will skip" >&2
+fi
 if [ "${SEVLN_SKIP_LLAMA:-0}" != "1" ]; then
   PIP=".venv/bin/python -m pip" bash .ci/install-llama.sh
 fi
