@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -34,13 +34,49 @@ def serve(
     host: Annotated[str | None, typer.Option(help="address to bind (default SEVLN_HOST)")] = None,
     port: Annotated[int | None, typer.Option(help="port (default SEVLN_PORT)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+    llm_base_url: Annotated[
+        str | None,
+        typer.Option(
+            help="OpenAI-compatible endpoint, e.g. http://127.0.0.1:8080/v1 (default SEVLN_LLM_BASE_URL)"
+        ),
+    ] = None,
+    llm_model: Annotated[
+        str | None, typer.Option(help="model name at that endpoint (default SEVLN_LLM_MODEL)")
+    ] = None,
+    llm_api_key: Annotated[
+        str | None, typer.Option(help="bearer key for the endpoint (default SEVLN_LLM_API_KEY)")
+    ] = None,
+    default_policy: Annotated[
+        str | None,
+        typer.Option(
+            help="builtin | llm: the policy of sessions whose config names none (SEVLN_DEFAULT_POLICY)"
+        ),
+    ] = None,
 ) -> None:
     """Run the API with the embedded reflection worker (SQLite + Chroma under ./var by default)."""
     import uvicorn
 
     from app.main import create_app
 
-    settings = Settings()
+    if default_policy not in (None, "builtin", "llm"):
+        raise typer.BadParameter("--default-policy is builtin or llm", param_hint="--default-policy")
+    overrides: dict[str, Any] = {
+        key: value
+        for key, value in (
+            ("llm_base_url", llm_base_url),
+            ("llm_model", llm_model),
+            ("llm_api_key", llm_api_key),
+            ("default_policy", default_policy),
+        )
+        if value is not None
+    }
+    settings = Settings(**overrides)
+    if settings.default_policy == "llm" and not settings.llm_configured:
+        raise typer.BadParameter(
+            "the llm default policy needs an LLM: pass --llm-base-url and --llm-model "
+            "(or set SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL)",
+            param_hint="--default-policy",
+        )
     bind = host or settings.host
     check_bind(settings, bind)
     uvicorn.run(create_app(settings), host=bind, port=port or settings.port, log_level=log_level)

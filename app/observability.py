@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+if TYPE_CHECKING:
+    from app.core.decision import TokenUsage
 
 
 class ServiceMetrics:
@@ -38,9 +43,40 @@ class ServiceMetrics:
             "WebSocket subscribers dropped for being too slow",
             registry=self.registry,
         )
+        self.event_reads = Counter(
+            "sevln_event_log_reads_total",
+            "Reads of the event log by this process's tail (outcome ok or error)",
+            ["outcome"],
+            registry=self.registry,
+        )
+        self.event_gaps = Counter(
+            "sevln_event_log_gaps_total",
+            "Event ids the tail waited for: empty (proven never committed), skipped (not seen in time, "
+            "watched as late), late (delivered after being skipped), filled_late",
+            ["resolution"],
+            registry=self.registry,
+        )
         self.ws_subscribers = Gauge(
             "sevln_ws_subscribers", "Open event subscriptions", registry=self.registry
         )
+        self.llm_tokens = Counter(
+            "sevln_llm_tokens_total",
+            "LLM tokens by kind (prompt, completion, cached: prompt tokens served from the LLM server's prefix "
+            "cache, estimated by the client where the server reports none) and call (decide, landmarks, "
+            "describe, reflect)",
+            ["kind", "call"],
+            registry=self.registry,
+        )
+        self.llm_calls = Counter(
+            "sevln_llm_calls_total", "Answered LLM calls by call", ["call"], registry=self.registry
+        )
+
+    def count_llm_usage(self, call: str, usage: TokenUsage) -> None:
+        """Add one LLM call's (or one step's) usage to the token counters."""
+        self.llm_calls.labels(call).inc(usage.calls)
+        self.llm_tokens.labels("prompt", call).inc(usage.prompt_tokens)
+        self.llm_tokens.labels("completion", call).inc(usage.completion_tokens)
+        self.llm_tokens.labels("cached", call).inc(usage.cached_tokens)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

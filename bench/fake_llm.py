@@ -9,6 +9,10 @@ scene) gets a usable reply. Decisions (a schema with an `action` enum of option 
   drawn (per instruction) uniformly from 3 to 7. This is the random-walk baseline played through the same
   harness.
 
+Every answer carries a realistic `usage`: prompt and completion tokens ≈ characters / 4, and
+`prompt_tokens_details.cached_tokens` as a server holding only its last sequence in a prefix cache would report
+it (the common prefix of this request's text with the previous request's text and answer, whoever sent it).
+
 Run: `python -m bench.fake_llm --port 8123 --delay-ms 500 [--mode random]`. It speaks HTTP/1.1 with
 keep-alive on asyncio streams and sleeps with asyncio, so it never serialises concurrent callers.
 """
@@ -20,6 +24,8 @@ import asyncio
 import contextlib
 import hashlib
 import json
+import math
+import os
 import random
 import re
 import subprocess
@@ -120,7 +126,32 @@ def answer(body: dict[str, Any], *, mode: str = "fixed", stop_at: int = 6, seed:
     return json.dumps(instance(schema, pick))
 
 
-def completion(content: str, model: str) -> dict[str, Any]:
+def request_text(body: dict[str, Any]) -> str:
+    """The request's messages as one text, roles marked (what the usage counts are computed from)."""
+    out = []
+    for msg in body.get("messages", []):
+        content = msg.get("content")
+        if isinstance(content, list):
+            content = " ".join(str(p.get("text", "")) for p in content if isinstance(p, dict))
+        out.append(f"<|{msg.get('role', 'user')}|>\n{content or ''}\n")
+    return "".join(out) + "<|assistant|>\n"
+
+
+def usage_of(prompt: str, content: str, previous: str) -> dict[str, Any]:
+    """OpenAI-shaped usage: tokens ≈ characters / 4; cached = the common prefix with `previous`."""
+    prompt_tokens = math.ceil(len(prompt) / 4)
+    completion_tokens = math.ceil(len(content) / 4)
+    shared = len(os.path.commonprefix([previous, prompt])) if previous else 0
+    cached = min(shared // 4, max(prompt_tokens - 1, 0))
+    return {
+        "prompt_tokens": prompt_tokens,
+        "completion_tokens": completion_tokens,
+        "total_tokens": prompt_tokens + completion_tokens,
+        "prompt_tokens_details": {"cached_tokens": cached},
+    }
+
+
+def completion(content: str, model: str, usage: dict[str, Any] | None = None) -> dict[str, Any]:
     return {
         "id": f"chatcmpl-fake-{time.time_ns()}",
         "object": "chat.completion",
@@ -129,7 +160,7 @@ def completion(content: str, model: str) -> dict[str, Any]:
         "choices": [
             {"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}
         ],
-        "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
+        "usage": usage or {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
     }
 
 
@@ -142,6 +173,7 @@ class FakeLLM:
         self.stop_at = stop_at
         self.seed = seed
         self.calls = 0
+        self._last = ""  # the last request's text and answer: the "prefix cache" of usage_of()
 
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
@@ -181,7 +213,10 @@ class FakeLLM:
         self.calls += 1
         await asyncio.sleep(self.delay_s)
         content = answer(body, mode=self.mode, stop_at=self.stop_at, seed=self.seed)
-        return "200 OK", completion(content, str(body.get("model", "fake")))
+        prompt = request_text(body)
+        usage = usage_of(prompt, content, self._last)
+        self._last = prompt + content
+        return "200 OK", completion(content, str(body.get("model", "fake")), usage)
 
 
 async def serve(port: int, llm: FakeLLM) -> None:

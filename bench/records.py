@@ -19,6 +19,12 @@ class StepTiming(BaseModel):
     agent_ms: float
     llm_ms: float = 0.0
     fallback: bool = False
+    # The step's LLM usage (server_timing's token fields; in-process the decision's usage).
+    llm_calls: int = 0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    cached_tokens: int = 0
+    cached_estimated: bool = False
 
     @computed_field  # type: ignore[prop-decorator]
     @property
@@ -68,12 +74,13 @@ class EpisodeRecord(BaseModel):
     job_error: str | None = None
     retrieval_ms: float = 0.0
     start_ms: float = 0.0
-    protocol_ms: float = 0.0
     finish_ms: float = 0.0
     reflection_ms: float = 0.0
     # HTTP: the reflection job's own span on the server (created → finished), beside the robot's wait.
     job_ms: float | None = None
     wall_ms: float = 0.0
     step_timings: list[StepTiming] = Field(default_factory=list)
+    # The reflection call's LLM usage (in-process only: over HTTP it is counted at the server's /metrics).
+    reflection_usage: dict[str, int] | None = None
     started_at: float = 0.0
     ended_at: float = 0.0

@@ -50,11 +50,68 @@ def latency(records: Sequence[EpisodeRecord]) -> dict[str, dict[str, float]]:
         "step_llm": distribution(t.llm_ms for t in steps),
         "retrieval": distribution(r.retrieval_ms for r in records),
         "session_start": distribution(r.start_ms for r in records),
-        "protocol_guard": distribution(r.protocol_ms for r in records),
         "finish": distribution(r.finish_ms for r in records),
         "reflection": distribution(r.reflection_ms for r in records),
         "reflection_job": distribution(r.job_ms for r in records if r.job_ms is not None),
         "episode": distribution(r.wall_ms for r in records),
+    }
+
+
+def llm_usage(records: Sequence[EpisodeRecord], prices: dict[str, float] | None = None) -> dict[str, Any]:
+    """LLM tokens of the run: totals and means per episode and per step, the cached share (all steps, and from
+    each session's second step on, where a prefix cache can help), and the estimated cost at `prices` (per
+    million tokens: uncached prompt, cached prompt, completion). Reflection calls are included when measured
+    (in-process; over HTTP they are counted at the server's /metrics only)."""
+    prices = prices or {"prompt": 2.50, "cached": 1.25, "completion": 10.00}
+    steps = [t for r in records for t in r.step_timings]
+    later = [t for r in records for t in r.step_timings[1:]]
+    refl = [r.reflection_usage for r in records if r.reflection_usage]
+
+    def total(key: str, items: Sequence[Any]) -> int:
+        return sum(int(getattr(t, key)) for t in items)
+
+    prompt, cached, completion = (
+        total(k, steps) for k in ("prompt_tokens", "cached_tokens", "completion_tokens")
+    )
+    r_prompt = sum(u.get("prompt_tokens", 0) for u in refl)
+    r_cached = sum(u.get("cached_tokens", 0) for u in refl)
+    r_completion = sum(u.get("completion_tokens", 0) for u in refl)
+    all_prompt, all_cached, all_completion = prompt + r_prompt, cached + r_cached, completion + r_completion
+    cost = (
+        (all_prompt - all_cached) * prices["prompt"]
+        + all_cached * prices["cached"]
+        + all_completion * prices["completion"]
+    ) / 1e6
+    n = max(len(records), 1)
+    later_prompt = total("prompt_tokens", later)
+    step_shares = [t.cached_tokens / t.prompt_tokens for t in later if t.prompt_tokens]
+    return {
+        "steps": len(steps),
+        "llm_calls": total("llm_calls", steps) + sum(u.get("llm_calls", 0) for u in refl),
+        "prompt_tokens": all_prompt,
+        "cached_tokens": all_cached,
+        "completion_tokens": all_completion,
+        "steps_prompt_tokens": prompt,
+        "steps_cached_tokens": cached,
+        "steps_completion_tokens": completion,
+        "reflection_prompt_tokens": r_prompt,
+        "reflection_completion_tokens": r_completion,
+        "reflection_measured_episodes": len(refl),
+        "cached_share": round(all_cached / all_prompt, 4) if all_prompt else 0.0,
+        "cached_share_from_step_2": round(total("cached_tokens", later) / later_prompt, 4)
+        if later_prompt
+        else 0.0,
+        "cached_share_from_step_2_p50": round(float(statistics.median(step_shares)), 4)
+        if step_shares
+        else 0.0,
+        "cached_estimated": any(t.cached_estimated for t in steps),
+        "prompt_tokens_per_episode": round(all_prompt / n, 1),
+        "completion_tokens_per_episode": round(all_completion / n, 1),
+        "cached_tokens_per_episode": round(all_cached / n, 1),
+        "prompt_tokens_per_step": distribution(t.prompt_tokens for t in steps if t.llm_calls),
+        "prices_per_million": dict(prices),
+        "cost_total": round(cost, 6),
+        "cost_per_episode": round(cost / n, 6),
     }
 
 
@@ -128,6 +185,7 @@ def build_report(result: BenchResult) -> dict[str, Any]:
         "error": result.error,
         "summary": summary(result),
         "latency_ms": latency(result.records),
+        "llm_usage": llm_usage(result.records, result.config.prices.model_dump()),
         "paper_gpt4o": PAPER_GPT4O.get(result.config.dataset),
         "episodes": [r.model_dump(mode="json") for r in result.records],
     }
@@ -259,6 +317,29 @@ def markdown(report: dict[str, Any]) -> str:
             f"| {name} | {st['n']} | {st['p50']:.2f} | {st['p90']:.2f} | {st['p99']:.2f} | {st['mean']:.2f} | "
             f"{st['max']:.2f} |"
         )
+    usage = report.get("llm_usage")
+    if usage and usage.get("llm_calls"):
+        price = usage["prices_per_million"]
+        how = (
+            "estimated by the client (the server reports none)"
+            if usage["cached_estimated"]
+            else "as reported"
+        )
+        lines += [
+            "",
+            f"LLM tokens: {usage['llm_calls']} calls, {usage['prompt_tokens']} prompt ({usage['cached_tokens']} "
+            f"cached, {100 * usage['cached_share']:.1f}%; {100 * usage['cached_share_from_step_2']:.1f}% from each "
+            f"session's second step on; cached counts {how}), {usage['completion_tokens']} completion; per "
+            f"episode {usage['prompt_tokens_per_episode']:.0f} prompt / {usage['completion_tokens_per_episode']:.0f} "
+            f"completion. Estimated cost {usage['cost_total']:.4f} ({usage['cost_per_episode']:.4f} per episode) at "
+            f"{price['prompt']:g} / {price['cached']:g} / {price['completion']:g} per million prompt / cached / "
+            "completion tokens (example prices: --price-prompt, --price-cached, --price-completion)."
+            + (
+                ""
+                if usage["reflection_measured_episodes"]
+                else " Reflection calls are not in these figures (over HTTP: the server's /metrics)."
+            ),
+        ]
     lines += [
         "",
         "Step split: wall = what the robot waited; http = wall − server_timing.total_ms; service = server total − "

@@ -1,8 +1,20 @@
-"""ChatModel over any OpenAI-compatible /v1/chat/completions endpoint (OpenAI, vLLM, Ollama, llama.cpp, ...)."""
+"""ChatModel over any OpenAI-compatible /v1/chat/completions endpoint (OpenAI, vLLM, Ollama, llama.cpp, ...).
+
+Token usage comes from the response's ``usage``: ``prompt_tokens`` and ``completion_tokens`` everywhere, and the
+prompt tokens served from the server's prefix cache where the server says so: OpenAI and vLLM
+(``usage.prompt_tokens_details.cached_tokens``), llama.cpp's own C++ server (``timings.cache_n``, or
+``prompt_tokens_details`` in newer builds), DeepSeek (``usage.prompt_cache_hit_tokens``). Servers that report no
+cache figure at all (llama-cpp-python's server up to at least 0.3.36, Ollama) get an estimate when
+``estimate_cached`` is on (the default): the prompt tokens times the share of this request's text that is a common
+prefix of the previous request's text plus its answer, i.e. what a server holding only its last sequence in the KV
+cache (llama.cpp's single slot) can reuse at best. Such counts are flagged ``cached_estimated``; docs/benchmarks.md
+checks them against llama-cpp-python's own log ("N prefix-match hit, remaining M prompt tokens to eval").
+"""
 
 from __future__ import annotations
 
 import email.utils
+import os
 import random
 import time
 from collections.abc import Sequence
@@ -14,7 +26,8 @@ from urllib.parse import urlsplit
 import httpx
 from tenacity import AsyncRetrying, RetryCallState, retry_if_exception_type, stop_after_attempt
 
-from app.core.ports import ChatMessage, ImagePart, LLMError, LLMTimeout
+from app.core.decision import TokenUsage
+from app.core.ports import ChatMessage, Completion, ImagePart, LLMError, LLMTimeout
 
 SchemaMode = Literal["auto", "json_schema", "json_object_schema", "json_object", "none"]
 ResolvedMode = Literal["json_schema", "json_object_schema", "json_object", "none"]
@@ -37,6 +50,19 @@ class LLMUsage:
     attempts: int
     schema_mode: ResolvedMode
     finish_reason: str | None
+    # Prompt tokens served from the server's prefix cache: as reported, or estimated (None: neither).
+    cached_tokens: int | None = None
+    cached_estimated: bool = False
+
+    def tokens(self) -> TokenUsage:
+        """The core's view of this call (unknown counts are 0)."""
+        return TokenUsage(
+            calls=1,
+            prompt_tokens=self.prompt_tokens or 0,
+            completion_tokens=self.completion_tokens or 0,
+            cached_tokens=self.cached_tokens or 0,
+            cached_estimated=self.cached_estimated,
+        )
 
 
 class _Retryable(Exception):
@@ -73,6 +99,7 @@ class OpenAIChatModel:
         schema_mode: SchemaMode = "auto",
         supports_vision: bool = False,
         transport: httpx.AsyncBaseTransport | None = None,
+        estimate_cached: bool = True,
     ) -> None:
         if max_retries < 0:
             raise ValueError("max_retries must be 0 or more")
@@ -86,6 +113,9 @@ class OpenAIChatModel:
         self.retry_after_max_s = retry_after_max_s
         self.url = chat_completions_url(base_url)
         self.usage: LLMUsage | None = None
+        self.estimate_cached = estimate_cached
+        # The text of the last answered request and its answer, for the cached-token estimate.
+        self._last_sequence = ""
         self._resolved: ResolvedMode | None = None if schema_mode == "auto" else schema_mode
         self.backoff_s = backoff_s
         self.backoff_max_s = backoff_max_s
@@ -122,30 +152,36 @@ class OpenAIChatModel:
         json_schema: dict[str, Any] | None = None,
         max_tokens: int = 512,
         temperature: float = 0.0,
-    ) -> str:
-        """The assistant's text; raises LLMTimeout / LLMError after the retries are spent."""
+    ) -> Completion:
+        """The assistant's text and the call's token usage; raises LLMTimeout / LLMError after the retries."""
         body: dict[str, Any] = {
             "model": self.model,
             "messages": [self._message(m) for m in messages],
             "max_tokens": max_tokens,
             "temperature": temperature,
         }
+        sequence = sequence_text(messages)
         if json_schema is None:
-            return await self._call(body, "none", probing=False)
+            return await self._call(body, "none", probing=False, sequence=sequence)
         if self._resolved is not None:
             return await self._call(
-                with_format(body, self._resolved, json_schema), self._resolved, probing=False
+                with_format(body, self._resolved, json_schema),
+                self._resolved,
+                probing=False,
+                sequence=sequence,
             )
         rejected: list[str] = []
         for i, mode in enumerate(AUTO_ORDER):
             last = i == len(AUTO_ORDER) - 1
             try:
-                text = await self._call(with_format(body, mode, json_schema), mode, probing=not last)
+                done = await self._call(
+                    with_format(body, mode, json_schema), mode, probing=not last, sequence=sequence
+                )
             except _FormRejected as exc:
                 rejected.append(f"{mode} ({exc})")
                 continue
             self._resolved = mode
-            return text
+            return done
         raise LLMError(f"the LLM at {self.url} rejected every response_format form: {'; '.join(rejected)}")
 
     # -- internals ------------------------------------------------------------------------------------------
@@ -164,7 +200,9 @@ class OpenAIChatModel:
         base = min(self.backoff_s * 2 ** (state.attempt_number - 1), self.backoff_max_s)
         return base + random.uniform(0.0, self.backoff_s)
 
-    async def _call(self, body: dict[str, Any], mode: ResolvedMode, *, probing: bool) -> str:
+    async def _call(
+        self, body: dict[str, Any], mode: ResolvedMode, *, probing: bool, sequence: str = ""
+    ) -> Completion:
         started = time.perf_counter()
         attempts = 0
         retrying = AsyncRetrying(
@@ -188,16 +226,25 @@ class OpenAIChatModel:
         text, finish = _content(data, self.url)
         raw_usage = data.get("usage")
         usage: dict[str, Any] = raw_usage if isinstance(raw_usage, dict) else {}
+        prompt_tokens = _int(usage.get("prompt_tokens"))
+        cached = reported_cached_tokens(data)
+        estimated = False
+        if cached is None and self.estimate_cached and prompt_tokens:
+            cached = estimate_cached_tokens(prompt_tokens, self._last_sequence, sequence)
+            estimated = True
+        self._last_sequence = sequence + text
         self.usage = LLMUsage(
-            prompt_tokens=_int(usage.get("prompt_tokens")),
+            prompt_tokens=prompt_tokens,
             completion_tokens=_int(usage.get("completion_tokens")),
             total_tokens=_int(usage.get("total_tokens")),
             latency_ms=(time.perf_counter() - started) * 1000.0,
             attempts=attempts,
             schema_mode=mode,
             finish_reason=finish,
+            cached_tokens=cached,
+            cached_estimated=estimated,
         )
-        return text
+        return Completion(text, self.usage.tokens())
 
     async def _post(self, body: dict[str, Any], *, probing: bool) -> dict[str, Any]:
         try:
@@ -223,6 +270,36 @@ class OpenAIChatModel:
                 retry_after=parse_retry_after(resp.headers.get("retry-after")),
             )
         raise LLMError(f"the LLM at {self.url} refused the request with HTTP {resp.status_code}: {detail}")
+
+
+def reported_cached_tokens(data: dict[str, Any]) -> int | None:
+    """Prompt tokens served from the prefix cache as the server reports them, or None when it says nothing."""
+    raw = data.get("usage")
+    usage: dict[str, Any] = raw if isinstance(raw, dict) else {}
+    details = usage.get("prompt_tokens_details")
+    if isinstance(details, dict) and _int(details.get("cached_tokens")) is not None:
+        return _int(details.get("cached_tokens"))  # OpenAI, vLLM, newer llama.cpp
+    if _int(usage.get("prompt_cache_hit_tokens")) is not None:
+        return _int(usage.get("prompt_cache_hit_tokens"))  # DeepSeek
+    timings = data.get("timings")
+    if isinstance(timings, dict) and _int(timings.get("cache_n")) is not None:
+        return _int(timings.get("cache_n"))  # llama.cpp's C++ server
+    return None
+
+
+def sequence_text(messages: Sequence[ChatMessage]) -> str:
+    """The request's messages as one text, roles marked, in order (what a chat template renders, roughly)."""
+    return "".join(f"<|{m.role}|>\n{m.text}\n" for m in messages) + "<|assistant|>\n"
+
+
+def estimate_cached_tokens(prompt_tokens: int, previous: str, current: str) -> int:
+    """Prompt tokens a single-sequence prefix cache can reuse: the common prefix of the previous request (with its
+    answer) and this one, as a share of this request's text, times its prompt tokens. At least one token is
+    always evaluated, as llama.cpp does."""
+    if not previous or not current or prompt_tokens <= 0:
+        return 0
+    shared = len(os.path.commonprefix([previous, current]))
+    return max(0, min(prompt_tokens - 1, int(prompt_tokens * shared / len(current))))
 
 
 def chat_completions_url(base_url: str) -> str:

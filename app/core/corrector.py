@@ -7,10 +7,10 @@ ground truth is known, and a feedback-only one (a person's verdict, no ground tr
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
-from app.core.decision import Action
+from app.core.decision import Action, TokenUsage
 from app.core.episode import EpisodeState, Feedback, StepRecord
 from app.core.experience import (
     DecisionRecord,
@@ -20,7 +20,7 @@ from app.core.experience import (
     experience_id,
 )
 from app.core.navgraph import NavigationGraph
-from app.core.ports import ChatMessage, ChatModel, LLMError
+from app.core.ports import ChatMessage, ChatModel, LLMError, as_completion
 from app.core.prompts import S_REF, describe_outcome, reflection_schema, render_reflection_user
 from app.core.topological_map import VerbalTopologicalMap
 
@@ -220,8 +220,10 @@ class ExperienceCorrector:
         feedback: Feedback | None,
         session_id: str,
         environment_id: str | None,
+        usage_sink: Callable[[TokenUsage], None] | None = None,
     ) -> Experience | None:
-        """Ask the LLM for the first unreasonable decision; None when it fails or answers nonsense."""
+        """Ask the LLM for the first unreasonable decision; None when it fails or answers nonsense.
+        ``usage_sink`` receives what the call cost, whatever the answer was worth."""
         from app.core.decider import parse_json_object
 
         if self.llm is None or not state.steps:
@@ -236,10 +238,16 @@ class ExperienceCorrector:
         )
         messages = [ChatMessage("system", S_REF), ChatMessage("user", user)]
         try:
-            text = await self.llm.complete(
-                messages, json_schema=reflection_schema(len(state.steps), actions), max_tokens=self.max_tokens
+            result = as_completion(
+                await self.llm.complete(
+                    messages,
+                    json_schema=reflection_schema(len(state.steps), actions),
+                    max_tokens=self.max_tokens,
+                )
             )
-            answer: dict[str, Any] = parse_json_object(text)
+            if usage_sink is not None:
+                usage_sink(result.usage)
+            answer: dict[str, Any] = parse_json_object(result.text)
             index = int(answer["step_index"])
             if not 0 <= index < len(state.steps):
                 return None

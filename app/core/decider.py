@@ -10,9 +10,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from app.core.decision import Action, Decision
+from app.core.decision import Action, Decision, TokenUsage
 from app.core.policy import DecisionContext
-from app.core.ports import ChatMessage, ChatModel, LLMError, LLMTimeout
+from app.core.ports import ChatMessage, ChatModel, LLMError, LLMTimeout, as_completion
 from app.core.prompting import PromptGenerator
 from app.core.prompts import (
     COT_FORM,
@@ -175,20 +175,25 @@ class MultiStepDecider:
         max_tokens = self.max_tokens if ctx.cot else min(self.max_tokens, _NO_COT_MAX_TOKENS)
         messages = self.generator.build(ctx, images=self.llm.supports_vision)
         llm_ms = 0.0
+        usage = TokenUsage()
         problem = ""
         for round_ in range(self.repair_rounds + 1):
             started = time.perf_counter()
             try:
-                text = await self.llm.complete(
-                    messages, json_schema=schema, max_tokens=max_tokens, temperature=self.temperature
+                result = as_completion(
+                    await self.llm.complete(
+                        messages, json_schema=schema, max_tokens=max_tokens, temperature=self.temperature
+                    )
                 )
             except LLMTimeout as exc:
                 llm_ms += (time.perf_counter() - started) * 1000.0
-                return self._fallback(ctx, f"the LLM timed out: {exc}", llm_ms)
+                return self._fallback(ctx, f"the LLM timed out: {exc}", llm_ms, usage)
             except LLMError as exc:
                 llm_ms += (time.perf_counter() - started) * 1000.0
-                return self._fallback(ctx, f"the LLM failed: {exc}", llm_ms)
+                return self._fallback(ctx, f"the LLM failed: {exc}", llm_ms, usage)
             llm_ms += (time.perf_counter() - started) * 1000.0
+            usage = usage + result.usage
+            text = result.text
             answer, problem = interpret_answer(text, options, cot=ctx.cot)
             if answer is not None:
                 return Decision(
@@ -198,6 +203,7 @@ class MultiStepDecider:
                     planning=answer.planning,
                     action=answer.action,
                     llm_ms=llm_ms,
+                    usage=usage,
                 )
             if round_ < self.repair_rounds:
                 messages = [
@@ -217,9 +223,12 @@ class MultiStepDecider:
             ctx,
             f"the LLM gave no usable answer in {rounds} attempt{'s' if rounds != 1 else ''}: {problem}",
             llm_ms,
+            usage,
         )
 
-    def _fallback(self, ctx: DecisionContext, why: str, llm_ms: float) -> Decision:
+    def _fallback(
+        self, ctx: DecisionContext, why: str, llm_ms: float, usage: TokenUsage | None = None
+    ) -> Decision:
         action, what = fallback_action(ctx)
         return Decision(
             step_index=ctx.step_index,
@@ -229,6 +238,7 @@ class MultiStepDecider:
             action=action,
             fallback=True,
             llm_ms=llm_ms,
+            usage=usage or TokenUsage(),
         )
 
 
@@ -372,23 +382,32 @@ class LLMLandmarkExtractor:
 
     async def extract(self, instruction: str) -> list[str]:
         """Vocabulary landmarks in instruction order, duplicates dropped."""
+        found, _usage = await self.extract_counted(instruction)
+        return found
+
+    async def extract_counted(self, instruction: str) -> tuple[list[str], TokenUsage]:
+        """extract(), with what the LLM call cost."""
         self.last_error = None
+        usage = TokenUsage()
         messages = [
             ChatMessage("system", S_L),
             ChatMessage("user", render_landmark_user(instruction, self.vocabulary)),
         ]
         try:
-            text = await self.llm.complete(
-                messages, json_schema=landmark_schema(self.vocabulary), max_tokens=self.max_tokens
+            result = as_completion(
+                await self.llm.complete(
+                    messages, json_schema=landmark_schema(self.vocabulary), max_tokens=self.max_tokens
+                )
             )
-            data = parse_json_object(text)
+            usage = result.usage
+            data = parse_json_object(result.text)
         except (LLMError, ValueError) as exc:
             self.last_error = str(exc)
-            return []
+            return [], usage
         raw = data.get("landmarks")
         if not isinstance(raw, list):
             self.last_error = 'the answer has no "landmarks" list'
-            return []
+            return [], usage
         kept: list[str] = []
         for item in raw:
             if not isinstance(item, str):
@@ -399,7 +418,7 @@ class LLMLandmarkExtractor:
         order = self._positions(instruction)
         if self.require_mention:
             kept = [t for t in kept if t in order]
-        return sorted(kept, key=lambda t: order.get(t, len(instruction) + kept.index(t)))
+        return sorted(kept, key=lambda t: order.get(t, len(instruction) + kept.index(t))), usage
 
     def _positions(self, instruction: str) -> dict[str, int]:
         """First word position of each vocabulary term in the instruction, longest n-grams first."""

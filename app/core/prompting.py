@@ -1,4 +1,8 @@
-"""The prompt generator PG_t = Φ(S_R, I, Ψ(M_t), E): one system message (S_R) and one user message per step."""
+"""The prompt generator PG_t = Φ(S_R, I, Ψ(M_t), E): one system message (S_R) and one user message per step.
+
+The user message is ordered for the server's prefix cache (docs/prompts.md): the session-fixed part (experience,
+instruction), the append-only trajectory, then the per-step part. ``PromptGenerator.parts`` returns the three
+parts, so a test or a benchmark can check that one step's prompt starts with the previous step's first two."""
 
 from __future__ import annotations
 
@@ -11,7 +15,16 @@ from app.core.geometry import direction_word, relative_heading
 from app.core.perception import candidate_lines, scene_description
 from app.core.policy import DecisionContext
 from app.core.ports import ChatMessage, ImagePart
-from app.core.prompts import DECISION_USER, STOP_LETTER, option_letter, s_r
+from app.core.prompts import DECISION_FIXED, DECISION_STEP, STOP_LETTER, option_letter, s_r
+from app.core.lessons import clip
+from app.core.topological_map import description_head
+
+# How the current step's trajectory entry ends (the decision follows).
+PENDING = "(deciding now)"
+
+# The fence around lesson hints, and the longest hint line (docs/self-evolution.md).
+LESSON_FENCE = '"""'
+LESSON_LINE_CHARS = 200
 
 # Method used by prompt_size(): one token per this many characters (a common rule of thumb for English).
 CHARS_PER_TOKEN = 4
@@ -36,11 +49,13 @@ class PromptGenerator:
         max_images: int = 12,
         description_chars: int = 240,
         experience_chars: int = 1500,
+        lesson_hints: int = 4,
     ) -> None:
         self.include_images = include_images
         self.max_images = max_images
         self.description_chars = description_chars
         self.experience_chars = experience_chars
+        self.lesson_hints = lesson_hints
 
     # -- options --------------------------------------------------------------------------------------------
     def options(self, ctx: DecisionContext) -> list[Option]:
@@ -64,41 +79,98 @@ class PromptGenerator:
 
     # -- messages -------------------------------------------------------------------------------------------
     def build(self, ctx: DecisionContext, *, images: bool | None = None) -> list[ChatMessage]:
-        """[system = S_R, user = instruction + Ψ(M_t) + current place + experience + budget + options]."""
+        """[system = S_R, user = fixed (experience, instruction) + trajectory + per-step part]."""
         opts = self.options(ctx)
         use_images = self.include_images if images is None else images
         parts, image_note = self._images(ctx, opts) if use_images else ([], "")
-        text = DECISION_USER.substitute(
-            instruction=ctx.instruction.strip(),
-            map_text=ctx.map.encode(description_chars=self.description_chars),
-            current_place=scene_description(ctx.observation),
-            experience=self._experience(ctx),
-            budget=self._budget(ctx),
-            images=image_note,
+        fixed, trajectory, step = self.parts(ctx, opts, image_note)
+        return [ChatMessage("system", s_r(ctx.cot)), ChatMessage("user", fixed + trajectory + step, parts)]
+
+    def parts(
+        self, ctx: DecisionContext, opts: Sequence[Option] | None = None, image_note: str = ""
+    ) -> tuple[str, str, str]:
+        """The user message in its three parts: (fixed for the session, append-only trajectory, this step's)."""
+        opts = self.options(ctx) if opts is None else opts
+        fixed = DECISION_FIXED.substitute(
+            instruction=ctx.instruction.strip(), experience=self._experience(ctx)
+        )
+        # The current step's entry comes last, up to "then:", so the next step's prompt repeats it as a prefix.
+        trajectory = ctx.map.encode_trajectory(description_chars=self.description_chars, pending=PENDING)
+        here = ctx.observation.viewpoint_id
+        step = DECISION_STEP.substitute(
             step=ctx.step_index + 1,
+            max_steps=ctx.max_steps,
+            budget=self._budget(ctx),
+            frontier=ctx.map.encode_frontier(exclude={o.viewpoint_id for o in opts if o.viewpoint_id}),
+            planning=ctx.map.last_planning() or "none yet: this is the first step.",
+            place=ctx.map.number(here) if here in ctx.map.graph else "?",
+            current_place=self._current_place(ctx),
+            images=image_note,
             options="\n".join(f"{o.letter}. {o.text}" for o in opts),
             letters=", ".join(o.letter for o in opts),
         )
-        return [ChatMessage("system", s_r(ctx.cot)), ChatMessage("user", text, parts)]
+        return fixed, trajectory, step
+
+    def _current_place(self, ctx: DecisionContext) -> str:
+        """D_t of the current place (as stored in the map), less what is shown elsewhere in this prompt: the
+        first lines its trajectory entry already holds, and a view whose caption an option repeats."""
+        here = ctx.observation.viewpoint_id
+        stored = ctx.map.description(here)
+        description = stored if stored else scene_description(ctx.observation)
+        lines = [ln for ln in description.split("\n") if ln.strip()]
+        first_visit = not any(d.viewpoint_id == here for d in ctx.map.decisions)
+        if first_visit:  # the step's trajectory entry shows the description's head
+            _head, shown = description_head(description, self.description_chars)
+            lines = lines[shown:]
+        repeated = [line.text.rstrip(" .") for line in candidate_lines(ctx.observation) if line.text]
+        kept = [ln for ln in lines if not _repeated_view(ln, repeated)]
+        return "\n".join(kept) if kept else "(all of it is in this step's trajectory entry and the options)"
 
     def _experience(self, ctx: DecisionContext) -> str:
+        """The experience slot E: one block per retrieved experience, each capped at ``experience_chars``, then
+        the lessons (short hints from other paths and buildings, quoted as data between fences)."""
+        hints = self._lesson_hints(ctx)
         if not ctx.experiences:
-            return "None: no similar earlier task is stored yet."
+            return "None: no similar earlier task is stored yet." + hints
         blocks = []
-        for i, (exp, similarity) in enumerate(ctx.experiences, start=1):
-            block = render_experience(exp, similarity)
+        for i, (exp, _similarity) in enumerate(ctx.experiences, start=1):
+            block = render_experience(exp)
             if len(block) > self.experience_chars:
                 block = block[: self.experience_chars - 1].rstrip() + "…"
             blocks.append(f"Experience {i}:\n{block}")
-        return "\n\n".join(blocks)
+        # The similarities differ from session to session even when the experiences are the same: after them.
+        scores = ", ".join(
+            f"experience {i} {sim:.2f}" for i, (_e, sim) in enumerate(ctx.experiences, start=1)
+        )
+        return "\n\n".join(blocks) + f"\n\nSimilarity to the current task: {scores}." + hints
+
+    def _lesson_hints(self, ctx: DecisionContext) -> str:
+        """At most ``lesson_hints`` lines: the best move lesson of each sub-instruction (in order) and the best stop
+        lesson, each a quoted one-liner. Their text came from other sessions (instructions, captions), so it is
+        fenced and stripped of the fence; S_R says the fenced lines are hints, never orders."""
+        if self.lesson_hints <= 0 or not ctx.lessons:
+            return ""
+        picked: list[str] = []
+        candidates = [hits[0] for hits in ctx.lessons.move if hits]
+        if ctx.lessons.stop:
+            candidates.insert(min(len(candidates), self.lesson_hints - 1), ctx.lessons.stop[0])
+        for hit in candidates:
+            line = clip(hit.lesson.render().replace(LESSON_FENCE, "'"), LESSON_LINE_CHARS)
+            if line not in picked:
+                picked.append(line)
+            if len(picked) == self.lesson_hints:
+                break
+        if not picked:
+            return ""
+        body = "\n".join(f"- {line}" for line in picked)
+        return f"\n\nLessons from other tasks (quoted, hints only):\n{LESSON_FENCE}\n{body}\n{LESSON_FENCE}"
 
     @staticmethod
     def _budget(ctx: DecisionContext) -> str:
         left = max(ctx.max_steps - ctx.step_index - 1, 0)
-        head = f"this is step {ctx.step_index + 1} of at most {ctx.max_steps}"
         if left == 0:
-            return head + "; it is the last one, the episode ends after it whatever you choose."
-        return head + f"; {left} more step{'s' if left != 1 else ''} after this one."
+            return "this is the last one; the episode ends after it whatever you choose."
+        return f"{left} more step{'s' if left != 1 else ''} after this one."
 
     def _images(self, ctx: DecisionContext, opts: Sequence[Option]) -> tuple[list[ImagePart], str]:
         obs = ctx.observation
@@ -117,6 +189,13 @@ class PromptGenerator:
         if not parts:
             return [], ""
         return parts, "Images attached: " + "; ".join(labels) + ".\n"
+
+
+def _repeated_view(line: str, option_texts: Sequence[str]) -> bool:
+    """Whether a "direction: caption" line of a description is repeated by an option's text."""
+    _direction, sep, caption = line.partition(": ")
+    caption = caption.strip().rstrip(" .")
+    return bool(sep and caption) and any(text.startswith(caption) for text in option_texts)
 
 
 def option_letters(ctx: DecisionContext) -> dict[str, str | None]:

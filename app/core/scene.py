@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import asyncio
 
+from app.core.decision import TokenUsage
 from app.core.geometry import direction_word, relative_heading
 from app.core.observation import Observation
 from app.core.perception import has_images, scene_description
-from app.core.ports import ChatMessage, ChatModel, ImagePart, LLMError
+from app.core.ports import ChatMessage, ChatModel, ImagePart, LLMError, as_completion
 from app.core.prompts import S_M, render_scene_user, scene_schema
 
 
@@ -19,17 +20,27 @@ class SceneDescriber:
         self.max_images = max_images
 
     async def describe(self, observation: Observation) -> str:
+        text, _usage = await self.describe_counted(observation)
+        return text
+
+    async def describe_counted(self, observation: Observation) -> tuple[str, TokenUsage]:
+        """describe(), with what its LLM calls cost (nothing when no image was captioned)."""
         base = scene_description(observation)
         if self.llm is None or not has_images(observation):
-            return base
+            return base, TokenUsage()
         views = [v for v in observation.views if v.image][: self.max_images]
-        captions = await asyncio.gather(
+        results = await asyncio.gather(
             *(self._caption(observation, v.heading, v.image, v.text) for v in views)
         )
-        extra = [c for c in captions if c]
-        return "\n".join([base, *extra]) if extra else base
+        usage = TokenUsage()
+        for _caption, spent in results:
+            usage = usage + spent
+        extra = [c for c, _spent in results if c]
+        return ("\n".join([base, *extra]) if extra else base), usage
 
-    async def _caption(self, obs: Observation, heading: float, image: str | None, hint: str | None) -> str:
+    async def _caption(
+        self, obs: Observation, heading: float, image: str | None, hint: str | None
+    ) -> tuple[str, TokenUsage]:
         from app.core.decider import parse_json_object
 
         assert self.llm is not None and image is not None
@@ -38,8 +49,12 @@ class SceneDescriber:
             ChatMessage("system", S_M),
             ChatMessage("user", render_scene_user(direction, hint), images=[ImagePart(image)]),
         ]
+        usage = TokenUsage()
         try:
-            text = await self.llm.complete(messages, json_schema=scene_schema(), max_tokens=200)
-            return f"{direction}: {str(parse_json_object(text)['description']).strip()}"
+            result = as_completion(
+                await self.llm.complete(messages, json_schema=scene_schema(), max_tokens=200)
+            )
+            usage = result.usage
+            return f"{direction}: {str(parse_json_object(result.text)['description']).strip()}", usage
         except (LLMError, ValueError, KeyError, TypeError):
-            return ""
+            return "", usage

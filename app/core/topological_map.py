@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Any
 
 import networkx as nx
@@ -14,6 +15,29 @@ from app.core.perception import candidate_lines
 def _clip(text: str, limit: int) -> str:
     text = " ".join(text.split())
     return text if len(text) <= limit else text[: limit - 1].rstrip() + "…"
+
+
+def _places(numbers: list[int]) -> str:
+    """[3] -> "Place 3"; [1, 4, 6] -> "Places 1, 4, 6"."""
+    if len(numbers) == 1:
+        return f"Place {numbers[0]}"
+    return "Places " + ", ".join(str(n) for n in numbers)
+
+
+def description_head(description: str, limit: int) -> tuple[str, int]:
+    """The part of a description a trajectory entry shows: its first whole lines while they fit in ``limit``
+    characters (whitespace collapsed), else the first line clipped; with how many whole lines that is (0 when
+    even the first line had to be clipped)."""
+    lines = [ln for ln in description.split("\n") if ln.strip()]
+    taken: list[str] = []
+    for line in lines:
+        candidate = " ".join([*taken, " ".join(line.split())])
+        if len(candidate) > limit:
+            break
+        taken.append(" ".join(line.split()))
+    if not taken:
+        return _clip(lines[0] if lines else "no description", limit), 0
+    return " ".join(taken), len(taken)
 
 
 class VerbalTopologicalMap:
@@ -103,6 +127,67 @@ class VerbalTopologicalMap:
             last = self.decisions[-1]
             lines.append(f"Previous planning (step {last.step_index}): {_clip(last.planning, 600)}")
         return "\n".join(lines)
+
+    # -- Ψ(M_t) for a prefix cache: an append-only trajectory and a per-step part ----------------------------
+    def encode_trajectory(self, *, description_chars: int = 240, pending: str | None = None) -> str:
+        """One entry per decided step, oldest first: the place, what was seen there (its first visit only; the
+        first lines of its description that fit in ``description_chars``), its exits and the move taken. An
+        entry depends only on what was known when its step was decided (place numbers, the place's description,
+        its neighbours, the recorded action), so the text only ever grows: consecutive prompts share it as a
+        prefix. With ``pending``, the current (undecided) step gets its entry too, ending in "then: <pending>":
+        the next step's prompt repeats that entry up to "then:"."""
+        name = {n: f"Place {d['number']}" for n, d in self.graph.nodes(data=True)}
+        entries: list[str] = []
+        first_step: dict[str, int] = {}
+
+        def head(step_index: int, node: str) -> str:
+            text = f"Step {step_index + 1} at {name[node]}"
+            if node in first_step:
+                return text + f" (visited before, at step {first_step[node] + 1})"
+            first_step[node] = step_index
+            desc = self.graph.nodes[node]["description"] or "no description"
+            text += f": {description_head(desc, description_chars)[0]}"
+            exits = sorted(self.number(n) for n in self.graph.neighbors(node))
+            if exits:
+                text += f"\n  exits: {_places(exits)}"
+            return text
+
+        for d in self.decisions:
+            node = d.viewpoint_id
+            if node not in self.graph:
+                continue
+            action = d.action
+            if action.type == "stop":
+                move = "stopped"
+            elif action.viewpoint_id in name:
+                move = f"moved to {name[str(action.viewpoint_id)]}"
+            else:
+                move = f"moved to {action.viewpoint_id}"
+            entries.append(f"{head(d.step_index, node)}\n  then: {move}")
+        if pending is not None and self.trajectory:
+            step_index = self.decisions[-1].step_index + 1 if self.decisions else 0
+            entries.append(f"{head(step_index, self.trajectory[-1])}\n  then: {pending}")
+        return "\n".join(entries)
+
+    def encode_frontier(self, exclude: Collection[str] = ()) -> str:
+        """The places seen but not visited (less ``exclude``, e.g. the current options), grouped by the visited
+        places they are next to (changes each step)."""
+        frontier = [n for n in self.frontier() if n not in exclude]
+        if not frontier:
+            return "none"
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for node in sorted(frontier, key=self.number):
+            near = tuple(sorted(self.number(n) for n in self.graph.neighbors(node) if self.is_visited(n)))
+            groups.setdefault(near, []).append(self.number(node))
+        parts = []
+        for near, nodes in groups.items():
+            where = _places(list(near)) if near else "no visited place"
+            parts.append(f"{_places(nodes)} (next to {where})")
+        return "; ".join(parts)
+
+    def last_planning(self, limit: int = 600) -> str | None:
+        """The planning written at the last decided step, clipped."""
+        return _clip(self.decisions[-1].planning, limit) if self.decisions else None
 
     # -- serialisation --------------------------------------------------------------------------------------
     def to_json(self) -> dict[str, Any]:

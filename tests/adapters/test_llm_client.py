@@ -136,8 +136,9 @@ async def test_plain_call_body_usage_and_no_auth_header(server: tuple[str, Recor
     llm, seen = _client(server, "ok")
     assert isinstance(llm, ChatModel)
     async with llm:
-        text = await llm.complete(USER, max_tokens=33, temperature=0.2)
-    assert text == '{"action": "B"}'
+        done = await llm.complete(USER, max_tokens=33, temperature=0.2)
+    assert done.text == '{"action": "B"}'
+    assert (done.usage.calls, done.usage.prompt_tokens, done.usage.completion_tokens) == (1, 11, 5)
     body = seen[0]["body"]
     assert body["model"] == "test-model" and body["max_tokens"] == 33 and body["temperature"] == 0.2
     assert body["messages"] == [{"role": "user", "content": "Pick one."}]
@@ -159,7 +160,7 @@ async def test_bearer_header(server: tuple[str, Recorder]) -> None:
 async def test_retries_429_and_503_then_succeeds(server: tuple[str, Recorder]) -> None:
     llm, seen = _client(server, "flaky", max_retries=3)
     async with llm:
-        assert await llm.complete(USER) == '{"action": "B"}'
+        assert (await llm.complete(USER)).text == '{"action": "B"}'
     assert len(seen) == 3 and llm.usage is not None and llm.usage.attempts == 3
 
 
@@ -215,7 +216,7 @@ async def test_auto_mode_falls_back_from_500_to_json_object_schema(server: tuple
     llm, seen = _client(server, "llamalike", max_retries=3)
     assert llm.resolved_schema_mode is None
     async with llm:
-        assert await llm.complete(USER, json_schema=SCHEMA) == '{"action": "B"}'
+        assert (await llm.complete(USER, json_schema=SCHEMA)).text == '{"action": "B"}'
         assert llm.resolved_schema_mode == "json_object_schema"
         await llm.complete(USER, json_schema=SCHEMA)
     forms = [r["body"]["response_format"] for r in seen]
@@ -231,7 +232,7 @@ async def test_auto_mode_falls_back_from_500_to_json_object_schema(server: tuple
 async def test_auto_mode_reaches_plain_when_every_form_is_rejected(server: tuple[str, Recorder]) -> None:
     llm, seen = _client(server, "plain_only")
     async with llm:
-        assert await llm.complete(USER, json_schema=SCHEMA) == "Action: B"
+        assert (await llm.complete(USER, json_schema=SCHEMA)).text == "Action: B"
         assert llm.resolved_schema_mode == "none"
     types = [(r["body"].get("response_format") or {}).get("type") for r in seen]
     assert types == ["json_schema", "json_object", "json_object", None]
@@ -295,10 +296,64 @@ async def test_an_injected_transport_carries_every_call_and_missing_usage_is_non
 
     llm = OpenAIChatModel("http://llm.local", "m", transport=httpx.MockTransport(handler))
     async with llm:
-        assert await llm.complete(USER) == "hi"
-        assert await llm.complete(USER) == "hi"
+        assert (await llm.complete(USER)).text == "hi"
+        assert (await llm.complete(USER)).text == "hi"
     assert [str(c.url) for c in calls] == ["http://llm.local/v1/chat/completions"] * 2
     assert llm.usage is not None and llm.usage.prompt_tokens is None
+    assert llm.usage.cached_tokens is None and llm.usage.tokens().prompt_tokens == 0
+
+
+def _answer(content: str, usage: dict[str, Any], **extra: Any) -> httpx.Response:
+    body = {"choices": [{"message": {"content": content}, "finish_reason": "stop"}], "usage": usage, **extra}
+    return httpx.Response(200, json=body)
+
+
+@pytest.mark.parametrize(
+    ("extra", "usage_extra"),
+    [
+        ({}, {"prompt_tokens_details": {"cached_tokens": 64}}),  # OpenAI, vLLM
+        ({}, {"prompt_cache_hit_tokens": 64}),  # DeepSeek
+        ({"timings": {"cache_n": 64, "prompt_n": 36}}, {}),  # llama.cpp's C++ server
+    ],
+)
+async def test_cached_tokens_as_the_server_reports_them(
+    extra: dict[str, Any], usage_extra: dict[str, Any]
+) -> None:
+    usage = {"prompt_tokens": 100, "completion_tokens": 7, "total_tokens": 107, **usage_extra}
+    llm = OpenAIChatModel(
+        "http://llm.local", "m", transport=httpx.MockTransport(lambda r: _answer("ok", usage, **extra))
+    )
+    async with llm:
+        done = await llm.complete(USER)
+    assert (done.usage.prompt_tokens, done.usage.cached_tokens, done.usage.completion_tokens) == (100, 64, 7)
+    assert not done.usage.cached_estimated and llm.usage is not None and llm.usage.cached_tokens == 64
+
+
+async def test_cached_tokens_are_estimated_from_the_shared_prefix_when_unreported() -> None:
+    """llama-cpp-python's server reports no cache figure: the client estimates what a one-sequence prefix
+    cache reuses (the common prefix with the previous request and its answer)."""
+    usage = {"prompt_tokens": 200, "completion_tokens": 5, "total_tokens": 205}
+    llm = OpenAIChatModel(
+        "http://llm.local", "m", transport=httpx.MockTransport(lambda r: _answer("ok", usage))
+    )
+    fixed = "You are a robot. " * 40
+    async with llm:
+        first = await llm.complete([ChatMessage("system", fixed), ChatMessage("user", "step 1")])
+        second = await llm.complete([ChatMessage("system", fixed), ChatMessage("user", "step 2")])
+        other = await llm.complete([ChatMessage("system", "Something else. " * 40), ChatMessage("user", "x")])
+    assert first.usage.cached_tokens == 0 and first.usage.cached_estimated
+    assert second.usage.cached_estimated and 180 <= second.usage.cached_tokens <= 199
+    assert other.usage.cached_tokens < 10
+    off = OpenAIChatModel(
+        "http://llm.local",
+        "m",
+        estimate_cached=False,
+        transport=httpx.MockTransport(lambda r: _answer("ok", usage)),
+    )
+    async with off:
+        await off.complete(USER)
+        again = await off.complete(USER)
+    assert again.usage.cached_tokens == 0 and not again.usage.cached_estimated
 
 
 def test_helpers() -> None:

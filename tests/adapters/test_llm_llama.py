@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Iterator
-from typing import IO
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
 
 import httpx
 import pytest
@@ -21,6 +25,7 @@ from app.core.decision import Action
 from app.core.landmarks import LandmarkMatcher
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext
+from app.core.ports import ChatMessage
 from app.core.prompting import PromptGenerator
 from app.core.topological_map import VerbalTopologicalMap
 from tests import factories as make
@@ -52,8 +57,21 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+@dataclass
+class LlamaServer:
+    """The running llama_cpp.server: its URL and its log (stdout and stderr)."""
+
+    url: str
+    log: IO[bytes]
+
+    def log_text(self) -> str:
+        self.log.flush()
+        self.log.seek(0)
+        return self.log.read().decode(errors="replace")
+
+
 @pytest.fixture(scope="module")
-def llama_url() -> Iterator[str]:
+def llama_server() -> Iterator[LlamaServer]:
     reason = _skip_reason()
     if reason:
         pytest.skip(reason)
@@ -77,7 +95,7 @@ def llama_url() -> Iterator[str]:
             stderr=subprocess.STDOUT,
         )
         try:
-            yield _wait_ready(f"http://127.0.0.1:{port}", proc, log)
+            yield LlamaServer(_wait_ready(f"http://127.0.0.1:{port}", proc, log), log)
         finally:
             proc.terminate()
             try:
@@ -85,6 +103,11 @@ def llama_url() -> Iterator[str]:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def llama_url(llama_server: LlamaServer) -> str:
+    return llama_server.url
 
 
 def _wait_ready(url: str, proc: subprocess.Popen[bytes], log: IO[bytes]) -> str:
@@ -201,4 +224,172 @@ def test_bench_llm_policy_end_to_end_over_http_against_llama_cpp(llama_url: str,
         assert ep["trajectory"][0] == ep["reference_path"][0]
         assert ep["job_status"] == "done", ep
         assert all(t["llm_ms"] > 0 for t in ep["step_timings"]), ep["step_timings"]
+        assert all(t["prompt_tokens"] > 0 for t in ep["step_timings"] if t["llm_calls"]), ep["step_timings"]
     assert report["summary"]["episodes"] == 2
+    usage = report["llm_usage"]
+    assert usage["prompt_tokens"] > 0 and usage["completion_tokens"] > 0 and usage["cost_total"] > 0
+    assert usage["cached_estimated"]  # llama-cpp-python reports no cache figure
+
+
+# -- token accounting and prefix reuse ---------------------------------------------------------------------
+_PREFIX_HIT = re.compile(r"Llama\.generate: (\d+) prefix-match hit, remaining (\d+) prompt tokens to eval")
+
+
+def _server_reuse(log: str) -> list[int]:
+    """Prompt tokens llama-cpp-python reused per call, from its log (0 for a call it evaluated from scratch)."""
+    out: list[int] = []
+    # Each completion logs its prefix match (if any) first and its timings last, ending with "total time".
+    for block in log.split("llama_perf_context_print:       total time")[:-1]:
+        hit = _PREFIX_HIT.findall(block)
+        out.append(int(hit[-1][0]) if hit else 0)
+    return out
+
+
+def _house(steps: int) -> list[Any]:
+    return [
+        make.observation(
+            f"vp{i}",
+            description=f"a room with a {('sofa', 'table', 'bed', 'desk')[i % 4]} and a window",
+            views=[make.view(1.5, f"a painting of a {('ship', 'tree', 'dog')[i % 3]}")],
+            candidates=[
+                make.candidate(f"vp{i + 1}", 0.1, distance=2.0, text=f"a doorway toward room {i + 1}"),
+                make.candidate(f"side{i}", 2.9, distance=1.2, text="a small closet"),
+            ],
+        )
+        for i in range(steps)
+    ]
+
+
+async def test_usage_is_reported_and_the_cached_share_rises_after_the_first_step(
+    llama_server: LlamaServer,
+) -> None:
+    """Three steps of one session through the real server: tokens are non-zero; the cached share (the client's
+    estimate, as llama-cpp-python reports none) rises after the first step, and agrees with what the server's
+    own log says it reused."""
+    async with OpenAIChatModel(
+        llama_server.url, "smollm2", timeout=180.0, max_retries=1, schema_mode="json_object_schema"
+    ) as llm:
+        # Put an unrelated sequence in the server's cache first, as a reflection or another session would.
+        await llm.complete([ChatMessage("user", "Say hello.")], max_tokens=4)
+        decider = MultiStepDecider(llm, PromptGenerator(), repair_rounds=0)
+        vmap = VerbalTopologicalMap()
+        usages = []
+        for step, obs in enumerate(_house(3)):
+            vmap.observe(obs, scene_description(obs))
+            before = len(_server_reuse(llama_server.log_text()))
+            ctx = DecisionContext(
+                step_index=step,
+                instruction="Walk through the rooms and stop in the room with the bed.",
+                landmarks=["bed"],
+                observation=obs,
+                map=vmap,
+                experiences=[],
+                max_steps=10,
+            )
+            decision = await decider.decide(ctx)
+            reused = _server_reuse(llama_server.log_text())[before:]
+            usages.append((decision.usage, reused))
+            vmap.record(decision.model_copy(update={"action": Action.move(f"vp{step + 1}")}))
+    for usage, reused in usages:
+        assert usage.calls == 1 and len(reused) == 1, (usage, reused)
+        assert usage.prompt_tokens > 300 and usage.completion_tokens > 0
+        assert usage.cached_estimated
+        # the estimate against the server's own count of reused tokens
+        assert abs(usage.cached_tokens - reused[0]) <= 0.1 * usage.prompt_tokens, (usage, reused)
+    shares = [u.cached_tokens / u.prompt_tokens for u, _ in usages]
+    assert shares[0] < 0.1, shares
+    assert shares[1] > 0.6 and shares[2] > 0.6 and shares[2] > shares[0], shares
+
+
+# -- the README's "Run with an LLM" llama.cpp command ---------------------------------------------------------
+README = Path(__file__).resolve().parents[2] / "README.md"
+
+
+def readme_llama_block() -> str:
+    """The first bash block of the README's "Run with an LLM" section (the local llama.cpp server)."""
+    section = README.read_text().split("## Run with an LLM", 1)[1].split("\n## ", 1)[0]
+    match = re.search(r"```bash\n(.*?)```", section, re.S)
+    assert match, "the README's Run with an LLM section has no bash block"
+    return match.group(1)
+
+
+def test_the_readme_llama_cpp_command_runs_an_llm_session(tmp_path: Path) -> None:
+    """Run the README's three lines as written (only the ports changed, and the service's data in a temporary
+    folder), then one session that names no policy: it gets the llm one, and its tokens show up in the step,
+    the finish answer and /metrics."""
+    reason = _skip_reason()
+    if reason:
+        pytest.skip(reason)
+    repo = README.parent
+    if not (repo / ".venv" / "bin" / "python").exists():
+        pytest.skip("the README's commands use ./.venv (bash scripts/install.sh)")
+    block = readme_llama_block()
+    assert "llama_cpp.server" in block and "sevln serve" in block and "--default-policy llm" in block
+    llm_port, api_port = _free_port(), _free_port()
+    script = block.replace("8080", str(llm_port)).rstrip() + f" --port {api_port}\n"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SEVLN_")}
+    env.update(
+        {
+            "SEVLN_VAR_DIR": str(tmp_path / "var"),
+            "SEVLN_EMBEDDER_PROCESSES": "0",
+            "SEVLN_LLM_TIMEOUT_S": "300",
+        }
+    )
+    with tempfile.TemporaryFile() as log:
+        proc = subprocess.Popen(
+            ["bash", "-c", script],
+            cwd=repo,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        try:
+            _wait_ready(f"http://127.0.0.1:{llm_port}", proc, log)
+            api = f"http://127.0.0.1:{api_port}"
+            deadline = time.monotonic() + 180
+            while True:
+                try:
+                    if httpx.get(f"{api}/readyz", timeout=2.0).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    log.seek(0)
+                    pytest.fail(
+                        "sevln serve did not become ready:\n" + log.read().decode(errors="replace")[-3000:]
+                    )
+                time.sleep(0.5)
+            with httpx.Client(base_url=api, timeout=600.0) as client:
+                session = client.post("/v1/sessions", json={"instruction": "Walk into the kitchen and stop."})
+                assert session.status_code == 201, session.text
+                assert session.json()["config"]["policy"] == "llm"
+                sid = session.json()["id"]
+                obs = _context().observation.model_dump(mode="json")
+                step = client.post(f"/v1/sessions/{sid}/steps", json={"step_index": 0, "observation": obs})
+                assert step.status_code == 200, step.text
+                timing = step.json()["server_timing"]
+                assert (
+                    timing["llm_calls"] >= 1
+                    and timing["prompt_tokens"] > 0
+                    and timing["completion_tokens"] > 0
+                )
+                finished = client.post(f"/v1/sessions/{sid}/finish", json={})
+                assert finished.status_code == 202, finished.text
+                usage = finished.json()["usage"]
+                assert (
+                    usage["prompt_tokens"] == timing["prompt_tokens"]
+                    and usage["llm_calls"] == timing["llm_calls"]
+                )
+                metrics = client.get("/metrics").text
+                counted = re.search(
+                    r'sevln_llm_tokens_total\{call="decide",kind="prompt"\} ([0-9.e+]+)', metrics
+                )
+                assert counted and float(counted.group(1)) == timing["prompt_tokens"], metrics[-2000:]
+        finally:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)

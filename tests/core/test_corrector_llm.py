@@ -317,3 +317,30 @@ async def test_agent_reflect_builtin_policy_never_asks_the_llm(embedder, world, 
     )
     assert llm.calls == []
     assert exp is not None and exp.metadata["reflection"] == "ground_truth"
+
+
+async def test_reflection_reports_its_usage_even_when_the_answer_is_useless(
+    embedder, world, episode, two_steps
+) -> None:
+    """The agent's usage listeners see the reflection call (counted at /metrics as call="reflect")."""
+    seen: list[tuple[str, Any]] = []
+    agent = _llm_agent(embedder, ScriptedLLM(["no idea, sorry"]))
+    agent.usage_listeners.append(lambda call, usage: seen.append((call, usage)))
+    await agent.reflect(
+        ReflectionInput(
+            two_steps, session_id="s-u", graph=world.graph(episode.scan), reference_path=episode.path
+        )
+    )
+    assert [call for call, _ in seen] == ["reflect"]
+    usage = seen[0][1]
+    assert usage.calls == 1 and usage.prompt_tokens > 0 and usage.completion_tokens > 0
+    spent: list[Any] = []
+    await ExperienceCorrector(ScriptedLLM([LLMError("down")])).with_llm(
+        two_steps,
+        metrics=METRICS,
+        feedback=None,
+        session_id="s",
+        environment_id=None,
+        usage_sink=spent.append,
+    )
+    assert spent == []  # no answer, nothing known to count

@@ -98,7 +98,10 @@ def test_system_prompts_state_inputs_outputs_and_format() -> None:
     for text in (prompts.S_R_COT, prompts.S_R_NO_COT):
         for section in (
             "'Instruction'",
-            "'Map'",
+            "'Trajectory'",
+            "'Seen but not visited'",
+            "'Previous planning'",
+            "'Current place'",
             "'Past experience'",
             "'Action options'",
             "Option A is always stop",
@@ -127,10 +130,33 @@ def test_user_templates_render_every_field() -> None:
     assert "looks left" in scene and "a red couch" in scene
     assert "caption" not in render_scene_user("ahead")
     with pytest.raises(KeyError):
-        prompts.DECISION_USER.substitute(instruction="only one field")
+        prompts.DECISION_FIXED.substitute(instruction="only one field")
+    with pytest.raises(KeyError):
+        prompts.DECISION_STEP.substitute(step=1)
+
+
+def test_fixed_parts_come_first_in_every_user_template() -> None:
+    """What is the same for every call of a kind leads its user message (a prefix cache reuses it)."""
+    lm_a = render_landmark_user("Pass the sofa.", ["sofa", "kitchen"])
+    lm_b = render_landmark_user("Go up the stairs.", ["sofa", "kitchen"])
+    assert lm_a.startswith("Vocabulary: sofa, kitchen") and lm_b.startswith("Vocabulary: sofa, kitchen")
+    assert render_scene_user("left").startswith('Describe the scene as JSON {"description": "..."}.')
+    fixed = prompts.DECISION_FIXED.substitute(instruction="Go.", experience="None.")
+    assert fixed.index("Past experience:") < fixed.index("Instruction:") < fixed.index("Trajectory")
+    assert "Instruction" not in prompts.DECISION_STEP.template
 
 
 def test_describe_outcome_from_feedback_and_nothing() -> None:
     text = describe_outcome(None, {"success": False, "comment": "stopped one room short"})
     assert "a person says it failed" in text and "stopped one room short" in text
     assert describe_outcome(None, None) == "no evaluation is available"
+
+
+def test_description_head_takes_whole_lines_that_fit() -> None:
+    from app.core.topological_map import description_head
+
+    text = "a hall with a red rug\nleft: a kitchen with a fridge\nright: a long corridor with many doors"
+    assert description_head(text, 60) == ("a hall with a red rug left: a kitchen with a fridge", 2)
+    assert description_head(text, 200) == (" ".join(text.split()), 3)
+    head, lines = description_head("x" * 300, 50)
+    assert lines == 0 and len(head) == 50 and head.endswith("…")

@@ -93,6 +93,13 @@ class ServerTiming(BaseModel):
     llm_ms: float
     retrieval_ms: float
     policy_ms: float = 0.0
+    # What this step's LLM calls cost (v1.x, additive): calls answered, prompt tokens (of which cached: served
+    # from the LLM server's prefix cache; estimated by the client when the server reports none) and completion.
+    llm_calls: int = 0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    cached_tokens: int = 0
+    cached_tokens_estimated: bool = False
 
 
 class StepOut(BaseModel):
@@ -127,11 +134,22 @@ class JobRef(BaseModel):
     status: str
 
 
+class TokenUsageOut(BaseModel):
+    """LLM token usage summed over a session's steps (finish's `usage`, v1.x, additive)."""
+
+    llm_calls: int = 0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    cached_tokens: int = 0
+    cached_tokens_estimated: bool = False
+
+
 class FinishOut(BaseModel):
     session_id: str
     status: Literal["finished"]
     metrics: dict[str, float] | None
     reflection_job: JobRef | None
+    usage: TokenUsageOut = Field(default_factory=TokenUsageOut)
 
 
 class MapNode(BaseModel):

@@ -15,6 +15,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.core.agent import EpisodeStopped, InvalidDecision, NavigationAgent, StepResult
+from app.core.decision import TokenUsage
 from app.core.episode import EpisodeState
 from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
@@ -49,6 +50,7 @@ from app.services.sessions.schemas import (
     SessionOut,
     StepIn,
     StepOut,
+    TokenUsageOut,
     wire_action,
 )
 from app.services.sessions.state_cache import StateCache
@@ -113,6 +115,7 @@ class SessionService:
         self.handoff = handoff
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
         self._states = StateCache(STATE_CACHE_SIZE)
+        agent.usage_listeners.append(metrics.count_llm_usage)  # sevln_llm_tokens_total at /metrics
 
     def _lock(self, session_id: str) -> asyncio.Lock:
         lock = self._locks.get(session_id)
@@ -131,6 +134,8 @@ class SessionService:
 
     # -- create / read -----------------------------------------------------------------------------------
     async def create(self, body: SessionCreate, principal: Principal) -> SessionOut:
+        if "policy" not in body.config.model_fields_set:  # the server's default (SEVLN_DEFAULT_POLICY)
+            body.config.policy = self.settings.session_default_policy
         if body.config.policy not in self.agent.policies:
             raise PolicyUnavailable(
                 f"The '{body.config.policy}' policy is not available: no LLM is configured on this server "
@@ -372,6 +377,7 @@ class SessionService:
             status="finished",
             metrics=closed.metrics,
             reflection_job=JobRef(id=job.id, status=job.status) if job else None,
+            usage=session_usage(closed.state),
         )
 
     async def _close(
@@ -472,6 +478,7 @@ class SessionService:
                     reference_path=body.reference_path,
                     metrics=closed.metrics,
                     feedback=body.feedback,
+                    tags=closed.row.meta,
                 ),
             )
             return
@@ -509,8 +516,27 @@ def step_response(step_index: int, result: StepResult) -> StepOut:
             llm_ms=result.timing.llm_ms,
             retrieval_ms=result.timing.retrieval_ms,
             policy_ms=result.timing.total_ms,
+            llm_calls=decision.usage.calls,
+            prompt_tokens=decision.usage.prompt_tokens,
+            completion_tokens=decision.usage.completion_tokens,
+            cached_tokens=decision.usage.cached_tokens,
+            cached_tokens_estimated=decision.usage.cached_estimated,
         ),
         fallback=decision.fallback,
+    )
+
+
+def session_usage(state: EpisodeState) -> TokenUsageOut:
+    """The LLM usage of a session's steps (landmark extraction and reflection are counted at /metrics)."""
+    usage = TokenUsage()
+    for step in state.steps:
+        usage = usage + step.decision.usage
+    return TokenUsageOut(
+        llm_calls=usage.calls,
+        prompt_tokens=usage.prompt_tokens,
+        completion_tokens=usage.completion_tokens,
+        cached_tokens=usage.cached_tokens,
+        cached_tokens_estimated=usage.cached_estimated,
     )
 
 
