@@ -84,6 +84,13 @@ def run(
         bool, typer.Option("--fresh-store/--keep-store", help="start from an empty experience store")
     ] = True,
     store_dir: Annotated[Path | None, typer.Option(help="where a kept store lives (--keep-store)")] = None,
+    store_from: Annotated[
+        Path | None,
+        typer.Option(help="fill the fresh store first from this JSON Lines file (a run's experiences.jsonl)"),
+    ] = None,
+    store_size: Annotated[
+        int | None, typer.Option(min=0, help="with --store-from: its first N experiences (default: all)")
+    ] = None,
     in_process: Annotated[
         bool, typer.Option("--in-process", help="drive the core directly, no HTTP")
     ] = False,
@@ -116,6 +123,16 @@ def run(
         Path | None, typer.Option(help="output folder (default bench-out/<dataset>-<mode>-<time>)")
     ] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+    price_prompt: Annotated[
+        float,
+        typer.Option(min=0, help="LLM cost estimate: price per million uncached prompt tokens (example)"),
+    ] = 2.50,
+    price_cached: Annotated[
+        float, typer.Option(min=0, help="price per million cached prompt tokens (example)")
+    ] = 1.25,
+    price_completion: Annotated[
+        float, typer.Option(min=0, help="price per million completion tokens (example)")
+    ] = 10.00,
 ) -> None:
     """Run the benchmark and write report.json, summary.md, evolution.png and latency.png."""
     if ctx.invoked_subcommand is not None:
@@ -123,7 +140,7 @@ def run(
     from rich.console import Console
 
     from bench.fake_llm import FakeLLMServer
-    from bench.harness import run_bench
+    from bench.harness import run_bench, write_experiences
     from bench.report import write_outputs
 
     console = Console()
@@ -157,12 +174,19 @@ def run(
                     "protocol": protocol,
                     "fresh_store": fresh_store,
                     "store_dir": store_dir,
+                    "store_from": store_from,
+                    "store_size": store_size,
                     "max_steps": max_steps,
                     "data_dir": data_dir,
                     "llm": llm,
                     "job_timeout_s": job_timeout_s,
                     "torch_threads": torch_threads,
                     "builtin_params": builtin_params,
+                    "prices": {
+                        "prompt": price_prompt,
+                        "cached": price_cached,
+                        "completion": price_completion,
+                    },
                     "label": label,
                 }
             )
@@ -177,6 +201,8 @@ def run(
         folder.mkdir(parents=True, exist_ok=True)
         result = asyncio.run(run_bench(cfg, world=world, log_dir=folder, show_progress=not quiet))
     report = write_outputs(result, folder)
+    if result.experiences:
+        write_experiences(folder / "experiences.jsonl", result.experiences)
     typer.echo(Path(folder / "summary.md").read_text())
     if report.get("plots_skipped"):
         console.print(f"wrote {folder}/report.json and summary.md; plots skipped: {report['plots_skipped']}")
@@ -246,13 +272,16 @@ def perf_cmd(
     retrieval_sizes: Annotated[
         str, typer.Option(help="store sizes for retrieval latency")
     ] = "1000,10000,100000",
+    lesson_sizes: Annotated[
+        str, typer.Option(help="lesson store sizes for the lesson cost figure")
+    ] = "1000,10000,100000",
     llm_delay_ms: Annotated[float, typer.Option(min=0, help="fake LLM answer delay")] = 500.0,
     prompt_episodes: Annotated[int, typer.Option(min=1)] = 10,
     overhead_episodes: Annotated[int, typer.Option(min=1, help="episodes for HTTP vs in-process")] = 30,
     torch_threads: Annotated[int, typer.Option(min=0)] = 1,
-    only: Annotated[str, typer.Option(help="comma list of: throughput, llm, retrieval, prompt, overhead")] = (
-        "throughput,llm,retrieval,prompt,overhead"
-    ),
+    only: Annotated[
+        str, typer.Option(help="comma list of: throughput, llm, retrieval, prompt, overhead, lessons")
+    ] = "throughput,llm,retrieval,prompt,overhead,lessons",
 ) -> None:
     """Performance figures: steps/s at 1/8/32 robots (built-in and fake-LLM), retrieval latency, prompt size."""
     from rich.console import Console
@@ -265,6 +294,7 @@ def perf_cmd(
         concurrency=[int(x) for x in concurrency.split(",") if x.strip()],
         episodes_per_robot=episodes_per_robot,
         retrieval_sizes=[int(x) for x in retrieval_sizes.split(",") if x.strip()],
+        lesson_sizes=[int(x) for x in lesson_sizes.split(",") if x.strip()],
         llm_delay_ms=llm_delay_ms,
         prompt_episodes=prompt_episodes,
         overhead_episodes=overhead_episodes,
@@ -393,7 +423,13 @@ def paper_cmd(
     only: Annotated[str, typer.Option(help="comma list of: table1, shots, entries, baseline")] = (
         "table1,shots,entries,baseline"
     ),
-    entries: Annotated[str, typer.Option(help="store sizes for the Fig. 4 sweep")] = "0,10,30,50",
+    entries: Annotated[str, typer.Option(help="store sizes for the Fig. 4 sweep")] = "0,100,1000,10000",
+    store_from: Annotated[
+        Path | None,
+        typer.Option(
+            help="Fig. 4's stores: the first N experiences of this experiences.jsonl (a fill run's)"
+        ),
+    ] = None,
     out: Annotated[Path, typer.Option(help="folder for results.md, results.json and runs/")] = Path(
         "bench-out/paper"
     ),
@@ -422,6 +458,7 @@ def paper_cmd(
         torch_threads=torch_threads,
         parts=parts,
         entries=[int(x) for x in entries.split(",") if x.strip()],
+        store_from=store_from,
         out=out,
         command=command_line(ctx),
     )

@@ -8,7 +8,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field, model_validator
 
-from app.core.episode import AgentConfig
+from app.core.episode import AgentConfig, Exclusion
 from app.sim.data import default_data_dir
 
 DATASETS = ("r2r:val_unseen", "r2r:val_seen", "r2r:train", "mapgpt72", "reverie:val_unseen", "synthetic:test")
@@ -49,6 +49,16 @@ class LLMEndpoint(BaseModel):
     timeout_s: float = Field(default=60.0, gt=0)
 
 
+class TokenPrices(BaseModel):
+    """Prices per million tokens for the report's cost estimate. The defaults are an example (USD, of the order of
+    a GPT-4o-class hosted API's list prices, where cached prompt tokens cost half), not a claim about any
+    provider's prices: pass your own with --price-prompt / --price-cached / --price-completion."""
+
+    prompt: float = Field(default=2.50, ge=0)
+    cached: float = Field(default=1.25, ge=0)
+    completion: float = Field(default=10.00, ge=0)
+
+
 class BenchConfig(BaseModel):
     """Every switch of a run; stored verbatim in report.json so a run can be repeated."""
 
@@ -68,6 +78,10 @@ class BenchConfig(BaseModel):
     protocol: LeakProtocol = "dataset-order"
     fresh_store: bool = True
     store_dir: Path | None = None
+    # A frozen store built before the run: the first `store_size` experiences of this JSON Lines file (a fill's
+    # experiences.jsonl) are put into the (fresh) store first.
+    store_from: Path | None = None
+    store_size: int | None = Field(default=None, ge=0)
     max_steps: int = Field(default=15, ge=1, le=100)
     data_dir: Path | None = None
     llm: LLMEndpoint | None = None
@@ -79,6 +93,8 @@ class BenchConfig(BaseModel):
     embedder_processes: int | None = Field(default=None, ge=0, le=64)
     # Overrides of the built-in policy's weights and thresholds (BuiltinParams), for tuning in-process.
     builtin_params: dict[str, int | float] = Field(default_factory=dict)
+    # Prices per million tokens for the report's LLM cost estimate.
+    prices: TokenPrices = Field(default_factory=TokenPrices)
     label: str | None = None
 
     def server_embedder_processes(self) -> int | None:
@@ -114,14 +130,15 @@ class BenchConfig(BaseModel):
             return "--keep-store needs --store-dir (where the kept store lives) or --server"
         return None
 
-    def agent_config(self) -> AgentConfig:
-        """The per-session `config` the robot sends (contract v1)."""
+    def agent_config(self, exclude: Exclusion | None = None) -> AgentConfig:
+        """The per-session `config` the robot sends (contract v1; `exclude` is the protocol's exclusion)."""
         return AgentConfig(
             policy=self.policy,
             shots=self.shots,
             cot=self.cot,
             reflection=self.reflection,
             max_steps=self.max_steps,
+            exclude=exclude,
         )
 
     def resolved_data_dir(self) -> Path:
@@ -137,5 +154,8 @@ class BenchConfig(BaseModel):
         parts += [] if self.reflection else ["no-reflection"]
         parts += [] if self.evaluator else ["no-evaluator"]
         parts += [] if self.protocol == "dataset-order" else [self.protocol]
+        if self.store_from is not None:
+            size = "all" if self.store_size is None else f"{self.store_size:,}"
+            parts.append(f"store: {size} from {self.store_from.parent.name}/{self.store_from.name}")
         parts += [f"{k}={v:g}" for k, v in sorted(self.builtin_params.items())]
         return " · ".join(parts)

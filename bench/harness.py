@@ -13,13 +13,13 @@ from typing import Any, Protocol
 
 import httpx
 
+from app.core.experience import Experience
 from app.core.ports import Embedder
 from app.sim.world import Episode, NavigationWorld
 from app.sim.worlds import open_world
 from bench.config import BenchConfig
 from bench.http_backend import HttpBackend
 from bench.http_robot import http_client
-from bench.protocols import FilteringIndex
 from bench.records import EpisodeRecord
 
 
@@ -40,6 +40,14 @@ class Backend(Protocol):
 
     async def aclose(self) -> None: ...
 
+    async def load(self, experiences: list[Experience]) -> int:
+        """Put experiences into the store before the run (a frozen store built from a fill); how many went in."""
+        ...
+
+    async def created(self) -> list[Experience]:
+        """The experiences reflection wrote during the run, in the order they were written."""
+        ...
+
 
 @dataclass
 class BenchResult:
@@ -54,6 +62,7 @@ class BenchResult:
     backend: dict[str, Any] = field(default_factory=dict)
     error: str | None = None
     planned: int = 0
+    experiences: list[Experience] = field(default_factory=list)
 
 
 def select_episodes(world: NavigationWorld, cfg: BenchConfig) -> list[Episode]:
@@ -97,8 +106,7 @@ async def open_backend(
         set_torch_threads(cfg.torch_threads)
         model = embedder if embedder is not None else await asyncio.to_thread(load_embedder)
         backend_ip = InProcessBackend.create(world, cfg, model)
-        index = backend_ip.agent.retriever.index
-        inner = index.inner if isinstance(index, FilteringIndex) else index
+        inner = backend_ip.agent.retriever.index
         try:
             await backend_ip.prepare(cfg)
             yield backend_ip, {"mode": "in-process", "index": type(inner).__name__}
@@ -214,6 +222,8 @@ async def run_bench(
     episodes = select_episodes(world, cfg)
     started_at = time.time()
     async with open_backend(cfg, world, embedder=embedder, client=client, log_dir=log_dir) as (backend, info):
+        if cfg.store_from is not None:
+            await backend.load(read_experiences(cfg.store_from, cfg.store_size))
         if warmup is not None:
             _warm, warm_error = await play(backend, select_episodes(world, warmup), warmup)
             if warm_error:
@@ -248,6 +258,7 @@ async def run_bench(
             records, error = await play(backend, episodes, cfg, on_episode=tick)
         wall = time.perf_counter() - t0
         store_end = await backend.indexed_count()
+        created = await backend.created()
     return BenchResult(
         config=cfg,
         records=records,
@@ -258,4 +269,29 @@ async def run_bench(
         backend=info,
         error=error,
         planned=len(episodes),
+        experiences=created,
     )
+
+
+def read_experiences(path: Path, limit: int | None = None) -> list[Experience]:
+    """The first `limit` experiences of a JSON Lines file (a fill's experiences.jsonl, or a service export)."""
+    out: list[Experience] = []
+    with path.open(encoding="utf-8") as fh:
+        for number, line in enumerate(fh, start=1):
+            if limit is not None and len(out) >= limit:
+                break
+            if line.strip():
+                try:
+                    out.append(Experience.model_validate_json(line))
+                except ValueError as exc:
+                    raise ValueError(f"{path} line {number} is not an experience: {exc}") from exc
+    if limit is not None and len(out) < limit:
+        raise ValueError(f"{path} holds {len(out)} experiences, fewer than --store-size {limit}")
+    return out
+
+
+def write_experiences(path: Path, experiences: Sequence[Experience]) -> None:
+    """Experiences as JSON Lines (what `--store-from` and POST /v1/experiences/import read)."""
+    with path.open("w", encoding="utf-8") as fh:
+        for exp in experiences:
+            fh.write(exp.model_dump_json() + "\n")

@@ -1,31 +1,28 @@
 """The harness's HTTP mode: plays benchmark episodes through the HTTP robot and records them.
 
-Leakage-free protocols over HTTP: the contract has no per-session retrieval filter, so before creating a session
-the backend asks POST /v1/experiences/search (the same landmarks and query vector the session will use) and
-quarantines, for the moment of the session's creation, the experiences this episode may not see that rank above
-its N-th allowed one (PATCH status=quarantined, then back to active). Retrieval happens only at session
-creation, so the session then holds only allowed experience; the creation is serialised while this happens, and
-every session's returned `experiences` are checked (report field `leaked`). It needs the admin role and bumps
-each such experience's version twice.
+Leakage-free protocols over HTTP: each session's `config.exclude` names what it may not retrieve (bench.protocols),
+and its `metadata.path_id` lets reflection record which reference path the new experience came from; every
+session's returned `experiences` are checked afterwards (report field `leaked`, which must stay 0).
 """
 
 from __future__ import annotations
 
-import asyncio
 import time
 from datetime import datetime
 from typing import Any
 
 import httpx
 
+from app.core.experience import Experience
 from app.sim.runner import evaluate_episode
 from app.sim.world import Episode, NavigationWorld
 from bench.config import BenchConfig
 from bench.http_robot import HttpRobot, RobotError, elapsed_ms, expect
-from bench.protocols import Origin, is_leak
+from bench.protocols import Origin, exclusion_for, is_leak
 from bench.records import EpisodeRecord, RetrievedRef, StepTiming
 
-SEARCH_K = 50
+IMPORT_CHUNK = 2000
+JSONL = {"content-type": "application/x-ndjson"}
 
 
 def _span_ms(start: str | None, end: str | None) -> float | None:
@@ -45,10 +42,10 @@ class HttpBackend:
     def __init__(self, client: httpx.AsyncClient, world: NavigationWorld) -> None:
         self.robot = HttpRobot(client, world)
         self.world = world
-        self._guard = asyncio.Lock()
         self._origins: dict[str, Origin] = {}
         self._session_paths: dict[str, str | None] = {}
         self._created: set[str] = set()
+        self._order: list[str] = []
         self.initial_store = 0
 
     # -- store --------------------------------------------------------------------------------------------
@@ -68,6 +65,26 @@ class HttpBackend:
 
     async def store_size(self) -> int:
         return self.initial_store + len(self._created)
+
+    async def load(self, experiences: list[Experience]) -> int:
+        """POST /v1/experiences/import in chunks of JSON Lines (admin role); returns how many were created."""
+        created = 0
+        for start in range(0, len(experiences), IMPORT_CHUNK):
+            body = "".join(e.model_dump_json() + "\n" for e in experiences[start : start + IMPORT_CHUNK])
+            resp = await self.robot.send(
+                "import", "POST", "/v1/experiences/import", content=body.encode(), headers=JSONL
+            )
+            created += int(expect(resp, 200).get("created", 0))
+        self.initial_store += created
+        return created
+
+    async def created(self) -> list[Experience]:
+        """The run's experiences, read back through GET /v1/experiences/{id} in the order they were written."""
+        out = []
+        for exp_id in self._order:
+            resp = await self.robot.send("experience", "GET", f"/v1/experiences/{exp_id}")
+            out.append(Experience.model_validate(expect(resp, 200)))
+        return out
 
     async def aclose(self) -> None:
         return None
@@ -90,66 +107,22 @@ class HttpBackend:
         self._origins[str(exp["id"])] = origin
         return origin
 
-    async def _set_status(self, experience_id: str, status: str) -> None:
-        url = f"/v1/experiences/{experience_id}"
-        expect(await self.robot.send("experience", "PATCH", url, json={"status": status}), 200)
-
-    async def _quarantine_leaks(self, episode: Episode, cfg: BenchConfig) -> list[str]:
-        """Quarantine forbidden experiences ranked above the episode's N-th allowed one; returns their ids."""
-        quarantined: list[str] = []
-        while True:
-            resp = await self.robot.send(
-                "search", "POST", "/v1/experiences/search", json={"query": episode.instruction, "k": SEARCH_K}
-            )
-            hits = expect(resp, 200).get("items", [])
-            clean = 0
-            batch: list[str] = []
-            for hit in hits:
-                exp = hit["experience"]
-                if is_leak(cfg.protocol, episode, await self._origin(exp)):
-                    batch.append(str(exp["id"]))
-                else:
-                    clean += 1
-                    if clean >= cfg.shots:
-                        break
-            for exp_id in batch:
-                await self._set_status(exp_id, "quarantined")
-                quarantined.append(exp_id)
-            if clean >= cfg.shots or len(hits) < SEARCH_K or not batch:
-                return quarantined
-
     # -- one episode --------------------------------------------------------------------------------------
-    async def _create(self, episode: Episode, cfg: BenchConfig) -> tuple[dict[str, Any], float, float]:
+    async def _create(self, episode: Episode, cfg: BenchConfig) -> tuple[dict[str, Any], float]:
         body = {
             "instruction": episode.instruction,
             "environment_id": episode.scan,
             "external_id": f"{episode.dataset}:{episode.id}",
-            "config": cfg.agent_config().model_dump(),
+            "config": cfg.agent_config(exclusion_for(cfg.protocol, episode)).model_dump(exclude_none=True),
             "metadata": {
                 "dataset": episode.dataset,
                 "episode_id": episode.id,
                 "path_id": str(episode.path_id),
             },
         }
-        guard_ms = 0.0
-        if cfg.protocol == "dataset-order" or cfg.shots == 0:
-            t0 = time.perf_counter()
-            session = await self.robot.create_session(body)
-            return session, elapsed_ms(t0), guard_ms
-        async with self._guard:
-            g0 = time.perf_counter()
-            quarantined = await self._quarantine_leaks(episode, cfg)
-            guard_ms = elapsed_ms(g0)
-            try:
-                t0 = time.perf_counter()
-                session = await self.robot.create_session(body)
-                create_ms = elapsed_ms(t0)
-            finally:
-                g1 = time.perf_counter()
-                for exp_id in quarantined:
-                    await self._set_status(exp_id, "active")
-                guard_ms += elapsed_ms(g1)
-        return session, create_ms, guard_ms
+        t0 = time.perf_counter()
+        session = await self.robot.create_session(body)
+        return session, elapsed_ms(t0)
 
     async def _leaked(self, retrieved: list[RetrievedRef], episode: Episode, cfg: BenchConfig) -> int:
         """How many of the session's experiences the protocol forbids (always 0 when the guard works)."""
@@ -169,7 +142,7 @@ class HttpBackend:
         t_start = time.perf_counter()
         started_at = time.time()
         await self.robot.ensure_environment(episode.scan)
-        session, start_ms, protocol_ms = await self._create(episode, cfg)
+        session, start_ms = await self._create(episode, cfg)
         sid = str(session["id"])
         retrieved = [
             RetrievedRef(id=str(r["id"]), similarity=float(r["similarity"])) for r in session["experiences"]
@@ -186,6 +159,11 @@ class HttpBackend:
                     agent_ms=float(st.get("policy_ms", st.get("total_ms", 0.0))),
                     llm_ms=float(st.get("llm_ms", 0.0)),
                     fallback=bool(step.get("fallback", False)),
+                    llm_calls=int(st.get("llm_calls", 0)),
+                    prompt_tokens=int(st.get("prompt_tokens", 0)),
+                    completion_tokens=int(st.get("completion_tokens", 0)),
+                    cached_tokens=int(st.get("cached_tokens", 0)),
+                    cached_estimated=bool(st.get("cached_tokens_estimated", False)),
                 )
             )
         first = walk.steps[0].get("server_timing") or {}
@@ -212,7 +190,9 @@ class HttpBackend:
             exp_ids = [str(i) for i in (job.get("result") or {}).get("experience_ids", [])]
             for exp_id in exp_ids:
                 self._origins[exp_id] = Origin(episode.scan, str(episode.path_id))
-                self._created.add(exp_id)
+                if exp_id not in self._created:
+                    self._created.add(exp_id)
+                    self._order.append(exp_id)
         metrics = evaluate_episode(self.world, episode, walk.trajectory).as_dict()
         return EpisodeRecord(
             index=index,
@@ -237,7 +217,6 @@ class HttpBackend:
             job_error=job_error,
             retrieval_ms=retrieval_ms,
             start_ms=start_ms,
-            protocol_ms=protocol_ms,
             finish_ms=finish_ms,
             reflection_ms=reflection_ms,
             job_ms=job_ms,

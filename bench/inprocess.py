@@ -2,25 +2,29 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextvars
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from app.core.agent import NavigationAgent, StepResult
+from app.core.decision import TokenUsage
 from app.core.episode import AgentConfig, EpisodeState, ReflectionInput
 from app.core.experience import Experience
 from app.core.observation import Observation
 from app.core.policy import Policy
-from app.core.ports import ChatModel, Embedder, ExperienceIndex
+from app.core.ports import ChatModel, Embedder, ExperienceIndex, LessonIndex
 from app.sim.runner import EpisodeRunner
 from app.sim.world import Episode, NavigationWorld
 from bench.config import BenchConfig, LLMEndpoint, builtin_param_types
-from bench.protocols import CURRENT_EXCLUDE, FilteringIndex, exclusion
+from bench.protocols import Origin, exclusion_for, is_leak, origin_of
 from bench.records import EpisodeRecord, RetrievedRef, StepTiming
+
+LOAD_BATCH = 256
 
 
 @dataclass
@@ -35,13 +39,32 @@ class _Probe:
     steps: list[StepTiming] = field(default_factory=list)
     stopped: bool = False
     reflection_ms: float = 0.0
+    reflection_usage: dict[str, int] | None = None
+    # Whether an experience of this origin is one the episode's protocol forbids (None: dataset order).
+    leaks: Callable[[Origin], bool] | None = None
 
 
 _PROBE: contextvars.ContextVar[_Probe | None] = contextvars.ContextVar("bench_probe", default=None)
 
 
 class BenchAgent(NavigationAgent):
-    """NavigationAgent that reports timings per episode and can reflect without the outcome evaluator."""
+    """NavigationAgent that reports timings per episode, can reflect without the outcome evaluator, and keeps
+    the experiences it wrote (a fill's experiences.jsonl)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.created: list[Experience] = []
+
+    def _report_usage(self, call: str, usage: TokenUsage) -> None:
+        super()._report_usage(call, usage)
+        probe = _PROBE.get()
+        if probe is not None and call == "reflect" and usage.calls:
+            probe.reflection_usage = {
+                "llm_calls": usage.calls,
+                "prompt_tokens": usage.prompt_tokens,
+                "completion_tokens": usage.completion_tokens,
+                "cached_tokens": usage.cached_tokens,
+            }
 
     async def start(self, instruction: str, config: AgentConfig | None = None) -> EpisodeState:
         t0 = time.perf_counter()
@@ -49,12 +72,15 @@ class BenchAgent(NavigationAgent):
         probe = _PROBE.get()
         if probe is not None:
             probe.start_ms = (time.perf_counter() - t0) * 1000.0
-            exclude = CURRENT_EXCLUDE.get()
             probe.retrieval_ms = state.retrieval_ms
             probe.retrieved = [
                 RetrievedRef(id=r.experience.id, similarity=r.similarity) for r in state.experiences
             ]
-            probe.leaked = sum(1 for r in state.experiences if exclude is not None and exclude(r.experience))
+            probe.leaked = sum(
+                1
+                for r in state.experiences
+                if probe.leaks is not None and probe.leaks(origin_of(r.experience))
+            )
         return state
 
     async def step(
@@ -72,6 +98,11 @@ class BenchAgent(NavigationAgent):
                     agent_ms=result.timing.total_ms,
                     llm_ms=result.timing.llm_ms,
                     fallback=result.decision.fallback,
+                    llm_calls=result.decision.usage.calls,
+                    prompt_tokens=result.decision.usage.prompt_tokens,
+                    completion_tokens=result.decision.usage.completion_tokens,
+                    cached_tokens=result.decision.usage.cached_tokens,
+                    cached_estimated=result.decision.usage.cached_estimated,
                 )
             )
             probe.stopped = result.decision.action.type == "stop"
@@ -83,6 +114,8 @@ class BenchAgent(NavigationAgent):
             inputs = replace(inputs, graph=None, reference_path=None, metrics=None)
         t0 = time.perf_counter()
         exp = await super().reflect(inputs)
+        if exp is not None:
+            self.created.append(exp)
         if probe is not None:
             probe.reflection_ms = (time.perf_counter() - t0) * 1000.0
         return exp
@@ -97,22 +130,27 @@ def make_llm(endpoint: LLMEndpoint) -> ChatModel:
     )
 
 
-def make_index(embedder: Embedder, store_dir: Path) -> ExperienceIndex:
-    """A Chroma PersistentClient under store_dir/chroma: the index the service uses, so in-process and HTTP
-    runs differ only by the service layer (an in-memory index would hide Chroma's ~20 ms per episode)."""
+def make_index(embedder: Embedder, store_dir: Path) -> tuple[ExperienceIndex, LessonIndex]:
+    """Chroma PersistentClient indexes under store_dir/chroma (experiences, lessons): the ones the service uses,
+    so in-process and HTTP runs differ only by the service layer (in-memory ones would hide Chroma's cost)."""
     from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+    from app.adapters.chroma_lessons import ChromaLessonIndex
 
     client = make_client(path=store_dir / "chroma")
-    return ChromaExperienceIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
+    name, dim = embedder.model_name, embedder.dimension
+    return (
+        ChromaExperienceIndex(client, model_name=name, dimension=dim),
+        ChromaLessonIndex(client, model_name=name, dimension=dim),
+    )
 
 
 def build_agent(
     embedder: Embedder,
-    index: ExperienceIndex,
+    indexes: tuple[ExperienceIndex, LessonIndex],
     llm: ChatModel | None,
     builtin_params: Mapping[str, float] | None = None,
 ) -> BenchAgent:
-    """The agent the embedded service builds (app.bootstrap.build_agent), over a filtering index; `builtin_params`
+    """The agent the embedded service builds (app.bootstrap.build_agent) over these indexes; `builtin_params`
     overrides the built-in policy's weights and thresholds (tuning)."""
     from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
     from app.core.corrector import ExperienceCorrector
@@ -129,7 +167,7 @@ def build_agent(
 
         policies["llm"] = MultiStepDecider(llm, PromptGenerator())
     return BenchAgent(
-        retriever=ExperienceRetriever(embedder, FilteringIndex(index)),
+        retriever=ExperienceRetriever(embedder, *indexes),
         policies=policies,
         landmarks=LandmarkMatcher(),
         corrector=ExperienceCorrector(llm),
@@ -175,6 +213,15 @@ class InProcessBackend:
     async def store_size(self) -> int:
         return self.agent.retriever.index.count()
 
+    async def load(self, experiences: list[Experience]) -> int:
+        """Index experiences (and their lessons) in batches, off the loop."""
+        for start in range(0, len(experiences), LOAD_BATCH):
+            await asyncio.to_thread(self.agent.retriever.add, experiences[start : start + LOAD_BATCH])
+        return len(experiences)
+
+    async def created(self) -> list[Experience]:
+        return list(self.agent.created)
+
     async def indexed_count(self) -> int | None:
         return self.agent.retriever.index.count()
 
@@ -188,19 +235,17 @@ class InProcessBackend:
 
     async def run_episode(self, index: int, episode: Episode, cfg: BenchConfig, before: int) -> EpisodeRecord:
         """One episode through EpisodeRunner (reflection stores the experience before the next one starts)."""
-        exclude = exclusion(cfg.protocol, episode)
+        exclude = exclusion_for(cfg.protocol, episode)
         probe = _Probe(evaluator=cfg.evaluator)
-        CURRENT_EXCLUDE.set(exclude)
+        if exclude is not None:
+            probe.leaks = lambda origin: is_leak(cfg.protocol, episode, origin)
         _PROBE.set(probe)
-
-        # The protocol filter sits in the index (FilteringIndex: unbounded over-fetch before the top-N cut), not
-        # in EpisodeRunner's experience_filter hook, whose over-fetch stops at 10 and so could return fewer shots.
-        runner = EpisodeRunner(self.world, self.agent, cfg.agent_config())
+        # The protocol is the session's own exclusion: retrieval drops what it forbids before the top-N cut.
+        runner = EpisodeRunner(self.world, self.agent, cfg.agent_config(exclude))
         started_at = time.time()
         t0 = time.perf_counter()
         report = await runner.run_episode(episode)
         wall = (time.perf_counter() - t0) * 1000.0
-        CURRENT_EXCLUDE.set(None)
         _PROBE.set(None)
         return EpisodeRecord(
             index=index,
@@ -224,6 +269,7 @@ class InProcessBackend:
             retrieval_ms=probe.retrieval_ms,
             start_ms=probe.start_ms,
             reflection_ms=probe.reflection_ms,
+            reflection_usage=probe.reflection_usage,
             wall_ms=wall,
             step_timings=probe.steps,
             started_at=started_at,

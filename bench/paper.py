@@ -3,9 +3,10 @@
 - Table 1: chain of thought × reflection (2 shots, dataset order), plus the full method under the leakage-free
   `other-paths` protocol beside it;
 - Fig. 2: 0 / 2 / 5 shots (reflection on, dataset order);
-- Fig. 4: 0 / 10 / 30 / 50 experience entries: the store is filled by reflecting on the first N episodes of a
-  warm-up split from other scans (r2r:train, or synthetic:train), then frozen; the evaluation episodes run with
-  2 shots and reflection off;
+- Fig. 4: 0 / 100 / 1,000 / 10,000 experience entries from a split with other scans (r2r:train, or
+  synthetic:train), frozen; the evaluation episodes run with 2 shots and reflection off. The store is the first N
+  experiences of `--store-from` (a fill run's experiences.jsonl, so every size is a prefix of one seeded sample),
+  or, without it, what reflecting on a seeded sample of N warm-up episodes writes; OUT/fig4.png plots it;
 - a random-walk baseline from the same harness (the llm policy against the fake OpenAI-compatible server in
   `random` mode: a uniformly random move each step, stopping after 3–7 steps).
 
@@ -33,10 +34,10 @@ from app.sim.world import NavigationWorld
 from app.sim.worlds import open_world
 from bench.config import BenchConfig, LLMEndpoint
 from bench.fake_llm import FakeLLMServer
-from bench.harness import load_embedder, run_bench, set_torch_threads
+from bench.harness import load_embedder, run_bench, set_torch_threads, write_experiences
 from bench.report import METRICS_HEADER, PAPER_GPT4O, metrics_row, summary, write_outputs
 
-ENTRIES = (0, 10, 30, 50)
+ENTRIES = (0, 100, 1000, 10000)
 SHOTS = (0, 2, 5)
 PARTS = ("table1", "shots", "entries", "baseline")
 # What DESIGN §1 quotes of the paper (GPT-4o); theirs, shown beside ours and never mixed with it.
@@ -44,7 +45,8 @@ PAPER_NOTES = {
     "table1": "paper (GPT-4o, as DESIGN §1 quotes it): full method SR 57 on R2R val-unseen and SR 54.7 on the "
     "72-scene subset; w/o CoT w/o reflection SR 34.4",
     "shots": "paper: N = 2 shots is best, N = 5 is worse (no figures quoted in DESIGN §1)",
-    "entries": "paper: OSR 64.1 → 68.0 as the experience grows from 0 to 50 entries (64.1 is its 72-scene OSR)",
+    "entries": "paper: OSR 64.1 → 68.0 as the experience grows from 0 to 50 entries (64.1 is its 72-scene OSR); "
+    "ours reads lessons too, so it is sized in experiences of a few hundred to ten thousand",
 }
 
 
@@ -62,6 +64,7 @@ class PaperOptions:
     torch_threads: int = 1
     parts: set[str] = field(default_factory=lambda: set(PARTS))
     entries: list[int] = field(default_factory=lambda: list(ENTRIES))
+    store_from: Path | None = None
     out: Path = Path("bench-out/paper")
     command: str = "sevln bench paper"
 
@@ -108,6 +111,8 @@ async def run_one(
     except RuntimeError as exc:
         raise RuntimeError(f"{name}: {exc}") from exc
     write_outputs(result, folder)
+    if result.experiences:
+        write_experiences(folder / "experiences.jsonl", result.experiences)
     if result.error:
         raise RuntimeError(f"{name}: {result.error}")
     row = summary(result)
@@ -128,13 +133,35 @@ def table(title: str, rows: Sequence[tuple[str, dict[str, Any]]], note: str | No
     return [*lines, ""]
 
 
+def plot_entries(rows: Sequence[tuple[str, dict[str, Any]]], path: Path, title: str) -> None:
+    """Fig. 4's curve: SR, OSR and SPL against the store's size (symmetric log axis, so 0 entries shows)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sizes = [row["experiences_start"] for _label, row in rows]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for key, label in (("sr", "SR"), ("osr", "OSR"), ("spl", "SPL")):
+        ax.plot(sizes, [row[key] for _label, row in rows], marker="o", label=label)
+    ax.set_xscale("symlog", linthresh=10)
+    ax.set_xlabel("experience entries in the frozen store")
+    ax.set_ylabel("%")
+    ax.set_title(f"Fig. 4: store size — {title}", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 async def run_paper(opts: PaperOptions) -> Path:
     """Every selected part into OUT/results.md and OUT/results.json; returns the results.md path."""
     set_torch_threads(opts.torch_threads)
     out = opts.out
     base = opts.base_fields()
     world = open_world(opts.dataset, opts.data_dir)
-    if "entries" in opts.parts and not opts.dataset.startswith("synthetic"):
+    if "entries" in opts.parts and opts.store_from is None and not opts.dataset.startswith("synthetic"):
         require_data(opts.data_dir or default_data_dir(), [warmup_split(opts.dataset)])
     out.mkdir(parents=True, exist_ok=True)
     embedder = None if opts.http else await asyncio.to_thread(load_embedder)
@@ -181,18 +208,25 @@ async def run_paper(opts: PaperOptions) -> Path:
     if "entries" in opts.parts:
         rows = []
         split = warmup_split(opts.dataset)
+        source = opts.store_from.name if opts.store_from else f"a seeded sample of {split}"
         for n in opts.entries:
-            warm = cfg(dataset=split, limit=n if n else None, reflection=True)
-            run = await run_one(
-                f"entries-{n}", cfg(reflection=False), world, embedder, out, warmup=warm if n else None
-            )
+            if n == 0:
+                run = await run_one("entries-0", cfg(reflection=False), world, embedder, out)
+            elif opts.store_from is not None:
+                frozen = cfg(reflection=False, store_from=opts.store_from, store_size=n)
+                run = await run_one(f"entries-{n}", frozen, world, embedder, out)
+            else:
+                warm = cfg(dataset=split, limit=n, shuffle=True, seed=opts.seed, reflection=True)
+                run = await run_one(f"entries-{n}", cfg(reflection=False), world, embedder, out, warmup=warm)
             rows.append((f"{run['experiences_start']} entries (from {split})", run))
         results["entries"] = rows
         doc += table(
-            "Fig. 4: experience entries in the store (frozen; 2 shots, reflection off)",
+            f"Fig. 4: experience entries in the store (frozen, from {source}; 2 shots, reflection off)",
             rows,
             PAPER_NOTES["entries"],
         )
+        plot_entries(rows, out / "fig4.png", f"{opts.dataset}, first {opts.limit} episodes")
+        doc += ["![Fig. 4](fig4.png)", ""]
     if "baseline" in opts.parts:
         with FakeLLMServer(delay_ms=0.0, mode="random", seed=opts.seed) as fake:
             walk = cfg(

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from app.core.decision import Action, Decision
+from app.core.experience import Experience
+from app.core.lessons import Lesson
 from app.core.policy import DecisionContext, Policy
 from app.core.ports import Embedder
 from app.settings import default_embedder_workers
@@ -46,7 +48,11 @@ class PerfOptions:
     prompt_warmup: int = 20
     overhead_episodes: int = 30
     torch_threads: int = 1
-    parts: set[str] = field(default_factory=lambda: {"throughput", "llm", "retrieval", "prompt", "overhead"})
+    lesson_sizes: list[int] = field(default_factory=lambda: [1000, 10000, 100000])
+    lesson_episodes: int = 20
+    parts: set[str] = field(
+        default_factory=lambda: {"throughput", "llm", "retrieval", "prompt", "overhead", "lessons"}
+    )
 
 
 def _pool(world: NavigationWorld, dataset: str, n: int) -> list[Episode]:
@@ -308,10 +314,200 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
     }
 
 
+def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesson:
+    """A lesson of realistic length (goal ~40 chars, captions ~60) for store-size measurements."""
+    a, b, c = rng.sample(list(terms), 3)
+    if i % 5 == 4:
+        return Lesson(
+            kind="stop",
+            goal=f"the {a} by the {b}",
+            step_index=5,
+            place=f"a {a} with a {c} beside it",
+            verdict="stop_here" if i % 2 else "go_on",
+        )
+    return Lesson(
+        kind="move",
+        goal=f"walk past the {a} toward the {b}",
+        step_index=i % 6,
+        moves=i % 6,
+        right_text=f"a doorway to a {b} with a {c}",
+        right_direction="left",
+        wrong_text=f"a hallway with a {a}" if i % 3 else "",
+        wrong_direction="right" if i % 3 else "",
+    )
+
+
+def _reflection_experience(i: int, rng: random.Random, terms: Sequence[str]) -> Experience:
+    """What one reflection job writes: an experience with the 8 lessons a 6-step episode gives."""
+    from app.core.experience import Experience
+
+    lessons = [_synthetic_lesson(j, rng, terms) for j in range(8)]
+    return Experience(
+        id=f"exp_write_{i}",
+        landmarks=rng.sample(list(terms), 3),
+        instruction="walk past it",
+        environment_id=f"scan{i % 90:02d}",
+        lessons=lessons,
+    )
+
+
+class LessonTimer:
+    """Wraps the built-in policy: times each decision with the lessons a store answers for its instruction and
+    without any, on the same context (the lesson query is timed apart; a session's lessons are cached)."""
+
+    name = "builtin"
+
+    def __init__(self, inner: Policy, retriever: Any) -> None:
+        self.inner = inner
+        self.retriever = retriever
+        self.with_ms: list[float] = []
+        self.without_ms: list[float] = []
+        self.hits_mean: list[float] = []
+
+    async def decide(self, ctx: DecisionContext) -> Decision:
+        from app.core.agent import LESSON_SHOTS
+        from app.core.instruction import split_instruction
+        from app.core.policy import LessonContext
+
+        subs = split_instruction(ctx.instruction)
+        move = self.retriever.lessons_for([s.text for s in subs], "move", LESSON_SHOTS)
+        stop = self.retriever.lessons_for([subs[-1].target_text], "stop", LESSON_SHOTS)[0]
+        lessons = LessonContext(move=move, stop=stop)
+        self.hits_mean.append(sum(len(h) for h in move) + len(stop))
+        state = dict(ctx.policy_state)
+        # Both orders in turn: the second run finds the policy's caption embeddings cached.
+        order = [(LessonContext(), self.without_ms), (lessons, self.with_ms)]
+        if len(self.with_ms) % 2:
+            order.reverse()
+        decision: Decision | None = None
+        for given, sink in order:
+            ctx.policy_state.clear()
+            ctx.policy_state.update(state)
+            ctx.lessons = given
+            t0 = time.perf_counter()
+            got = await self.inner.decide(ctx)
+            sink.append((time.perf_counter() - t0) * 1000.0)
+            if given is lessons:
+                decision, kept = got, dict(ctx.policy_state)
+        ctx.policy_state.clear()
+        ctx.policy_state.update(kept)
+        assert decision is not None
+        return decision
+
+
+async def lessons_cost(
+    opts: PerfOptions, world: NavigationWorld, embedder: Embedder, log: Log
+) -> dict[str, Any]:
+    """What lessons cost at 1k/10k/100k lessons in a real Chroma store: the lesson query of one session (its
+    sub-instructions at once, k=48, with and without the embedding), a reflection job's Chroma write (an
+    experience and its 8 lessons) and the built-in policy's per-step time with those lessons against none."""
+    from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+    from app.adapters.chroma_lessons import ChromaLessonIndex
+    from app.core.agent import LESSON_SHOTS
+    from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
+    from app.core.retrieval import ExperienceRetriever
+    from bench.inprocess import InProcessBackend, build_agent
+
+    terms = sorted({t for t in (*ROOMS, *OBJECTS, *STRUCTURES) if t})
+    rng = random.Random(0)
+    nprng = np.random.default_rng(0)
+    rows: dict[str, Any] = {}
+    episodes = world.episodes(opts.dataset)[: opts.lesson_episodes]
+    cfg = BenchConfig.model_validate(
+        {"dataset": opts.dataset, "data_dir": opts.data_dir, "mode": "in-process", "reflection": False}
+    )
+    with tempfile.TemporaryDirectory(prefix="sevln-perf-lessons-") as tmp:
+        client = make_client(path=Path(tmp))
+        experiences = ChromaExperienceIndex(
+            client, model_name=embedder.model_name, dimension=embedder.dimension
+        )
+        lessons = ChromaLessonIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
+        retriever = ExperienceRetriever(embedder, experiences, lessons=lessons)
+        have = 0
+        for size in sorted(set(opts.lesson_sizes)):
+            t0 = time.perf_counter()
+            while have < size:  # bulk load: experiences of 10 lessons, random unit goal vectors
+                n = min(500, (size - have + 9) // 10)
+                batch = [
+                    Experience(
+                        id=f"exp_load_{have // 10 + j}",
+                        landmarks=["x"],
+                        instruction="x",
+                        environment_id=f"scan{j % 90:02d}",
+                        lessons=[_synthetic_lesson(have + 10 * j + m, rng, terms) for m in range(10)],
+                    )
+                    for j in range(n)
+                ]
+                vecs = []
+                for _e in batch:
+                    v = nprng.standard_normal((10, embedder.dimension)).astype(np.float32)
+                    vecs.append(v / np.linalg.norm(v, axis=1, keepdims=True))
+                lessons.upsert(batch, vecs)
+                have += 10 * n
+            load_s = time.perf_counter() - t0
+            count = lessons.count()
+            query_ms, fresh_ms, write_ms, write_index_ms = [], [], [], []
+            for j in range(50):
+                q = nprng.standard_normal((4, embedder.dimension)).astype(np.float32)
+                q /= np.linalg.norm(q, axis=1, keepdims=True)
+                t1 = time.perf_counter()
+                got = lessons.query(q, LESSON_SHOTS, "move")
+                query_ms.append((time.perf_counter() - t1) * 1000.0)
+                assert len(got) == 4 and all(len(h) == LESSON_SHOTS for h in got)
+                goals = [f"walk past the {t} number {size}-{j}" for t in rng.sample(terms, 4)]
+                t1 = time.perf_counter()
+                retriever.lessons_for(goals, "move", LESSON_SHOTS)
+                fresh_ms.append((time.perf_counter() - t1) * 1000.0)
+            for j in range(30):
+                exp = _reflection_experience(size * 100 + j, rng, terms)
+                vectors = retriever.lesson_vectors([exp])
+                exp_vec = retriever.vectors([exp])
+                t1 = time.perf_counter()
+                experiences.upsert([exp.retrieval_view()], exp_vec)
+                write_index_ms.append((time.perf_counter() - t1) * 1000.0)
+                t1 = time.perf_counter()
+                lessons.upsert([exp], vectors)
+                write_ms.append((time.perf_counter() - t1) * 1000.0)
+            lessons.delete([f"exp_write_{size * 100 + j}" for j in range(30)])
+            agent = build_agent(embedder, (experiences, lessons), None)
+            timer = LessonTimer(agent.policies["builtin"], retriever)
+            agent.policies["builtin"] = timer  # type: ignore[assignment]
+            _records, error = await play(InProcessBackend(world, agent), episodes, cfg, first_index=0)
+            if error:
+                raise RuntimeError(error)
+            with_p50 = distribution(timer.with_ms)["p50"]
+            without_p50 = distribution(timer.without_ms)["p50"]
+            rows[str(size)] = {
+                "lessons": count,
+                "load_s": round(load_s, 1),
+                "query_ms": distribution(query_ms),
+                "lessons_for_uncached_ms": distribution(fresh_ms),
+                "reflection_lesson_write_ms": distribution(write_ms),
+                "reflection_experience_write_ms": distribution(write_index_ms),
+                "policy_step_with_lessons_ms": distribution(timer.with_ms),
+                "policy_step_without_lessons_ms": distribution(timer.without_ms),
+                "policy_step_p50_delta_ms": round(with_p50 - without_p50, 2),
+                "lesson_hits_per_step_mean": round(statistics.fmean(timer.hits_mean), 1),
+                "steps": len(timer.with_ms),
+            }
+            log(
+                f"lessons at {count}: query p50 {rows[str(size)]['query_ms']['p50']} ms, write p50 "
+                f"{rows[str(size)]['reflection_lesson_write_ms']['p50']} ms, policy step +"
+                f"{rows[str(size)]['policy_step_p50_delta_ms']} ms"
+            )
+    return {
+        "store": "Chroma PersistentClient (hnsw, cosine) via app.adapters.chroma_lessons, one collection per kind",
+        "k": LESSON_SHOTS,
+        "episodes": len(episodes),
+        "sizes": rows,
+    }
+
+
 class PromptProbe:
-    """Wraps the built-in policy: records the LLM prompt's size for each step's context, and keeps walking
-    (nearest unvisited candidate, else the first one) when the policy would stop early, so contexts reach
-    step 15."""
+    """Wraps the built-in policy: records the LLM prompt's size for each step's context, the share of it that
+    is a prefix of the previous step's prompt (what a server's prefix cache can reuse), and the size of the
+    NavGPT-style prompt (bench/navgpt_prompt.py) over the same steps; keeps walking (nearest unvisited
+    candidate, else the first one) when the policy would stop early, so contexts reach step 15."""
 
     name = "builtin"
 
@@ -321,30 +517,54 @@ class PromptProbe:
         self.inner = inner
         self.generator = PromptGenerator()
         self.sizes: dict[int, list[tuple[int, int, int]]] = {}
+        self.reuse: dict[int, list[float]] = {}
+        self.navgpt: dict[str, dict[int, list[int]]] = {"full": {}, "repo": {}}
+        self._previous = ""
+        self._steps: list[Any] = []
 
     async def decide(self, ctx: DecisionContext) -> Decision:
+        import os.path
+
         from app.core.decider import fallback_action
         from app.core.prompting import prompt_size
+        from bench import navgpt_prompt
 
-        chars, tokens = prompt_size(self.generator.build(ctx, images=False))
-        self.sizes.setdefault(ctx.step_index + 1, []).append((chars, tokens, len(ctx.experiences)))
+        step = ctx.step_index + 1
+        messages = self.generator.build(ctx, images=False)
+        chars, tokens = prompt_size(messages)
+        self.sizes.setdefault(step, []).append((chars, tokens, len(ctx.experiences)))
+        text = "".join(m.text for m in messages)
+        if ctx.step_index == 0:
+            self._steps = []
+        elif self._previous:
+            shared = len(os.path.commonprefix([self._previous, text]))
+            self.reuse.setdefault(step, []).append(shared / len(text))
+        self._previous = text
+        for variant in ("full", "repo"):
+            built = navgpt_prompt.build(ctx.instruction, self._steps, ctx.observation, variant=variant)  # type: ignore[arg-type]
+            self.navgpt[variant].setdefault(step, []).append(len(built))
         decision = await self.inner.decide(ctx)
         if decision.action.type == "stop" and ctx.step_index + 1 < ctx.max_steps:
             action, _what = fallback_action(ctx)
             if action.type == "stop" and ctx.observation.candidates:
                 action = Action.move(ctx.observation.candidates[0].viewpoint_id)
             decision = decision.model_copy(update={"action": action})
+        self._steps.append(
+            navgpt_prompt.NavStep(ctx.observation, decision.thinking, decision.action.viewpoint_id)
+        )
         return decision
 
 
 async def prompt_sizes(
     opts: PerfOptions, world: NavigationWorld, embedder: Embedder, log: Log
 ) -> dict[str, Any]:
-    """Prompt size of the LLM decider (PromptGenerator, S_R + user message, 2 shots) at steps 1/5/10/15."""
+    """Prompt size of the LLM decider (PromptGenerator, S_R + user message, 2 shots) at steps 1/5/10/15, the
+    share of it that repeats the previous step's prompt as a prefix, and the NavGPT-style prompt beside it."""
     from app.adapters.memory_index import InMemoryExperienceIndex
+    from app.adapters.memory_lessons import InMemoryLessonIndex
     from bench.inprocess import InProcessBackend, build_agent
 
-    agent = build_agent(embedder, InMemoryExperienceIndex(), None)
+    agent = build_agent(embedder, (InMemoryExperienceIndex(), InMemoryLessonIndex()), None)
     backend = InProcessBackend(world, agent)
     episodes = world.episodes(opts.dataset)
     warm = BenchConfig.model_validate(
@@ -356,15 +576,20 @@ async def prompt_sizes(
     cfg = BenchConfig.model_validate(
         {"dataset": opts.dataset, "data_dir": opts.data_dir, "mode": "in-process", "reflection": False}
     )
-    await play(
+    _records, error = await play(
         backend, episodes[opts.prompt_warmup : opts.prompt_warmup + opts.prompt_episodes], cfg, first_index=0
     )
+    if error:
+        raise RuntimeError(error)
     rows = {}
     for step in PROMPT_STEPS:
         got = probe.sizes.get(step, [])
         if not got:
             continue
         chars = [c for c, _t, _e in got]
+        full = probe.navgpt["full"].get(step, [])
+        repo = probe.navgpt["repo"].get(step, [])
+        reuse = probe.reuse.get(step, [])
         rows[str(step)] = {
             "contexts": len(got),
             "chars_mean": round(statistics.fmean(chars), 1),
@@ -372,13 +597,28 @@ async def prompt_sizes(
             "tokens_mean": round(statistics.fmean(t for _c, t, _e in got), 1),
             "tokens_max": max(t for _c, t, _e in got),
             "experiences_mean": round(statistics.fmean(e for _c, _t, e in got), 2),
+            "prefix_share_mean": round(statistics.fmean(reuse), 4) if reuse else None,
+            "prefix_share_min": round(min(reuse), 4) if reuse else None,
+            "navgpt_full_chars_mean": round(statistics.fmean(full), 1) if full else None,
+            "navgpt_repo_chars_mean": round(statistics.fmean(repo), 1) if repo else None,
+            "ratio_to_navgpt_full": round(statistics.fmean(chars) / statistics.fmean(full), 3)
+            if full
+            else None,
+            "ratio_to_navgpt_repo": round(statistics.fmean(chars) / statistics.fmean(repo), 3)
+            if repo
+            else None,
         }
+    later = [x for step, xs in probe.reuse.items() if step >= 2 for x in xs]
     log(f"prompt sizes: {json.dumps(rows)}")
     return {
         "method": "characters of the system + user message text from app.core.prompting.PromptGenerator (images "
-        "off); approx tokens = ceil(chars / 4), the rule of thumb of app.core.prompting.prompt_size",
+        "off); approx tokens = ceil(chars / 4), the rule of thumb of app.core.prompting.prompt_size; prefix "
+        "share = characters this prompt shares as a prefix with the previous step's prompt / its characters; "
+        "NavGPT-style = bench/navgpt_prompt.py over the same steps (full: every observation in full; repo: past "
+        "observations as summaries, scratchpad cut to 7,000 characters, as the NavGPT repository does)",
         "warmup_episodes": opts.prompt_warmup,
         "store_size": agent.retriever.index.count(),
+        "prefix_share_from_step_2_mean": round(statistics.fmean(later), 4) if later else None,
         "steps": rows,
     }
 
@@ -400,6 +640,8 @@ async def run_perf(
         result["prompt_size"] = await prompt_sizes(opts, world, embedder, log)
     if "retrieval" in opts.parts:
         result["retrieval"] = await asyncio.to_thread(retrieval, opts, embedder, log)
+    if "lessons" in opts.parts:
+        result["lessons"] = await lessons_cost(opts, world, embedder, log)
     if "throughput" in opts.parts:
         result["throughput_builtin"] = await throughput(opts, world, llm=False, log=log)
     if "llm" in opts.parts:
@@ -486,6 +728,33 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "(uncached MiniLM query embedding + index query). Target: under 20 ms p50 at 100k.",
             "",
         ]
+    ls = result.get("lessons")
+    if ls:
+        lines += [
+            f"## Lessons ({ls['store']}, k = {ls['k']}, policy over {ls['episodes']} episodes)",
+            "",
+            "| lessons | load (s) | query p50 (ms) | query p99 | with embedding p50 (ms) | lesson write p50 (ms) | "
+            "lesson write p99 | experience write p50 (ms) | policy step p50 with / without (ms) | Δ p50 (ms) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for _size, row in sorted(ls["sizes"].items(), key=lambda kv: int(kv[0])):
+            lines.append(
+                f"| {row['lessons']} | {row['load_s']:.1f} | {row['query_ms']['p50']:.2f} | "
+                f"{row['query_ms']['p99']:.2f} | {row['lessons_for_uncached_ms']['p50']:.2f} | "
+                f"{row['reflection_lesson_write_ms']['p50']:.2f} | {row['reflection_lesson_write_ms']['p99']:.2f} | "
+                f"{row['reflection_experience_write_ms']['p50']:.2f} | "
+                f"{row['policy_step_with_lessons_ms']['p50']:.2f} / {row['policy_step_without_lessons_ms']['p50']:.2f}"
+                f" | {row['policy_step_p50_delta_ms']:+.2f} |"
+            )
+        lines += [
+            "",
+            "query = ChromaLessonIndex.query of one session's 4 sub-instructions at once; with embedding = "
+            "ExperienceRetriever.lessons_for, uncached; lesson write = ChromaLessonIndex.upsert of one "
+            "reflection's experience with 8 lessons; experience write = its ChromaExperienceIndex.upsert; policy "
+            "step = BuiltinPolicy.decide on the same context with the store's lessons and with none (both orders "
+            "in turn). Targets (issue 11): query < 20 ms p50, write < 50 ms p50, policy +≤ 5 ms at 100k.",
+            "",
+        ]
     ps = result.get("prompt_size")
     if ps:
         lines += [
@@ -494,13 +763,25 @@ def perf_markdown(result: dict[str, Any]) -> str:
             f"Method: {ps['method']}. Store of {ps['store_size']} experiences after {ps['warmup_episodes']} "
             "warm-up episodes.",
             "",
-            "| step | contexts | chars (mean) | chars (max) | tokens ≈ (mean) | tokens ≈ (max) | shots |",
-            "|---|---|---|---|---|---|---|",
+            "| step | contexts | chars (mean) | chars (max) | tokens ≈ (mean) | tokens ≈ (max) | shots | "
+            "prefix of the previous step's prompt (mean / min) | NavGPT-style full (chars) | ours / full | "
+            "NavGPT-style repo (chars) | ours / repo |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
+
+        def pct(x: float | None) -> str:
+            return "–" if x is None else f"{100 * x:.1f}%"
+
+        def num(x: float | None, fmt: str = ".0f") -> str:
+            return "–" if x is None else format(x, fmt)
+
         for step, row in sorted(ps["steps"].items(), key=lambda kv: int(kv[0])):
             lines.append(
                 f"| {step} | {row['contexts']} | {row['chars_mean']:.0f} | {row['chars_max']} | "
-                f"{row['tokens_mean']:.0f} | {row['tokens_max']} | {row['experiences_mean']:.1f} |"
+                f"{row['tokens_mean']:.0f} | {row['tokens_max']} | {row['experiences_mean']:.1f} | "
+                f"{pct(row.get('prefix_share_mean'))} / {pct(row.get('prefix_share_min'))} | "
+                f"{num(row.get('navgpt_full_chars_mean'))} | {num(row.get('ratio_to_navgpt_full'), '.2f')} | "
+                f"{num(row.get('navgpt_repo_chars_mean'))} | {num(row.get('ratio_to_navgpt_repo'), '.2f')} |"
             )
         lines.append("")
     return "\n".join(lines)

@@ -3,13 +3,15 @@ evaluate and reflect → metrics and a new experience."""
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import time
 from collections.abc import Mapping
 
 from pydantic import BaseModel
 
 from app.core.corrector import ExperienceCorrector
-from app.core.decision import Decision
+from app.core.decision import Decision, TokenUsage
 from app.core.episode import (
     AgentConfig,
     CandidateRecord,
@@ -19,15 +21,22 @@ from app.core.episode import (
     StepRecord,
 )
 from app.core.experience import Experience
+from app.core.instruction import split_instruction
+from app.core.judging import judge_steps, lessons_from_feedback
 from app.core.landmarks import LandmarkMatcher
 from app.core.metrics import OutcomeEvaluator
 from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
 from app.core.perception import candidate_lines
-from app.core.policy import DecisionContext, Policy
+from app.core.policy import DecisionContext, LessonContext, Policy
+from app.core.ports import UsageSink
 from app.core.retrieval import ExperienceRetriever
 from app.core.scene import SceneDescriber
 from app.core.topological_map import VerbalTopologicalMap
+
+log = logging.getLogger(__name__)
+# Lessons retrieved per sub-instruction (the built-in policy weighs the best of them by how alike they read).
+LESSON_SHOTS = 48
 
 
 class EpisodeStopped(Exception):
@@ -74,11 +83,23 @@ class NavigationAgent:
         self.corrector = corrector or ExperienceCorrector()
         self.describer = describer or SceneDescriber()
         self.landmark_llm = landmark_llm
+        # Called with (call, usage) after every LLM call: call is decide, landmarks, describe or reflect.
+        self.usage_listeners: list[UsageSink] = []
+
+    def _report_usage(self, call: str, usage: TokenUsage) -> None:
+        if usage.calls:
+            for listener in self.usage_listeners:
+                listener(call, usage)
 
     async def extract_landmarks(self, instruction: str) -> list[str]:
         """L = F(I): the LLM extractor when configured (constrained to V_landmark), else the matcher."""
         if self.landmark_llm is not None:
-            found = await self.landmark_llm.extract(instruction)  # type: ignore[attr-defined]
+            counted = getattr(self.landmark_llm, "extract_counted", None)
+            if counted is not None:
+                found, usage = await counted(instruction)
+                self._report_usage("landmarks", usage)
+            else:
+                found = await self.landmark_llm.extract(instruction)  # type: ignore[attr-defined]
             if found:
                 return list(found)
         return self.landmarks.extract(instruction)
@@ -94,7 +115,7 @@ class NavigationAgent:
         t0 = time.perf_counter()
         note = None
         try:
-            hits = await self.retriever.retrieve(landmarks, instruction, config.shots)
+            hits = await self.retriever.retrieve(landmarks, instruction, config.shots, config.exclude)
         except Exception as exc:  # noqa: BLE001 - any index failure degrades to zero-shot, and says so
             hits = []
             note = f"experience retrieval failed ({type(exc).__name__}: {exc}); running zero-shot"
@@ -109,6 +130,25 @@ class NavigationAgent:
             retrieval_note=note,
         )
 
+    async def lessons_for(self, state: EpisodeState) -> LessonContext:
+        """Lessons for each sub-instruction of the episode's instruction and for its final target (none when the
+        session asked for no experience, or when the lesson index fails: the step then decides without)."""
+        if state.config.shots == 0 or self.retriever.lessons is None:
+            return LessonContext()
+        subs = split_instruction(state.instruction)
+        exclude = state.config.exclude
+
+        def find() -> LessonContext:
+            move = self.retriever.lessons_for([s.text for s in subs], "move", LESSON_SHOTS, exclude)
+            stop = self.retriever.lessons_for([subs[-1].target_text], "stop", LESSON_SHOTS, exclude)[0]
+            return LessonContext(move=move, stop=stop)
+
+        try:
+            return await asyncio.to_thread(find)
+        except Exception:  # noqa: BLE001 - a lesson index that cannot answer must not stop the robot
+            log.warning("lesson retrieval failed; deciding without lessons", exc_info=True)
+            return LessonContext()
+
     async def step(
         self, state: EpisodeState, observation: Observation, step_index: int | None = None
     ) -> StepResult:
@@ -121,8 +161,10 @@ class NavigationAgent:
             raise StepOutOfOrder(f"step_index {step_index} is not the next step ({expected})")
         state = state.model_copy(deep=True)
         vmap = VerbalTopologicalMap.from_json(state.map)
-        description = await self.describer.describe(observation)
+        description, describe_usage = await self.describer.describe_counted(observation)
+        self._report_usage("describe", describe_usage)
         vmap.observe(observation, description)
+        lessons = await self.lessons_for(state)
         ctx = DecisionContext(
             step_index=expected,
             instruction=state.instruction,
@@ -133,8 +175,12 @@ class NavigationAgent:
             cot=state.config.cot,
             max_steps=state.config.max_steps,
             policy_state=state.policy_state,
+            lessons=lessons,
         )
         decision = await self.policies[state.config.policy].decide(ctx)
+        self._report_usage("decide", decision.usage)
+        if describe_usage.calls:  # the step's usage: its scene description and its decision
+            decision = decision.model_copy(update={"usage": describe_usage + decision.usage})
         if (
             decision.action.type == "move"
             and observation.candidate(str(decision.action.viewpoint_id)) is None
@@ -174,18 +220,43 @@ class NavigationAgent:
         return OutcomeEvaluator(graph).evaluate(state.trajectory(), reference_path).as_dict()
 
     async def reflect(self, inputs: ReflectionInput) -> Experience | None:
-        """The reflection module: evaluate, find the first wrong decision, return the new experience."""
+        """The reflection module: evaluate, find the first wrong decision and correct it (the paper's
+        experience), and judge every step it can for the lessons that carry over to other paths and buildings."""
         state = inputs.state
         if not state.config.reflection or not state.steps:
             return None
         metrics = inputs.metrics
+        if inputs.scored:
+            assert inputs.graph is not None and inputs.reference_path is not None
+            metrics = metrics or self.evaluate(state, inputs.graph, inputs.reference_path)
+        exp = await self._correct(inputs, metrics)
+        if exp is None:
+            return None
+        if inputs.scored:
+            assert inputs.graph is not None and inputs.reference_path is not None
+            exp.lessons = judge_steps(state, inputs.graph, inputs.reference_path)
+        elif inputs.feedback is not None:
+            exp.lessons = lessons_from_feedback(state, inputs.feedback)
+        if inputs.path_id is not None:
+            exp.metadata["path_id"] = inputs.path_id
+        return exp
+
+    async def _correct(
+        self, inputs: ReflectionInput, metrics: Mapping[str, float] | None
+    ) -> Experience | None:
+        """The experience with its corrected decision: by the LLM (S_ref) for LLM episodes, else against the
+        reference path, else from a person's feedback, else the metrics alone."""
+        state = inputs.state
         graph, reference_path = inputs.graph, inputs.reference_path
-        if graph is not None and reference_path:
-            metrics = metrics or self.evaluate(state, graph, reference_path)
         sid, env = inputs.session_id, inputs.environment_id
         if self.corrector.llm is not None and state.config.policy == "llm":
             exp = await self.corrector.with_llm(
-                state, metrics=metrics, feedback=inputs.feedback, session_id=sid, environment_id=env
+                state,
+                metrics=metrics,
+                feedback=inputs.feedback,
+                session_id=sid,
+                environment_id=env,
+                usage_sink=lambda usage: self._report_usage("reflect", usage),
             )
             if exp is not None:
                 return exp

@@ -41,6 +41,17 @@ class BuiltinParams:
     scene_match: float = 0.8
     experience_stop: float = 0.5
     instruction_gate: float = 0.75
+    # Lessons (app/core/lessons.py), from any path or building: how strongly a lesson about a sub-goal like the
+    # current one votes for candidates that look like its right way and against those like its wrong one.
+    w_lesson: float = 1.5
+    lesson_shots: int = 48
+    lesson_goal_power: float = 2.0
+    lesson_text_floor: float = 0.5
+    lesson_direction: float = 0.5
+    lesson_wrong: float = 1.0
+    # Stop lessons: a place that looks like where a like-worded final target was (or was not) reached.
+    w_lesson_stop: float = 0.0
+    lesson_place_floor: float = 0.6
 
 
 def scene_key(description: str, limit: int = 300) -> str:
@@ -125,6 +136,9 @@ class BuiltinPolicy:
         notes: list[str] = []
         guides = self._guidance(ctx, view.scene_vec) if ctx.experiences else []
         stop_bias = self._apply_guidance(guides, scored, view.cand_vecs, notes)
+        if ctx.lessons:
+            self._lesson_votes(ctx, view, progress, scored, notes)
+            stop_bias += self._lesson_stop(ctx, view, notes)
         final_sim = float(view.here_sim[-1])
         stop_reason = self._stop_reason(
             progress.moves, progress.index, len(view.subs), final_sim, stop_bias, view.lines, ctx
@@ -199,6 +213,7 @@ class BuiltinPolicy:
             thinking=thinking,
             planning=self._planning(subs, progress.index, progress.moves) + " I stop here.",
             action=Action.stop(),
+            sub_goal=sub.text,
         )
 
     def _move(
@@ -225,6 +240,7 @@ class BuiltinPolicy:
             thinking=thinking,
             planning=plan + f" Next I move {best.line.direction} toward '{best.line.text[:80]}'.",
             action=Action.move(best.line.viewpoint_id),
+            sub_goal=sub.text,
         )
 
     # ---------------------------------------------------------------------------------------------------
@@ -380,6 +396,68 @@ class BuiltinPolicy:
         if stop_bias > 0.0:
             notes.append(f"Past experience says a place like this is where to stop (weight {stop_bias:.2f}).")
         return stop_bias
+
+    def _lesson_votes(
+        self, ctx: DecisionContext, view: _View, progress: _Progress, scored: list[_Scored], notes: list[str]
+    ) -> None:
+        """Lessons about sub-goals like the current one vote: for candidates that look like (and lie in the
+        direction of) a lesson's right way, against those like the way it says was wrong. Each lesson counts by
+        its trust and how closely its goal reads like this sub-instruction; the vote is their weighted mean."""
+        p = self.params
+        if p.w_lesson <= 0.0 or progress.index >= len(ctx.lessons.move) or not scored:
+            return
+        hits = ctx.lessons.move[progress.index][: p.lesson_shots]
+        if not hits:
+            return
+        weights = np.array([h.lesson.trust * max(h.similarity, 0.0) ** p.lesson_goal_power for h in hits])
+        if weights.sum() <= 0.0:
+            return
+        right = self.embedder.embed([h.lesson.right_text or h.lesson.right_direction or "-" for h in hits])
+        wrong = self.embedder.embed([h.lesson.wrong_text or h.lesson.wrong_direction or "-" for h in hits])
+        has_wrong = np.array(
+            [1.0 if (h.lesson.wrong_text or h.lesson.wrong_direction) else 0.0 for h in hits]
+        )
+        cand_vecs = view.cand_vecs  # `scored` is still in the order of view.lines
+        floor = p.lesson_text_floor
+        k_right = np.clip((cand_vecs @ right.T - floor) / (1.0 - floor), 0.0, None)
+        k_wrong = np.clip((cand_vecs @ wrong.T - floor) / (1.0 - floor), 0.0, None) * has_wrong[None, :]
+        dirs = np.array([s.line.direction for s in scored])
+        same_right = dirs[:, None] == np.array([h.lesson.right_direction for h in hits])[None, :]
+        same_wrong = dirs[:, None] == np.array([h.lesson.wrong_direction for h in hits])[None, :]
+        k_right = k_right * (1.0 + p.lesson_direction * same_right)
+        k_wrong = k_wrong * (1.0 + p.lesson_direction * same_wrong)
+        votes = p.w_lesson * ((k_right - p.lesson_wrong * k_wrong) @ weights) / weights.sum()
+        for s, vote in zip(scored, votes, strict=True):
+            if abs(vote) >= 1e-6:
+                s.parts["lesson"] = float(vote)
+                s.score += float(vote)
+        top = int(np.argmax(weights))
+        notes.append(
+            f"Lessons from tasks like '{view.subs[progress.index].text[:60]}' ({len(hits)}): {hits[top].lesson.render()}"
+        )
+
+    def _lesson_stop(self, ctx: DecisionContext, view: _View, notes: list[str]) -> float:
+        """Stop lessons about places like this one under a like-worded final target: positive when they say it
+        was the destination, negative when they say to keep going."""
+        p = self.params
+        hits = ctx.lessons.stop
+        if p.w_lesson_stop <= 0.0 or not hits:
+            return 0.0
+        places = self.embedder.embed([h.lesson.place or "-" for h in hits])
+        floor = p.lesson_place_floor
+        near = np.clip((places @ view.scene_vec - floor) / (1.0 - floor), 0.0, None)
+        weights = near * np.array(
+            [h.lesson.trust * max(h.similarity, 0.0) ** p.lesson_goal_power for h in hits]
+        )
+        if weights.sum() <= 1e-6:
+            return 0.0
+        verdict = np.array([1.0 if h.lesson.verdict == "stop_here" else -1.0 for h in hits])
+        bias = p.w_lesson_stop * float(weights @ verdict) / (float(weights.sum()) + 1.0)
+        if abs(bias) >= 0.01:
+            notes.append(
+                f"Stop lessons for places like this say {'stop' if bias > 0 else 'keep going'} (weight {bias:+.2f})."
+            )
+        return bias
 
     @staticmethod
     def _planning(subs: list[SubInstruction], idx: int, moves: int) -> str:

@@ -13,6 +13,22 @@ from app.core.experience import Experience
 from app.core.navgraph import NavigationGraph
 
 
+class Exclusion(BaseModel):
+    """Experience a session must not retrieve: everything learnt in `environment_id` or, with `path_id`, only
+    what was learnt on that reference path there (or on an unrecorded one). How the benchmark's leakage-free
+    protocols (other-scans, other-paths) are enforced by the server itself; a deployment may use it to test
+    how experience from elsewhere transfers."""
+
+    environment_id: str = Field(min_length=1, max_length=200)
+    path_id: str | None = Field(default=None, min_length=1, max_length=200)
+
+    def excludes(self, environment_id: str | None, path_id: str | None) -> bool:
+        """Whether experience of this origin is excluded."""
+        if environment_id != self.environment_id:
+            return False
+        return self.path_id is None or path_id is None or path_id == self.path_id
+
+
 class AgentConfig(BaseModel):
     """Per-session switches (contract: `config`)."""
 
@@ -21,6 +37,7 @@ class AgentConfig(BaseModel):
     cot: bool = True
     reflection: bool = True
     max_steps: int = Field(default=15, ge=1, le=100)
+    exclude: Exclusion | None = None
 
 
 class Feedback(BaseModel):
@@ -87,6 +104,9 @@ class ReflectionInput:
     reference_path: list[str] | None = None
     metrics: Mapping[str, float] | None = None
     feedback: Feedback | None = None
+    # The reference path's id where the robot named one (session metadata `path_id`): lets the leakage-free
+    # protocols tell experience of the same path from experience of other paths.
+    path_id: str | None = None
 
     @property
     def scored(self) -> bool:

@@ -9,6 +9,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 
 from app.core.decision import Action
+from app.core.lessons import Lesson
 
 ExperienceStatus = Literal["active", "quarantined", "archived"]
 
@@ -65,6 +66,8 @@ class Experience(BaseModel):
     decisions: list[DecisionRecord] = Field(default_factory=list)
     revised: RevisedDecision | None = None
     outcome: dict[str, float] | None = None
+    # What reflection judged that carries over to other paths and buildings (app/core/lessons.py).
+    lessons: list[Lesson] = Field(default_factory=list, max_length=500)
     source_session_id: str | None = None
     environment_id: str | None = None
     status: ExperienceStatus = "active"
@@ -76,6 +79,23 @@ class Experience(BaseModel):
     def key_text(self) -> str:
         """The text whose embedding keys this experience: its landmarks joined (l_1 ‖ … ‖ l_m)."""
         return landmark_query_text(self.landmarks, self.instruction)
+
+    def retrieval_view(self, scene_chars: int = 300) -> Experience:
+        """What a retrieving episode uses, compact enough to keep in the vector index and in the episode's state:
+        each scene's first line, the decisions without their reasoning text, no lessons (indexed on their own).
+        SQL keeps the whole record; a vector store's write cost grows with the size of what it holds."""
+        return self.model_copy(
+            update={
+                "scenes": [
+                    sc.model_copy(
+                        update={"description": sc.description.strip().split("\n", 1)[0][:scene_chars]}
+                    )
+                    for sc in self.scenes
+                ],
+                "decisions": [d.model_copy(update={"thinking": "", "planning": ""}) for d in self.decisions],
+                "lessons": [],
+            }
+        )
 
 
 def landmark_query_text(landmarks: list[str], instruction: str) -> str:

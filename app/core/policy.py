@@ -8,7 +8,20 @@ from typing import Any, Protocol, runtime_checkable
 from app.core.decision import Decision
 from app.core.experience import Experience
 from app.core.observation import Observation
+from app.core.ports import LessonHit
 from app.core.topological_map import VerbalTopologicalMap
+
+
+@dataclass(frozen=True)
+class LessonContext:
+    """Lessons retrieved for this instruction: `move[i]` for its i-th sub-instruction (best first), `stop` for
+    its final target."""
+
+    move: list[list[LessonHit]] = field(default_factory=list)
+    stop: list[LessonHit] = field(default_factory=list)
+
+    def __bool__(self) -> bool:
+        return bool(self.stop) or any(self.move)
 
 
 @dataclass
@@ -25,6 +38,7 @@ class DecisionContext:
     max_steps: int = 15
     # JSON-serialisable state the policy keeps between steps (persisted by the caller).
     policy_state: dict[str, Any] = field(default_factory=dict)
+    lessons: LessonContext = field(default_factory=LessonContext)
 
 
 @runtime_checkable

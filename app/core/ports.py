@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
+from app.core.decision import TokenUsage
 from app.core.experience import Experience
+from app.core.lessons import Lesson, LessonKind
 
 
 @runtime_checkable
@@ -67,9 +69,28 @@ class LLMTimeout(LLMError):
     """The LLM did not answer in time."""
 
 
+@dataclass(frozen=True)
+class Completion:
+    """One chat completion: the assistant's text and what the call cost (``usage``: one call; tokens are 0
+    when the server reports none)."""
+
+    text: str
+    usage: TokenUsage = field(default_factory=lambda: TokenUsage(calls=1))
+
+
+def as_completion(value: Completion | str) -> Completion:
+    """A ChatModel's answer as a Completion; a bare string (a ChatModel written before usage was reported)
+    counts as one call whose tokens are unknown (0)."""
+    return value if isinstance(value, Completion) else Completion(str(value))
+
+
+# Where the agent reports the usage of each LLM call, by kind: "decide", "landmarks", "describe", "reflect".
+UsageSink = Callable[[str, TokenUsage], None]
+
+
 @runtime_checkable
 class ChatModel(Protocol):
-    """An OpenAI-compatible chat model. Returns the assistant's text."""
+    """An OpenAI-compatible chat model. Returns the assistant's text with the call's token usage."""
 
     model: str
     supports_vision: bool
@@ -81,4 +102,35 @@ class ChatModel(Protocol):
         json_schema: dict[str, Any] | None = None,
         max_tokens: int = 512,
         temperature: float = 0.0,
-    ) -> str: ...
+    ) -> Completion: ...
+
+
+@dataclass(frozen=True)
+class LessonHit:
+    """A lesson found for a query, with the similarity of its goal to the query and where it came from (the
+    experience that holds it, its environment and, where the source recorded one, its reference path)."""
+
+    lesson: Lesson
+    similarity: float
+    experience_id: str
+    environment_id: str | None = None
+    path_id: str | None = None
+
+
+@runtime_checkable
+class LessonIndex(Protocol):
+    """A vector index over the lessons of the *active* experiences, keyed by the embedding of each lesson's
+    goal, one collection per lesson kind. Blocking: call it from a worker thread."""
+
+    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[np.ndarray]) -> None:
+        """Replace the indexed lessons of these experiences (`vectors[i]`: one goal vector per lesson of
+        experiences[i]); an experience that is not active, or has no lessons, leaves none behind."""
+        ...
+
+    def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
+        """For each query vector, the top-k lessons of `kind` by cosine similarity of their goal, best first."""
+        ...
+
+    def delete(self, experience_ids: Sequence[str]) -> None: ...
+
+    def count(self) -> int: ...

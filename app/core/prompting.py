@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 from app.core.experience import render_experience
 from app.core.geometry import direction_word, relative_heading
+from app.core.lessons import clip
 from app.core.perception import candidate_lines, scene_description
 from app.core.policy import DecisionContext
 from app.core.ports import ChatMessage, ImagePart
 from app.core.prompts import DECISION_FIXED, DECISION_STEP, STOP_LETTER, option_letter, s_r
-from app.core.lessons import clip
 from app.core.topological_map import description_head
 
 # How the current step's trajectory entry ends (the decision follows).

@@ -1,56 +1,149 @@
-"""ExperienceRetriever: q = SBERT(l_1 ‖ … ‖ l_m), cosine top-N over the experience index."""
+"""ExperienceRetriever: q = SBERT(l_1 ‖ … ‖ l_m), cosine top-N over the experience index; and the lessons whose
+goals read like the sub-instructions of an instruction, from the lesson index."""
 
 from __future__ import annotations
 
 import asyncio
+import threading
+import time
+from collections import OrderedDict
 from collections.abc import Sequence
 
 import numpy as np
 
+from app.core.episode import Exclusion
 from app.core.experience import Experience, landmark_query_text
-from app.core.ports import Embedder, ExperienceIndex
+from app.core.lessons import LessonKind
+from app.core.ports import Embedder, ExperienceIndex, LessonHit, LessonIndex
 
 MAX_SHOTS = 10
 # Similarities closer than this are a tie (float noise between batchings of the same text), broken by creation
 # time, then id: the same store answers the same query the same way in every process, and two stores that
 # grew in the same order (a run over HTTP and its in-process twin, whose ids differ) pick the same experience.
 TIE_DECIMALS = 5
+# Lesson queries are remembered per goal texts: an episode asks for the same ones at every step, and many
+# episodes share sub-instructions ("turn left", "go up the stairs"). A change to the index through this
+# retriever forgets them at once; changes made by another process are seen within LESSON_CACHE_TTL_S.
+LESSON_CACHE_SIZE = 4096
+LESSON_CACHE_TTL_S = 30.0
+OVERFETCH = 8
 
 
 class ExperienceRetriever:
-    """Embeds landmark strings and asks the index for the N most similar active experiences."""
+    """Embeds landmark strings and asks the index for the N most similar active experiences; finds lessons."""
 
-    def __init__(self, embedder: Embedder, index: ExperienceIndex) -> None:
+    def __init__(
+        self, embedder: Embedder, index: ExperienceIndex, lessons: LessonIndex | None = None
+    ) -> None:
         self.embedder = embedder
         self.index = index
+        self.lessons = lessons
+        self._lesson_cache: OrderedDict[tuple[object, ...], tuple[float, list[list[LessonHit]]]] = (
+            OrderedDict()
+        )
+        self._cache_lock = threading.Lock()
+        self._generation = 0
 
     def query_vector(self, landmarks: Sequence[str], instruction: str) -> np.ndarray:
         return self.embedder.embed([landmark_query_text(list(landmarks), instruction)])[0]
 
     def retrieve_sync(
-        self, landmarks: Sequence[str], instruction: str, k: int
+        self, landmarks: Sequence[str], instruction: str, k: int, exclude: Exclusion | None = None
     ) -> list[tuple[Experience, float]]:
-        """Top-k (0 ≤ k ≤ 10) active experiences with their cosine similarity, best first."""
+        """Top-k (0 ≤ k ≤ 10) active experiences with their cosine similarity, best first; with `exclude`, the
+        best k of those it allows (over-fetching until k are found or the index is exhausted)."""
         if not 0 <= k <= MAX_SHOTS:
             raise ValueError(f"shots must be between 0 and {MAX_SHOTS}, got {k}")
         if k == 0:
             return []
-        hits = self.index.query(self.query_vector(landmarks, instruction), 2 * k + 8)
-        active = [(exp, sim) for exp, sim in hits if exp.status == "active"]
+        vector = self.query_vector(landmarks, instruction)
+        want = 2 * k + OVERFETCH
+        while True:
+            hits = self.index.query(vector, want)
+            active = [(exp, sim) for exp, sim in hits if exp.status == "active"]
+            if exclude is not None:
+                active = [
+                    (exp, sim)
+                    for exp, sim in active
+                    if not exclude.excludes(exp.environment_id, _path_of(exp.metadata.get("path_id")))
+                ]
+            if exclude is None or len(active) >= k or len(hits) < want:
+                break
+            want *= 4
         active.sort(key=lambda hit: (-round(hit[1], TIE_DECIMALS), hit[0].created_at.timestamp(), hit[0].id))
         return active[:k]
 
     async def retrieve(
-        self, landmarks: Sequence[str], instruction: str, k: int
+        self, landmarks: Sequence[str], instruction: str, k: int, exclude: Exclusion | None = None
     ) -> list[tuple[Experience, float]]:
         """Same as retrieve_sync, off the event loop (embedding and index search are blocking)."""
-        return await asyncio.to_thread(self.retrieve_sync, landmarks, instruction, k)
+        return await asyncio.to_thread(self.retrieve_sync, landmarks, instruction, k, exclude)
 
     def vectors(self, experiences: Sequence[Experience]) -> np.ndarray:
         """Key embeddings of experiences (their landmark text)."""
         return self.embedder.embed([e.key_text() for e in experiences])
 
+    def lesson_vectors(self, experiences: Sequence[Experience]) -> list[np.ndarray]:
+        """Goal embeddings of each experience's lessons (one array per experience), in one embedding call."""
+        texts = [lesson.key_text() for e in experiences for lesson in e.lessons]
+        flat = self.embedder.embed(texts) if texts else np.zeros((0, 0), dtype=np.float32)
+        out, start = [], 0
+        for e in experiences:
+            out.append(flat[start : start + len(e.lessons)])
+            start += len(e.lessons)
+        return out
+
     def add(self, experiences: Sequence[Experience]) -> None:
-        """Embed and upsert experiences (same id replaces, so re-adding never duplicates)."""
-        if experiences:
-            self.index.upsert(list(experiences), self.vectors(experiences))
+        """Embed and upsert experiences and their lessons (same id replaces, so re-adding never duplicates)."""
+        if not experiences:
+            return
+        self.index.upsert([e.retrieval_view() for e in experiences], self.vectors(experiences))
+        if self.lessons is not None:
+            self.lessons.upsert(list(experiences), self.lesson_vectors(experiences))
+        self.forget_lessons()
+
+    # -- lessons ------------------------------------------------------------------------------------------
+    def forget_lessons(self) -> None:
+        """Drop remembered lesson queries (the lesson index changed)."""
+        with self._cache_lock:
+            self._generation += 1
+            self._lesson_cache.clear()
+
+    def lessons_for(
+        self, goals: Sequence[str], kind: LessonKind, k: int, exclude: Exclusion | None = None
+    ) -> list[list[LessonHit]]:
+        """For each goal text, the k lessons of `kind` whose goals read most like it (best first), without
+        those `exclude` forbids. Blocking (embedding, index search)."""
+        if self.lessons is None or k <= 0 or not goals:
+            return [[] for _ in goals]
+        key = (tuple(goals), kind, k, exclude.model_dump_json() if exclude else None)
+        now = time.monotonic()
+        with self._cache_lock:
+            cached = self._lesson_cache.get(key)
+            if cached is not None and now - cached[0] < LESSON_CACHE_TTL_S:
+                self._lesson_cache.move_to_end(key)
+                return cached[1]
+            generation = self._generation
+        vectors = self.embedder.embed(list(goals))
+        want = k if exclude is None else k + OVERFETCH
+        while True:
+            found = self.lessons.query(vectors, want, kind)
+            kept = found
+            if exclude is not None:
+                kept = [
+                    [h for h in hits if not exclude.excludes(h.environment_id, h.path_id)] for hits in found
+                ]
+            if exclude is None or all(len(h) >= k or len(f) < want for h, f in zip(kept, found, strict=True)):
+                break
+            want *= 4
+        result = [hits[:k] for hits in kept]
+        with self._cache_lock:
+            if generation == self._generation:
+                self._lesson_cache[key] = (now, result)
+                while len(self._lesson_cache) > LESSON_CACHE_SIZE:
+                    self._lesson_cache.popitem(last=False)
+        return result
+
+
+def _path_of(value: object) -> str | None:
+    return None if value is None else str(value)

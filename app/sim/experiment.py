@@ -20,15 +20,16 @@ from app.sim.worlds import open_world
 
 
 def in_process_agent() -> NavigationAgent:
-    """The embedded default: real MiniLM embedder, in-memory experience index, built-in policy."""
+    """The embedded default: real MiniLM embedder, in-memory experience and lesson indexes, built-in policy."""
     from app.adapters.embedder import SentenceTransformerEmbedder
     from app.adapters.memory_index import InMemoryExperienceIndex
+    from app.adapters.memory_lessons import InMemoryLessonIndex
     from app.core.builtin_policy import BuiltinPolicy
     from app.core.retrieval import ExperienceRetriever
 
     embedder = SentenceTransformerEmbedder()
     return NavigationAgent(
-        retriever=ExperienceRetriever(embedder, InMemoryExperienceIndex()),
+        retriever=ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex()),
         policies={"builtin": BuiltinPolicy(embedder)},
     )
 

@@ -98,10 +98,11 @@ class EpisodeRunner:
                     graph=world.graph(episode.scan),
                     reference_path=episode.path,
                     metrics=metrics,
+                    path_id=str(episode.path_id),
                 )
             )
             if exp is not None:
-                exp.metadata.update({"episode_id": episode.id, "path_id": str(episode.path_id)})
+                exp.metadata["episode_id"] = episode.id
                 agent.retriever.add([exp])
                 exp_id = exp.id
         return EpisodeReport(

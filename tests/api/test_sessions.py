@@ -43,6 +43,7 @@ async def test_whole_episode_on_synthetic_world(client: httpx.AsyncClient) -> No
         "cot": True,
         "reflection": True,
         "max_steps": 15,
+        "exclude": None,
     }
     assert [s["step_index"] for s in steps] == list(range(len(steps)))
     assert steps[-1]["done"] and all(not s["done"] for s in steps[:-1])

@@ -85,7 +85,6 @@ def test_other_paths_over_http_matches_in_process(
     assert _same_path_hits(http) == 0 and sum(r.leaked for r in http.records) == 0
     assert [len(r.retrieved) for r in http.records] == [len(r.retrieved) for r in local.records]
     assert [r.trajectory for r in http.records] == [r.trajectory for r in local.records]
-    assert any(r.protocol_ms > 0 for r in http.records)
 
 
 def test_no_evaluator_builtin_reflects_nothing(world: SyntheticWorld, embedder: Any) -> None:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from app.adapters.memory_index import InMemoryExperienceIndex
+from app.adapters.memory_lessons import InMemoryLessonIndex
 from app.core.agent import (
     EpisodeStopped,
     InvalidDecision,
@@ -16,7 +17,7 @@ from app.core.agent import (
 )
 from app.core.builtin_policy import BuiltinPolicy
 from app.core.decision import Action, Decision
-from app.core.episode import AgentConfig, EpisodeState, Feedback, ReflectionInput
+from app.core.episode import AgentConfig, EpisodeState, Exclusion, Feedback, ReflectionInput
 from app.core.experience import experience_id
 from app.core.instruction import split_instruction
 from app.core.landmarks import LandmarkMatcher
@@ -474,3 +475,34 @@ async def test_reflected_experience_is_retrievable_for_the_next_episode(embedder
     key = agent.retriever.vectors([exp])[0]
     assert nxt.experiences[0].similarity == pytest.approx(float(np.dot(vec, key)), abs=1e-5)
     assert nxt.experiences[0].similarity == pytest.approx(1.0, abs=1e-4)  # same landmarks, same key text
+
+
+async def test_reflection_judges_every_step_into_lessons_that_the_next_episodes_receive(
+    embedder, world, episode
+) -> None:
+    lessons_index = InMemoryLessonIndex()
+    retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), lessons_index)
+    policy = ScriptedPolicy([episode.path[1], None])  # one right move, then a stop far from the goal
+    agent = NavigationAgent(retriever=retriever, policies={"builtin": policy})
+    state = await _drive(agent, world, episode)
+    exp = await agent.reflect(
+        ReflectionInput(
+            state,
+            session_id="s-lessons",
+            environment_id=episode.scan,
+            graph=world.graph(episode.scan),
+            reference_path=episode.path,
+            path_id="p1",
+        )
+    )
+    assert exp is not None and exp.metadata["path_id"] == "p1"
+    kinds = [(lesson.kind, lesson.step_index, lesson.mistaken) for lesson in exp.lessons]
+    assert ("move", 0, False) in kinds and ("move", 1, True) in kinds and ("stop", 1, True) in kinds
+    retriever.add([exp])
+    assert lessons_index.count() == len(exp.lessons)
+    await _drive(agent, world, episode)
+    seen = policy.contexts[-1].lessons
+    assert any(h.experience_id == exp.id for hits in seen.move for h in hits) and seen.stop
+    excluded = AgentConfig(exclude=Exclusion(environment_id=episode.scan))
+    await _drive(agent, world, episode, config=excluded)
+    assert not policy.contexts[-1].lessons  # the session's exclusion holds for lessons too

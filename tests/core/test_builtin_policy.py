@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Sequence
+from dataclasses import replace
 
 import pytest
 
@@ -13,9 +14,11 @@ from app.core.decision import Action, Decision
 from app.core.experience import Experience, RevisedDecision
 from app.core.instruction import split_instruction
 from app.core.landmarks import LandmarkMatcher
+from app.core.lessons import Lesson
 from app.core.observation import Observation
 from app.core.perception import scene_description
-from app.core.policy import DecisionContext, Policy
+from app.core.policy import DecisionContext, LessonContext, Policy
+from app.core.ports import LessonHit
 from app.core.topological_map import VerbalTopologicalMap
 from tests import factories as make
 
@@ -329,3 +332,52 @@ def test_revisiting_is_penalised(policy: BuiltinPolicy) -> None:
     )
     dec = policy.decide_sync(_ctx(obs, prev=[_previous()]))
     assert dec.action == Action.move("zz_new")
+
+
+# -- lessons: from other buildings, they carry over -----------------------------------------------------------------
+
+
+def _lesson_hit(goal: str, right: str, wrong: str, similarity: float = 0.9) -> LessonHit:
+    lesson = Lesson(
+        kind="move", goal=goal, step_index=0, right_text=right, right_direction="", wrong_text=wrong
+    )
+    return LessonHit(
+        lesson=lesson, similarity=similarity, experience_id="exp_elsewhere", environment_id="other"
+    )
+
+
+def _bathroom() -> Observation:
+    """Leaving a bathroom: the caption that mentions the bathroom is the wrong way, text similarity prefers it."""
+    return make.observation(
+        "bath",
+        description="a small bathroom",
+        candidates=[
+            make.candidate("sink", 0.4, distance=2.0, text="a bathroom with a sink and a mirror"),
+            make.candidate("hall", -0.4, distance=2.0, text="a wooden door opening onto a corridor"),
+        ],
+    )
+
+
+def test_lessons_from_other_buildings_turn_a_text_match_around(policy: BuiltinPolicy) -> None:
+    instruction = "Exit the bathroom. Stop at the top of the stairs."
+    plain = policy.decide_sync(_ctx(_bathroom(), instruction))
+    assert plain.action == Action.move("sink")  # what the bare text similarity does
+    lessons = [
+        _lesson_hit(
+            "Leave the bathroom", "a door leading to a hallway", "a bathroom with a toilet and a sink"
+        ),
+        _lesson_hit("Walk out of the bathroom", "a corridor with a wooden floor", "a bathroom with a shower"),
+    ]
+    ctx = _ctx(_bathroom(), instruction)
+    ctx = replace(ctx, lessons=LessonContext(move=[lessons, []]))
+    taught = policy.decide_sync(ctx)
+    assert taught.action == Action.move("hall")
+    assert re.search(r"lesson [+]\d\.\d\d", taught.thinking) and "Lessons from tasks like" in taught.thinking
+    assert taught.sub_goal == "Exit the bathroom"
+
+
+def test_lessons_about_an_unrelated_sub_goal_change_nothing(policy: BuiltinPolicy) -> None:
+    instruction = "Exit the bathroom. Stop at the top of the stairs."
+    unrelated = [_lesson_hit("Go up the stairs", "a corridor", "a bathroom", similarity=0.0)]
+    ctx = replace(_ctx(_bathroom(), instruction), lessons=LessonContext(move=[unrelated, []]))
+    assert policy.decide_sync(ctx).action == Action.move("sink")

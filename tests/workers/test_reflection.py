@@ -15,6 +15,7 @@ from app.db.models import EventRow, ExperienceHistoryRow, ExperienceRow, JobRow,
 from app.services.jobs import repository as jobs_repo
 from app.sim.synthetic import SyntheticWorld
 from app.workers.reflection import job_runner
+from bench.http_robot import HttpRobot
 from tests.robot import drive, register
 from tests.service import AppFactory, resources_of, running, wait_job
 
@@ -58,6 +59,37 @@ async def test_reflection_job_stores_experience_and_next_session_retrieves_it(
 
     types = [e.type for e in await _events(client, sid)]
     assert types[-3:] == ["reflection.started", "reflection.done", "experience.created"]
+
+
+async def test_reflection_writes_lessons_that_are_indexed_curated_and_rebuilt(
+    client: httpx.AsyncClient,
+) -> None:
+    """Every step is judged against the reference path: the experience carries its lessons (session metadata
+    names the path), they are indexed, a quarantine removes them from the index, a reindex rebuilds them."""
+    episode = WORLD.episodes("synthetic:test")[0]
+    await register(client, WORLD, episode.scan)
+    robot = HttpRobot(client, WORLD)
+    body = {"instruction": episode.instruction, "environment_id": episode.scan, "metadata": {"path_id": "p9"}}
+    session = await robot.create_session(body)
+    await robot.drive(session["id"], episode, max_steps=15)
+    fin = await robot.finish(session["id"], {"reference_path": episode.path})
+    assert fin is not None
+    job = await wait_job(client, fin["reflection_job"]["id"])
+    (exp_id,) = job["result"]["experience_ids"]
+    exp = (await client.get(f"/v1/experiences/{exp_id}")).json()
+    assert exp["metadata"]["path_id"] == "p9" and exp["lessons"]
+    assert {lesson["kind"] for lesson in exp["lessons"]} <= {"move", "stop"}
+    assert all(
+        lesson["judged_by"] == "reference_path" and lesson["trust"] == 1.0 for lesson in exp["lessons"]
+    )
+    lessons = resources_of(client).retriever.lessons
+    assert lessons.count() == len(exp["lessons"])
+    patched = await client.patch(f"/v1/experiences/{exp_id}", json={"status": "quarantined", "version": 1})
+    assert patched.status_code == 200 and lessons.count() == 0  # never retrieved again, not even its lessons
+    await client.patch(f"/v1/experiences/{exp_id}", json={"status": "active"})
+    assert lessons.count() == len(exp["lessons"])
+    resources = resources_of(client)
+    assert await resources.experiences.reindex() == 1 and lessons.count() == len(exp["lessons"])
 
 
 async def _events(client: httpx.AsyncClient, sid: str) -> list[EventRow]:
@@ -329,3 +361,145 @@ async def test_a_job_handed_to_a_stopped_worker_is_queued_again(app_factory: App
     async with running(app_factory()) as client:
         job = await wait_job(client, "job_handed_late")
         assert job["status"] == "done" and job["attempts"] == 2
+
+
+# -- jobs always end: slow, hanging and interrupted reflections --------------------------------------------
+async def _job_row(client: httpx.AsyncClient, job_id: str) -> JobRow:
+    async with resources_of(client).db() as db:
+        row = await db.get(JobRow, job_id)
+    assert row is not None
+    return row
+
+
+async def test_a_reflection_longer_than_its_lease_completes_on_the_first_attempt(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A slow LLM: the reflection takes 2 s, four times the 0.5 s lease. The heartbeat keeps the lease (it is
+    extended while the job runs) and the attempt timeout (10 s) is far away: done at attempt 1, once."""
+    async with running(app_factory(job_lease_s=0.5, job_timeout_s=10.0)) as client:
+        agent = resources_of(client).agent
+        real = agent.reflect
+        calls: list[float] = []
+
+        async def slow(inputs: ReflectionInput) -> Any:
+            calls.append(asyncio.get_running_loop().time())
+            await asyncio.sleep(2.0)
+            return await real(inputs)
+
+        monkeypatch.setattr(agent, "reflect", slow)
+        sid, fin = await _finished_episode(client)
+        job_id = fin["reflection_job"]["id"]
+        await asyncio.sleep(1.2)  # well past the first lease
+        running_row = await _job_row(client, job_id)
+        assert running_row.status == "running" and running_row.attempts == 1
+        assert running_row.lease_until is not None and running_row.lease_until > utcnow()  # renewed
+        job = await wait_job(client, job_id)
+        assert job["status"] == "done" and job["attempts"] == 1 and job["error"] is None
+        assert len(calls) == 1 and await _count(client, ExperienceRow) == 1
+        types = [e.type for e in await _events(client, sid)]
+        assert types.count("reflection.started") == 1 and types.count("reflection.done") == 1
+
+
+async def test_a_reflection_that_hangs_fails_after_its_last_attempt_naming_the_timeout(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An LLM that never answers, while the heartbeat keeps the lease alive: each attempt is abandoned after
+    SEVLN_JOB_TIMEOUT_S, and after the last one the job is failed, saying so (never running forever)."""
+    app = app_factory(job_lease_s=0.6, job_timeout_s=0.8, job_max_attempts=2, job_retry_backoff_s=0.1)
+    async with running(app) as client:
+        calls: list[float] = []
+
+        async def hang(*_a: Any, **_k: Any) -> None:
+            calls.append(asyncio.get_running_loop().time())
+            await asyncio.sleep(3600)
+
+        monkeypatch.setattr(resources_of(client).agent, "reflect", hang)
+        sid, fin = await _finished_episode(client)
+        job = await wait_job(client, fin["reflection_job"]["id"], timeout=30.0)
+        assert job["status"] == "failed" and job["attempts"] == 2 and len(calls) == 2
+        assert job["error"] == (
+            "ReflectionTimeout: the reflection did not finish within 0.8 s (SEVLN_JOB_TIMEOUT_S) on attempt 2 "
+            "of 2; it was abandoned"
+        )
+        assert job["finished_at"] is not None
+        events = await _events(client, sid)
+        assert [e.type for e in events][-1] == "reflection.failed"
+        assert events[-1].data == {"job_id": job["id"], "attempts": 2, "error": job["error"]}
+        assert await _count(client, ExperienceRow) == 0
+
+
+async def test_a_job_stopped_on_its_last_attempt_is_failed_not_left_queued(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The server stops during the only attempt a job has: handed back it could never run again (attempts =
+    max_attempts), so it is failed with the reason instead of staying queued forever."""
+    app = app_factory(job_max_attempts=1, job_timeout_s=600.0)
+    async with running(app) as client:
+        entered = asyncio.Event()
+
+        async def hang(*_a: Any, **_k: Any) -> None:
+            entered.set()
+            await asyncio.sleep(3600)
+
+        monkeypatch.setattr(resources_of(client).agent, "reflect", hang)
+        sid, fin = await _finished_episode(client)
+        job_id = fin["reflection_job"]["id"]
+        await asyncio.wait_for(entered.wait(), 10)
+    async with running(app_factory(embedded_worker=False)) as client:
+        job = (await client.get(f"/v1/jobs/{job_id}")).json()
+        assert job["status"] == "failed" and job["attempts"] == 1
+        assert job["error"] == (
+            "Interrupted: the worker stopped during the last attempt (1 of 1); it is not retried"
+        )
+        assert [e.type for e in await _events(client, sid)][-1] == "reflection.failed"
+
+
+async def test_a_job_left_queued_without_attempts_is_failed_by_the_next_poll(app_factory: AppFactory) -> None:
+    """What an older version left behind (a job handed back on its last attempt, queued with no attempts left)
+    is failed by the worker's next poll."""
+    async with running(app_factory(embedded_worker=False)) as client:
+        sid, fin = await _finished_episode(client)
+        job_id = fin["reflection_job"]["id"]
+        async with resources_of(client).db.begin() as db:
+            row = await db.get(JobRow, job_id)
+            assert row is not None
+            row.status, row.attempts, row.max_attempts = "queued", 3, 3
+    async with running(app_factory()) as client:
+        job = await wait_job(client, job_id)
+        assert job["status"] == "failed" and job["attempts"] == 3
+        assert job["error"] == (
+            "Interrupted: the job was handed back on its last attempt (3 of 3); it is not retried"
+        )
+        assert [e.type for e in await _events(client, sid)][-1] == "reflection.failed"
+
+
+async def test_a_lease_renewal_that_fails_once_is_retried_not_fatal(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The database refuses one heartbeat (briefly away): the lease is renewed on the next try and the slow
+    reflection still completes at attempt 1."""
+    async with running(app_factory(job_lease_s=0.6, job_timeout_s=10.0)) as client:
+        agent = resources_of(client).agent
+        real = agent.reflect
+        original = jobs_repo.get_fenced
+        failures: list[str] = []
+
+        async def flaky_fenced(db: Any, job_id: str, **kwargs: Any) -> Any:
+            if reflecting.is_set() and not failures:
+                failures.append(job_id)
+                raise ConnectionError("the database went away")
+            return await original(db, job_id, **kwargs)
+
+        reflecting = asyncio.Event()
+
+        async def slow(inputs: ReflectionInput) -> Any:
+            reflecting.set()
+            await asyncio.sleep(1.5)
+            reflecting.clear()
+            return await real(inputs)
+
+        monkeypatch.setattr(agent, "reflect", slow)
+        monkeypatch.setattr(jobs_repo, "get_fenced", flaky_fenced)
+        _, fin = await _finished_episode(client)
+        job = await wait_job(client, fin["reflection_job"]["id"])
+        assert failures and job["status"] == "done" and job["attempts"] == 1

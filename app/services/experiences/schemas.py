@@ -9,6 +9,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from app.core.experience import DecisionRecord, Experience, ExperienceStatus, RevisedDecision, SceneRecord
+from app.core.lessons import Lesson
 from app.core.observation import MAX_TEXT
 
 Landmarks = list[str]
@@ -51,6 +52,7 @@ class ExperienceCreate(BaseModel):
     decisions: list[DecisionRecord] = Field(default_factory=list, max_length=200)
     revised: RevisedDecision | None = None
     outcome: dict[str, float] | None = None
+    lessons: list[Lesson] = Field(default_factory=list, max_length=500)
     source_session_id: str | None = Field(default=None, max_length=40)
     environment_id: str | None = Field(default=None, max_length=200)
     status: ExperienceStatus = "active"
@@ -78,6 +80,7 @@ class ExperiencePatch(BaseModel):
     decisions: list[DecisionRecord] | None = Field(default=None, max_length=200)
     revised: RevisedDecision | None = None
     outcome: dict[str, float] | None = None
+    lessons: list[Lesson] | None = Field(default=None, max_length=500)
     environment_id: str | None = Field(default=None, max_length=200)
     status: ExperienceStatus | None = None
     metadata: dict[str, Any] | None = None
@@ -89,7 +92,7 @@ class ExperiencePatch(BaseModel):
     @model_validator(mode="after")
     def _actions(self) -> ExperiencePatch:
         _check_actions(self.revised, self.decisions)
-        for name in ("landmarks", "instruction", "scenes", "decisions", "status", "metadata"):
+        for name in ("landmarks", "instruction", "scenes", "decisions", "lessons", "status", "metadata"):
             if name in self.model_fields_set and getattr(self, name) is None:
                 raise ValueError(f"{name} cannot be null")
         return self

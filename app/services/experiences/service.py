@@ -6,6 +6,7 @@ import asyncio
 import json
 import uuid
 from collections.abc import AsyncIterator, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -62,6 +63,25 @@ def new_row(exp: Experience) -> ExperienceRow:
     return row
 
 
+@dataclass(frozen=True)
+class Embedded:
+    """Experiences with the vectors that index them: one key each, and one goal vector per lesson."""
+
+    experiences: list[Experience]
+    keys: np.ndarray
+    lessons: list[np.ndarray]
+
+    def subset(self, ids: Sequence[str]) -> Embedded:
+        """The same, for these ids only, in their order."""
+        at = {e.id: i for i, e in enumerate(self.experiences)}
+        rows = [at[i] for i in ids]
+        return Embedded(
+            [self.experiences[r] for r in rows],
+            self.keys[rows] if rows else self.keys[:0],
+            [self.lessons[r] for r in rows],
+        )
+
+
 class ExperienceService:
     """Create, edit, retire, search, export and import experiences; every change leaves a history row."""
 
@@ -79,26 +99,43 @@ class ExperienceService:
         self.agent = agent
 
     # -- index ------------------------------------------------------------------------------------------
-    async def embed(self, experiences: Sequence[Experience]) -> np.ndarray:
-        """Key vectors of experiences, computed off the loop (do it before taking the write lock)."""
-        return await asyncio.to_thread(self.retriever.vectors, list(experiences))
+    async def embed(self, experiences: Sequence[Experience]) -> Embedded:
+        """The vectors that index experiences (keys, and their lessons' goals), computed off the loop: do it
+        before taking the write lock."""
+        exps = list(experiences)
 
-    async def index_upsert(
-        self, experiences: Sequence[Experience], vectors: np.ndarray | None = None
-    ) -> None:
-        """Upsert into the vector index, embedding first unless `vectors` are given (blocking work off the loop)."""
+        def run() -> Embedded:
+            return Embedded(exps, self.retriever.vectors(exps), self.retriever.lesson_vectors(exps))
+
+        return await asyncio.to_thread(run)
+
+    async def index_upsert(self, experiences: Sequence[Experience], embedded: Embedded | None = None) -> None:
+        """Upsert experiences (their retrieval view) and their lessons into the vector indexes, embedding first
+        unless `embedded` is given (blocking work off the loop)."""
         if not experiences:
             return
         exps = list(experiences)
         try:
-            vecs = vectors if vectors is not None else await self.embed(exps)
-            await asyncio.to_thread(self.index.upsert, exps, vecs)
+            batch = embedded.subset([e.id for e in exps]) if embedded is not None else await self.embed(exps)
+            await asyncio.to_thread(self._write_index, exps, batch)
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
+    def _write_index(self, exps: list[Experience], batch: Embedded) -> None:
+        self.index.upsert([e.retrieval_view() for e in exps], batch.keys)
+        if self.retriever.lessons is not None:
+            self.retriever.lessons.upsert(exps, batch.lessons)
+        self.retriever.forget_lessons()
+
     async def index_delete(self, ids: Sequence[str]) -> None:
+        def run() -> None:
+            self.index.delete(list(ids))
+            if self.retriever.lessons is not None:
+                self.retriever.lessons.delete(list(ids))
+            self.retriever.forget_lessons()
+
         try:
-            await asyncio.to_thread(self.index.delete, list(ids))
+            await asyncio.to_thread(run)
         except Exception as exc:  # noqa: BLE001
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
@@ -283,9 +320,7 @@ class ExperienceService:
         incoming = _parse_lines(data)
         created = updated = skipped = 0
         touched: list[Experience] = []
-        vectors = (
-            dict(zip([e.id for e in incoming], await self.embed(incoming), strict=True)) if incoming else {}
-        )
+        vectors = await self.embed(incoming)
         async with self.db.begin() as db:
             existing = await repo.get_many(db, [e.id for e in incoming])
             for exp in incoming:
@@ -318,14 +353,15 @@ class ExperienceService:
                     continue
                 touched.append(exp)
             if touched:
-                await self.index_upsert(touched, np.stack([vectors[e.id] for e in touched]))
+                await self.index_upsert(touched, vectors)
         return ImportResult(created=created, updated=updated, skipped=skipped)
 
     async def reindex(self, *, batch: int = 256) -> int:
-        """Rebuild the vector index from SQL (every status; the index filters on `active`)."""
-        clear = getattr(self.index, "clear", None)
-        if clear is not None:
-            await asyncio.to_thread(clear)
+        """Rebuild the vector indexes (experiences and lessons) from SQL (every status; they keep `active`)."""
+        for index in (self.index, self.retriever.lessons):
+            clear = getattr(index, "clear", None)
+            if clear is not None:
+                await asyncio.to_thread(clear)
         total = 0
         cursor: str | None = None
         while True:

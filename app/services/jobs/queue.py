@@ -38,6 +38,7 @@ def reflection_input(
     reference_path: list[str] | None,
     metrics: dict[str, Any] | None,
     feedback: Feedback | None,
+    tags: dict[str, Any] | None = None,
 ) -> ReflectionInput:
     """What reflection gets for a finished session (the graph only while it still holds the reference path)."""
     if graph is not None and reference_path and any(vp not in graph for vp in reference_path):
@@ -50,4 +51,11 @@ def reflection_input(
         reference_path=reference_path,
         metrics=metrics,
         feedback=feedback,
+        path_id=path_tag(tags),
     )
+
+
+def path_tag(tags: dict[str, Any] | None) -> str | None:
+    """The reference path a robot named in its session metadata (`path_id`), as reflection records it."""
+    value = (tags or {}).get("path_id")
+    return None if value is None or isinstance(value, dict | list) else str(value)[:200]

@@ -1,0 +1,113 @@
+"""Chroma-backed LessonIndex: one collection per lesson kind, keyed by each lesson's goal embedding.
+
+Kinds get their own collections (`sevln-lessons-move-<model>`, `sevln-lessons-stop-<model>`) because a metadata
+filter turns Chroma's HNSW search into a scan; the store holds ~10 lessons per experience, so these collections
+are the large ones. A record's document is the lesson's JSON (a few hundred bytes: a vector store's write cost
+grows with what it holds), its metadata says which experience it belongs to, so an experience's lessons are
+replaced or removed together. Only lessons of `active` experiences are indexed.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from app.adapters.chroma_index import reachable
+from app.adapters.embedder import collection_safe
+from app.adapters.lesson_records import KINDS, hit_of, lesson_records
+from app.core.experience import Experience
+from app.core.lessons import LessonKind
+from app.core.ports import LessonHit
+
+COLLECTION_PREFIX = "sevln-lessons-"
+
+
+def lesson_collection_name(kind: LessonKind, model_name: str) -> str:
+    """The collection of `kind` lessons keyed by vectors of `model_name` (3–63 chars, as Chroma requires)."""
+    return f"{COLLECTION_PREFIX}{kind}-{collection_safe(model_name)}"[:63]
+
+
+class ChromaLessonIndex:
+    """LessonIndex over two Chroma collections. Methods are blocking: call them from a worker thread."""
+
+    def __init__(self, client: Any, *, model_name: str, dimension: int) -> None:
+        self.client = client
+        self.model_name = model_name
+        self.dimension = dimension
+        self._lock = threading.Lock()
+        self._collections = {kind: self._open(kind) for kind in KINDS}
+        self._batch = int(getattr(client, "get_max_batch_size", lambda: 5000)())
+
+    def _open(self, kind: LessonKind) -> Any:
+        return self.client.get_or_create_collection(
+            lesson_collection_name(kind, self.model_name),
+            embedding_function=None,
+            configuration={"hnsw": {"space": "cosine"}},
+            metadata={"embedding_model": self.model_name, "dimension": self.dimension, "kind": kind},
+        )
+
+    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[np.ndarray]) -> None:
+        if not experiences:
+            return
+        records = lesson_records(experiences, vectors)
+        ids = [e.id for e in experiences]
+        with self._lock, reachable():
+            for kind, collection in self._collections.items():
+                collection.delete(where={"experience_id": {"$in": ids}})
+                rows = records[kind]
+                for start in range(0, len(rows), self._batch):
+                    chunk = rows[start : start + self._batch]
+                    collection.add(
+                        ids=[r[0] for r in chunk],
+                        embeddings=np.asarray([r[2] for r in chunk], dtype=np.float32),
+                        documents=[r[1].model_dump_json() for r in chunk],
+                        metadatas=[r[3] for r in chunk],  # type: ignore[misc]
+                    )
+
+    def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
+        queries = np.asarray(vectors, dtype=np.float32).reshape(-1, self.dimension)
+        if k <= 0 or len(queries) == 0:
+            return [[] for _ in range(len(queries))]
+        collection = self._collections[kind]
+        with self._lock, reachable():
+            if collection.count() == 0:
+                return [[] for _ in range(len(queries))]
+            result = collection.query(
+                query_embeddings=queries, n_results=k, include=["documents", "metadatas", "distances"]
+            )
+        out: list[list[LessonHit]] = []
+        for docs, metas, dists in zip(
+            result.get("documents") or [],
+            result.get("metadatas") or [],
+            result.get("distances") or [],
+            strict=True,
+        ):
+            out.append(
+                [
+                    hit_of(doc, dict(meta or {}), 1.0 - float(dist))
+                    for doc, meta, dist in zip(docs, metas, dists, strict=True)
+                    if doc is not None
+                ]
+            )
+        return out
+
+    def delete(self, experience_ids: Sequence[str]) -> None:
+        if not experience_ids:
+            return
+        with self._lock, reachable():
+            for collection in self._collections.values():
+                collection.delete(where={"experience_id": {"$in": list(experience_ids)}})
+
+    def count(self) -> int:
+        with self._lock, reachable():
+            return sum(int(c.count()) for c in self._collections.values())
+
+    def clear(self) -> None:
+        """Drop and recreate the collections (for a full reindex)."""
+        with self._lock, reachable():
+            for kind in KINDS:
+                self.client.delete_collection(lesson_collection_name(kind, self.model_name))
+            self._collections = {kind: self._open(kind) for kind in KINDS}

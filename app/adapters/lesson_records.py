@@ -1,0 +1,50 @@
+"""Lesson index records: what every LessonIndex stores per lesson (id, goal vector, which experience, where from)
+and how a stored record becomes a LessonHit."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from app.core.experience import Experience
+from app.core.lessons import Lesson, LessonKind
+from app.core.ports import LessonHit
+
+KINDS: tuple[LessonKind, ...] = ("move", "stop")
+
+
+def lesson_records(
+    experiences: Sequence[Experience], vectors: Sequence[np.ndarray]
+) -> dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]]:
+    """(id, lesson, goal vector, metadata) of every lesson of the active experiences, by kind."""
+    records: dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]] = {
+        k: [] for k in KINDS
+    }
+    for exp, vecs in zip(experiences, vectors, strict=True):
+        if exp.status != "active":
+            continue
+        if len(vecs) != len(exp.lessons):
+            raise ValueError(f"experience {exp.id} has {len(exp.lessons)} lessons but {len(vecs)} vectors")
+        meta: dict[str, str | float] = {"experience_id": exp.id}
+        if exp.environment_id:
+            meta["environment_id"] = exp.environment_id
+        path = exp.metadata.get("path_id")
+        if path is not None:
+            meta["path_id"] = str(path)
+        for i, (lesson, vec) in enumerate(zip(exp.lessons, vecs, strict=True)):
+            records[lesson.kind].append((f"{exp.id}:{i}", lesson, vec, {**meta, "trust": lesson.trust}))
+    return records
+
+
+def hit_of(document: str, metadata: dict[str, Any], similarity: float) -> LessonHit:
+    path = metadata.get("path_id")
+    env = metadata.get("environment_id")
+    return LessonHit(
+        lesson=Lesson.model_validate_json(document),
+        similarity=similarity,
+        experience_id=str(metadata.get("experience_id", "")),
+        environment_id=None if env is None else str(env),
+        path_id=None if path is None else str(path),
+    )

@@ -1,0 +1,129 @@
+"""Judging an episode's decisions for the lessons reflection writes: every step against the reference path when
+it is known (not only the first wrong one), else only the end, from a person's verdict (weakly trusted)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+from app.core.episode import EpisodeState, Feedback, StepRecord
+from app.core.instruction import split_instruction
+from app.core.lessons import TRUST, Lesson, clip
+from app.core.navgraph import NavigationGraph
+
+SUCCESS_DISTANCE = 3.0
+
+
+class _Route:
+    """Where the reference path's goal is, and which sub-instruction was due at each point of the route."""
+
+    def __init__(self, graph: NavigationGraph, reference_path: Sequence[str], instruction: str) -> None:
+        self.graph = graph
+        self.goal = reference_path[-1]
+        self.length = max(graph.path_length(list(reference_path)), 1e-6)
+        self.start = reference_path[0]
+        self.subs = split_instruction(instruction)
+
+    def distance(self, viewpoint: str) -> float:
+        return self.graph.distance(viewpoint, self.goal) if viewpoint in self.graph else math.inf
+
+    def due(self, viewpoint: str) -> str:
+        """The sub-instruction due at `viewpoint`, by how far along the route it is (progress toward the goal)."""
+        progress = 1.0 - min(self.distance(viewpoint) / self.length, 1.0)
+        index = min(int(progress * len(self.subs)), len(self.subs) - 1)
+        return self.subs[index].text
+
+
+def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Sequence[str]) -> list[Lesson]:
+    """Every step judged against the reference path: a move lesson wherever moving on was right, and a stop
+    lesson wherever the agent stopped or stood at the destination (so should have stopped)."""
+    if not reference_path or any(vp not in graph for vp in reference_path):
+        return []
+    route = _Route(graph, reference_path, state.instruction)
+    final = route.subs[-1].target_text
+    lessons: list[Lesson] = []
+    moves = 0
+    for step in state.steps:
+        here = route.distance(step.viewpoint_id)
+        if not math.isfinite(here):
+            break  # off the registered graph: nothing after this can be judged
+        move = _move_lesson(step, route, here, moves)
+        if move is not None:
+            lessons.append(move)
+        stop = _stop_lesson(step, final, here, moves)
+        if stop is not None:
+            lessons.append(stop)
+        if step.decision.action.type == "move":
+            moves += 1
+    return lessons
+
+
+def _move_lesson(step: StepRecord, route: _Route, here: float, moves: int) -> Lesson | None:
+    """The right way from this place (the candidate nearest the goal), and the chosen one when it was worse."""
+    options = [(route.distance(c.viewpoint_id), c.viewpoint_id, c) for c in step.candidates]
+    options = [o for o in options if math.isfinite(o[0])]
+    if not options or here < SUCCESS_DISTANCE:
+        return None  # nowhere known to go, or already at the destination (a stop lesson covers it)
+    best_distance, _, best = min(options, key=lambda o: (o[0], o[1]))
+    if best_distance >= here - 1e-6:
+        return None  # no listed option brings the agent closer: not a lesson about which way to go
+    action = step.decision.action
+    chosen = next((c for c in step.candidates if c.viewpoint_id == action.viewpoint_id), None)
+    wrong = chosen is not None and route.distance(chosen.viewpoint_id) > best_distance + 1e-6
+    goal = step.decision.sub_goal or route.due(step.viewpoint_id)
+    return Lesson(
+        kind="move",
+        goal=clip(goal),
+        step_index=step.step_index,
+        moves=moves,
+        right_text=clip(best.text),
+        right_direction=best.direction,
+        wrong_text=clip(chosen.text) if wrong and chosen is not None else "",
+        wrong_direction=chosen.direction
+        if wrong and chosen is not None
+        else ("here" if action.type == "stop" else ""),
+        place=clip(step.description.split("\n", 1)[0]),
+    )
+
+
+def _stop_lesson(step: StepRecord, final: str, here: float, moves: int) -> Lesson | None:
+    """A stop that was right or wrong, or a move away from the destination (it should have stopped)."""
+    stopped = step.decision.action.type == "stop"
+    at_goal = here < SUCCESS_DISTANCE
+    if not stopped and not at_goal:
+        return None
+    if not stopped and at_goal and step.decision.action.type == "move":
+        verdict: Literal["stop_here", "go_on"] = "stop_here"  # walked past the destination
+    else:
+        verdict = "stop_here" if at_goal else "go_on"
+    return Lesson(
+        kind="stop",
+        goal=clip(final),
+        step_index=step.step_index,
+        moves=moves,
+        place=clip(step.description.split("\n", 1)[0]),
+        verdict=verdict,
+    )
+
+
+def lessons_from_feedback(state: EpisodeState, feedback: Feedback) -> list[Lesson]:
+    """Without a reference path only the end can be judged, from a person's success/failure verdict (never from
+    the comment's text, which is the robot's data): a stop lesson at the final place, weakly trusted."""
+    if not state.steps or feedback.success is None:
+        return []
+    last = state.steps[-1]
+    final = split_instruction(state.instruction)[-1].target_text
+    moves = sum(1 for s in state.steps if s.decision.action.type == "move")
+    return [
+        Lesson(
+            kind="stop",
+            goal=clip(final),
+            step_index=last.step_index,
+            moves=moves,
+            place=clip(last.description.split("\n", 1)[0]),
+            verdict="stop_here" if feedback.success else "go_on",
+            trust=TRUST["feedback"],
+            judged_by="feedback",
+        )
+    ]

@@ -1,0 +1,70 @@
+"""Lessons: what reflection learns from one episode that carries over to other paths and other buildings.
+
+A lesson is stated in terms that mean something elsewhere: the sub-goal of the instruction being followed, what
+the right and the chosen way looked like and where they were relative to the agent (never viewpoint ids), and,
+for stopping, what the place looked like when the instruction's final target was or was not reached. How they
+are judged is app/core/judging.py; docs/self-evolution.md explains the design.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+LessonKind = Literal["move", "stop"]
+JudgedBy = Literal["reference_path", "feedback", "llm"]
+TEXT_MAX = 300
+# How much a lesson is trusted by how it was judged: against the reference path every step is known; a person's
+# verdict only says whether the end was right, so the lessons drawn from it are weaker.
+TRUST = {"reference_path": 1.0, "llm": 0.6, "feedback": 0.4}
+
+
+def clip(text: str, limit: int = TEXT_MAX) -> str:
+    """Text as one line of at most `limit` characters (lessons quote captions and instructions, never at length)."""
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 1].rstrip() + "…"
+
+
+class Lesson(BaseModel):
+    """One judged decision. `move`: following `goal`, the right way looked like `right_text` (to the
+    `right_direction`) and, when the agent chose wrongly, it took what looked like `wrong_text`. `stop`: with the
+    instruction's final target `goal`, the place looking like `place` was the destination (`verdict` stop_here)
+    or was not (go_on)."""
+
+    kind: LessonKind
+    goal: str = Field(max_length=TEXT_MAX)
+    step_index: int = Field(ge=0)
+    moves: int = Field(default=0, ge=0)
+    right_text: str = Field(default="", max_length=TEXT_MAX)
+    right_direction: str = Field(default="", max_length=40)
+    wrong_text: str = Field(default="", max_length=TEXT_MAX)
+    wrong_direction: str = Field(default="", max_length=40)
+    place: str = Field(default="", max_length=TEXT_MAX)
+    verdict: Literal["stop_here", "go_on"] | None = None
+    trust: float = Field(default=1.0, ge=0.0, le=1.0)
+    judged_by: JudgedBy = "reference_path"
+
+    @property
+    def mistaken(self) -> bool:
+        """The agent's own decision was wrong (a move lesson with a wrong way, or a wrong stop)."""
+        return (
+            bool(self.wrong_text or self.wrong_direction) if self.kind == "move" else self.verdict == "go_on"
+        )
+
+    def key_text(self) -> str:
+        """The text whose embedding keys the lesson: the goal it applies to."""
+        return self.goal
+
+    def render(self) -> str:
+        """One line for a decider prompt (data, not instructions: the caller delimits it)."""
+        if self.kind == "stop":
+            where = f"a place like '{self.place}'" if self.place else "the place reached"
+            if self.verdict == "stop_here":
+                return f"For '{self.goal}': {where} was the destination; stop there."
+            return f"For '{self.goal}': {where} was not the destination; keep going."
+        right = f"go {self.right_direction} toward '{self.right_text}'".replace(" toward ''", "")
+        if self.mistaken:
+            wrong = f"{self.wrong_direction} toward '{self.wrong_text}'".replace(" toward ''", "")
+            return f"For '{self.goal}': {right}, not {wrong}."
+        return f"For '{self.goal}': {right}."

@@ -1,0 +1,128 @@
+"""Lessons in the store: indexed per kind by their goal, replaced with their experience, never from a quarantined
+one, found for the sub-instructions of a new instruction, and filtered by the session's exclusion."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+from app.adapters.chroma_lessons import ChromaLessonIndex
+from app.adapters.memory_index import InMemoryExperienceIndex
+from app.adapters.memory_lessons import InMemoryLessonIndex
+from app.core.episode import Exclusion
+from app.core.lessons import Lesson
+from app.core.retrieval import ExperienceRetriever
+from tests import factories as make
+
+
+def _move(goal: str, right: str, wrong: str = "") -> Lesson:
+    return Lesson(
+        kind="move", goal=goal, step_index=0, right_text=right, right_direction="front", wrong_text=wrong
+    )
+
+
+def _stop(goal: str, place: str, verdict: str = "stop_here") -> Lesson:
+    return Lesson(kind="stop", goal=goal, step_index=3, place=place, verdict=verdict)  # type: ignore[arg-type]
+
+
+def _experiences() -> list[Any]:
+    return [
+        make.experience(
+            "exp_bath",
+            ["bathroom"],
+            environment_id="scanA",
+            metadata={"path_id": "7"},
+            lessons=[
+                _move("Exit the bathroom", "a hallway with a door", "a bathroom with a sink"),
+                _stop("the bedroom door", "a bedroom with a bed"),
+            ],
+        ),
+        make.experience(
+            "exp_stairs",
+            ["stairs"],
+            environment_id="scanB",
+            lessons=[_move("Walk up the stairs", "a staircase with a railing")],
+        ),
+    ]
+
+
+@pytest.fixture(params=["memory", "chroma"])
+def retriever(request: pytest.FixtureRequest, embedder: Any, tmp_path: Path) -> ExperienceRetriever:
+    if request.param == "memory":
+        return ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex())
+    client = make_client(path=tmp_path / "chroma")
+    dims = {"model_name": embedder.model_name, "dimension": embedder.dimension}
+    return ExperienceRetriever(
+        embedder, ChromaExperienceIndex(client, **dims), ChromaLessonIndex(client, **dims)
+    )
+
+
+def test_lessons_are_found_by_goal_and_kind(retriever: ExperienceRetriever) -> None:
+    retriever.add(_experiences())
+    assert retriever.lessons is not None and retriever.lessons.count() == 3
+    (leave, climb) = retriever.lessons_for(["Leave the bathroom", "Go up the staircase"], "move", 1)
+    assert leave[0].lesson.right_text == "a hallway with a door" and leave[0].experience_id == "exp_bath"
+    assert (leave[0].environment_id, leave[0].path_id) == ("scanA", "7")
+    assert climb[0].lesson.goal == "Walk up the stairs" and climb[0].similarity > leave[0].similarity - 0.5
+    (stop,) = retriever.lessons_for(["the door of the bedroom"], "stop", 5)
+    assert [h.lesson.place for h in stop] == [
+        "a bedroom with a bed"
+    ]  # stop lessons never answer move queries
+
+
+def test_replacing_an_experience_replaces_its_lessons_and_quarantine_removes_them(
+    retriever: ExperienceRetriever,
+) -> None:
+    bath, stairs = _experiences()
+    retriever.add([bath, stairs])
+    retriever.add([bath.model_copy(update={"lessons": [_move("Exit the bathroom", "a corridor")]})])
+    hits = retriever.lessons_for(["Exit the bathroom"], "move", 5)[0]
+    assert sorted(h.lesson.right_text for h in hits) == ["a corridor", "a staircase with a railing"]
+    assert retriever.lessons_for(["the bedroom door"], "stop", 5) == [[]]
+    retriever.add([stairs.model_copy(update={"status": "quarantined"})])
+    assert [h.experience_id for h in retriever.lessons_for(["Walk up the stairs"], "move", 5)[0]] == [
+        "exp_bath"
+    ]
+    assert retriever.lessons is not None
+    retriever.lessons.delete(["exp_bath"])
+    retriever.forget_lessons()
+    assert retriever.lessons_for(["Exit the bathroom"], "move", 5) == [[]]
+
+
+def test_an_exclusion_drops_lessons_of_that_building_or_path_before_the_cut(
+    retriever: ExperienceRetriever,
+) -> None:
+    retriever.add(_experiences())
+    same_scan = Exclusion(environment_id="scanA")
+    other_path = Exclusion(environment_id="scanA", path_id="8")
+    same_path = Exclusion(environment_id="scanA", path_id="7")
+    goal = ["Exit the bathroom"]
+    assert [h.experience_id for h in retriever.lessons_for(goal, "move", 1, same_scan)[0]] == ["exp_stairs"]
+    assert [h.experience_id for h in retriever.lessons_for(goal, "move", 1, other_path)[0]] == ["exp_bath"]
+    assert [h.experience_id for h in retriever.lessons_for(goal, "move", 1, same_path)[0]] == ["exp_stairs"]
+    hits = retriever.retrieve_sync(["bathroom"], "Exit the bathroom", 2, same_scan)
+    assert [e.id for e, _ in hits] == ["exp_stairs"]  # the experiences themselves likewise
+
+
+def test_remembered_lesson_queries_are_forgotten_when_the_store_changes(
+    retriever: ExperienceRetriever,
+) -> None:
+    bath, _ = _experiences()
+    assert retriever.lessons_for(["Exit the bathroom"], "move", 3) == [[]]
+    retriever.add([bath])  # through the retriever: the remembered empty answer is dropped
+    assert len(retriever.lessons_for(["Exit the bathroom"], "move", 3)[0]) == 1
+
+
+def test_the_index_keeps_a_compact_view_and_no_lessons_in_the_experience_record() -> None:
+    exp = make.experience(
+        scenes=[make.scene(0, "vp0", "a hallway\nleft: a door\nright: a window")],
+        decisions=[make.decision_record(0, "vp0", "vp1", thinking="long reasoning " * 40)],
+        lessons=[_move("Walk down the hall", "a hallway")],
+    )
+    view = exp.retrieval_view()
+    assert view.scenes[0].description == "a hallway" and view.decisions[0].thinking == ""
+    assert view.lessons == [] and view.decisions[0].action == exp.decisions[0].action
+    assert len(view.model_dump_json()) < len(exp.model_dump_json()) / 2
