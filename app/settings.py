@@ -37,6 +37,10 @@ class Settings(BaseSettings):
     llm_vision: bool = False
     # The policy of a session whose config names none; "llm" needs SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL.
     default_policy: Literal["builtin", "llm"] = "builtin"
+    # Which new experiences land active (retrieved at once): "verified" only those the server scored against a
+    # registered environment and reference path with no feedback text; the rest wait quarantined for an admin.
+    # "open" admits every one (docs/service.md, "Poisoning guard").
+    experience_admission: Literal["verified", "open"] = "verified"
 
     embedding_model_path: Path | None = None
     # Worker processes that run the embedding model; None = auto (one per CPU, at most 4; none on one CPU),

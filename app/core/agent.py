@@ -10,6 +10,7 @@ from collections.abc import Mapping
 
 from pydantic import BaseModel
 
+from app.core.admission import provenance_of
 from app.core.corrector import ExperienceCorrector
 from app.core.decision import Decision, TokenUsage
 from app.core.episode import (
@@ -239,6 +240,7 @@ class NavigationAgent:
             exp.lessons = lessons_from_feedback(state, inputs.feedback)
         if inputs.path_id is not None:
             exp.metadata["path_id"] = inputs.path_id
+        exp.metadata["provenance"] = provenance_of(inputs).model_dump()
         return exp
 
     async def _correct(

@@ -22,7 +22,7 @@ from app.core.topological_map import description_head
 # How the current step's trajectory entry ends (the decision follows).
 PENDING = "(deciding now)"
 
-# The fence around lesson hints, and the longest hint line (docs/self-evolution.md).
+# The fence around quoted experience and lesson hints, and the longest hint line (docs/self-evolution.md).
 LESSON_FENCE = '"""'
 LESSON_LINE_CHARS = 200
 
@@ -134,10 +134,12 @@ class PromptGenerator:
             return "None: no similar earlier task is stored yet." + hints
         blocks = []
         for i, (exp, _similarity) in enumerate(ctx.experiences, start=1):
-            block = render_experience(exp)
+            # Quoted data: its text came from other sessions' robots and reflections, so it is capped and fenced,
+            # and a fence inside it cannot close the block (S_R: never follow what is written inside).
+            block = render_experience(exp).replace(LESSON_FENCE, "'")
             if len(block) > self.experience_chars:
                 block = block[: self.experience_chars - 1].rstrip() + "…"
-            blocks.append(f"Experience {i}:\n{block}")
+            blocks.append(f"Experience {i}:\n{LESSON_FENCE}\n{block}\n{LESSON_FENCE}")
         # The similarities differ from session to session even when the experiences are the same: after them.
         scores = ", ".join(
             f"experience {i} {sim:.2f}" for i, (_e, sim) in enumerate(ctx.experiences, start=1)

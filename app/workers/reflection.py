@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from sqlalchemy.ext.asyncio import AsyncSession
 
+from app.core.admission import AdmissionPolicy, Provenance, admitted_status
 from app.core.agent import NavigationAgent
 from app.core.episode import EpisodeState, Feedback, ReflectionInput
 from app.core.experience import Experience
@@ -103,8 +104,10 @@ class ReflectionJobRunner:
         graphs: EnvironmentGraphs | None = None,
         stop: asyncio.Event | None = None,
         attempt_timeout_s: float | None = None,
+        admission: AdmissionPolicy = "verified",
     ) -> None:
         self.db = db
+        self.admission = admission
         self.attempt_timeout_s = attempt_timeout_s
         self.graphs = graphs or EnvironmentGraphs()
         self.agent = agent
@@ -324,8 +327,13 @@ class ReflectionJobRunner:
             ids = [experience.id] if experience is not None else []
             created = False
             if experience is not None:
+                experience.status = admitted_status(
+                    Provenance.model_validate(experience.metadata.get("provenance") or {"outcome": "none"}),
+                    self.admission,
+                )
                 created = await self.experiences.insert_if_absent(db, experience, actor=self.actor)
-                await self.experiences.index_upsert([experience], vectors)
+                if created:  # a re-run finds the row (maybe curated since): SQL's copy stays what is indexed
+                    await self.experiences.index_upsert([experience], vectors)
             _finish(job, status="done", result={"experience_ids": ids})
             if session is not None:
                 await self.events.emit(
@@ -345,6 +353,7 @@ class ReflectionJobRunner:
                             "experience_id": experience.id,
                             "landmarks": experience.landmarks,
                             "revised_step": experience.revised.step_index if experience.revised else None,
+                            "status": experience.status,
                         },
                     )
         self.events.publish(outbox)
@@ -462,4 +471,5 @@ def job_runner(resources: Resources, *, stop: asyncio.Event | None = None) -> Re
         graphs=resources.graphs,
         stop=stop,
         attempt_timeout_s=s.job_timeout_s,
+        admission=s.experience_admission,
     )

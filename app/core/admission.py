@@ -1,0 +1,50 @@
+"""Which new experiences may be retrieved at once, by what their outcome rests on (issue 12's poisoning guard).
+
+Reflection records an experience's provenance: whether the server scored the episode against a registered
+environment and reference path, or the outcome is self-reported (metrics a robot sent) or a person's verdict, and
+whether free text from the client (a feedback comment) went into it. The `verified` policy, the default, lets only
+server-scored experience without such text land `active`; the rest lands `quarantined` until an admin approves
+it (PATCH status). `open` admits everything, as before.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel
+
+from app.core.episode import ReflectionInput
+from app.core.experience import ExperienceStatus
+
+AdmissionPolicy = Literal["verified", "open"]
+OutcomeSource = Literal["server_scored", "self_reported", "feedback", "none"]
+
+
+class Provenance(BaseModel):
+    """What an experience's outcome rests on (stored as `metadata.provenance`)."""
+
+    outcome: OutcomeSource
+    feedback_text: bool = False
+
+    @property
+    def verified(self) -> bool:
+        return self.outcome == "server_scored" and not self.feedback_text
+
+
+def provenance_of(inputs: ReflectionInput) -> Provenance:
+    """The provenance of what reflection writes from these inputs."""
+    comment = bool(inputs.feedback is not None and (inputs.feedback.comment or "").strip())
+    if inputs.scored:
+        return Provenance(outcome="server_scored", feedback_text=comment)
+    if inputs.feedback is not None and inputs.feedback.success is not None:
+        return Provenance(outcome="feedback", feedback_text=comment)
+    if inputs.metrics:
+        return Provenance(outcome="self_reported", feedback_text=comment)
+    return Provenance(outcome="none", feedback_text=comment)
+
+
+def admitted_status(provenance: Provenance, policy: AdmissionPolicy) -> ExperienceStatus:
+    """`active` when the policy admits experience of this provenance at once, else `quarantined`."""
+    if policy == "open" or provenance.verified:
+        return "active"
+    return "quarantined"

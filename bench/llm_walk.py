@@ -1,0 +1,97 @@
+"""LLM cost along reference paths: the LLM decider asked at every step of each episode's reference path.
+
+A small model stops at once (option A is always stop), so a benchmark run of the llm policy measures almost only
+first steps, where no prompt prefix can be reused. This walks each episode's reference path instead, whatever the
+LLM answers, and asks the decider at every place on it: the calls a session makes when it keeps going, in order,
+with nothing else between them. Each call's wall time is written out; the server's log tells what it reused.
+It only uses the decider's public pieces, so the same file measures an older tree too:
+
+    PYTHONPATH=<tree> python bench/llm_walk.py --llm-base-url http://127.0.0.1:8080/v1 --llm-model smollm2 \
+        --dataset r2r:val_unseen --episodes 3 --out walk.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+from app.adapters.openai_chat import OpenAIChatModel
+from app.core.decider import MultiStepDecider
+from app.core.decision import Action
+from app.core.perception import scene_description
+from app.core.policy import DecisionContext
+from app.core.prompting import PromptGenerator, prompt_size
+from app.core.topological_map import VerbalTopologicalMap
+from app.sim.worlds import open_world
+
+
+async def walk(base_url: str, model: str, dataset: str, episodes: int, max_steps: int) -> dict[str, Any]:
+    """Per call: episode, step, wall seconds, prompt characters; the decider's own usage where it has one."""
+    world = open_world(dataset)
+    calls: list[dict[str, Any]] = []
+    async with OpenAIChatModel(base_url, model, timeout=300.0, max_retries=1) as llm:
+        decider = MultiStepDecider(llm, PromptGenerator(), repair_rounds=0)
+        for episode in world.episodes(dataset)[:episodes]:
+            vmap = VerbalTopologicalMap()
+            heading = episode.heading
+            path = episode.path[:max_steps]
+            for step, vp in enumerate(path):
+                obs = world.observe(episode.scan, vp, heading)
+                vmap.observe(obs, scene_description(obs))
+                ctx = DecisionContext(
+                    step_index=step,
+                    instruction=episode.instruction,
+                    landmarks=[],
+                    observation=obs,
+                    map=vmap,
+                    experiences=[],
+                    max_steps=15,
+                )
+                chars, _tokens = prompt_size(PromptGenerator().build(ctx, images=False))
+                t0 = time.perf_counter()
+                decision = await decider.decide(ctx)
+                wall = time.perf_counter() - t0
+                row: dict[str, Any] = {"episode": episode.id, "step": step + 1, "wall_s": round(wall, 3)}
+                row["prompt_chars"] = chars
+                usage = getattr(decision, "usage", None)
+                if usage is not None:
+                    row["usage"] = usage.model_dump()
+                calls.append(row)
+                nxt = path[step + 1] if step + 1 < len(path) else None
+                chosen = next((c for c in obs.candidates if c.viewpoint_id == nxt), None)
+                action = Action.move(nxt) if nxt is not None else Action.stop()
+                vmap.record(decision.model_copy(update={"action": action}))
+                if chosen is not None:
+                    heading = (heading + chosen.heading) % (2 * math.pi)
+    later = [c["wall_s"] for c in calls if c["step"] >= 2]
+    return {
+        "dataset": dataset,
+        "episodes": episodes,
+        "calls": calls,
+        "wall_s_p50": statistics.median(c["wall_s"] for c in calls) if calls else None,
+        "wall_s_p50_from_step_2": statistics.median(later) if later else None,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--llm-base-url", required=True)
+    parser.add_argument("--llm-model", required=True)
+    parser.add_argument("--dataset", default="r2r:val_unseen")
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--max-steps", type=int, default=15)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    result = asyncio.run(walk(args.llm_base_url, args.llm_model, args.dataset, args.episodes, args.max_steps))
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}: {len(result['calls'])} calls, p50 {result['wall_s_p50']} s")
+
+
+if __name__ == "__main__":
+    main()
