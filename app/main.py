@@ -16,7 +16,7 @@ from app.api.errors import install_error_handlers
 from app.api.middleware import RequestMetricsMiddleware
 from app.bootstrap import close_resources, freeze_startup_objects, open_resources
 from app.core.ports import ChatModel, Embedder
-from app.observability import ServiceMetrics
+from app.observability import ServiceMetrics, redact_tokens_in_server_logs
 from app.settings import Settings
 from app.workers.embedded import embedded_worker
 
@@ -30,6 +30,7 @@ def create_app(
     """The SE-VLN service. `embedder`/`llm` may be injected (tests share one embedder across apps)."""
     settings = settings or Settings()
     metrics = ServiceMetrics()
+    redact_tokens_in_server_logs()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -1,7 +1,10 @@
-"""Prometheus metrics of one service process (its own registry, so several apps can live in one process)."""
+"""Prometheus metrics of one service process (its own registry, so several apps can live in one process), and
+the filter that keeps API keys out of the server's logs."""
 
 from __future__ import annotations
 
+import logging
+import re
 from typing import TYPE_CHECKING
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
@@ -80,3 +83,33 @@ class ServiceMetrics:
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
+
+
+# A WebSocket client may send its key as `?token=…` (browsers cannot set headers on a WebSocket); uvicorn logs
+# the request line with its query string.
+_TOKEN = re.compile(r"(token=)[^&\s\"']+")
+SERVER_LOGGERS = ("uvicorn.access", "uvicorn.error")
+
+
+def redact(text: str) -> str:
+    """The text with every `token=` query value replaced."""
+    return _TOKEN.sub(r"\1[redacted]", text)
+
+
+class TokenRedaction(logging.Filter):
+    """Rewrites a log record's message and arguments so that no `token=` value reaches a handler."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+        return True
+
+
+def redact_tokens_in_server_logs() -> None:
+    """Attach TokenRedaction to uvicorn's loggers once (they log request lines and WebSocket handshakes)."""
+    for name in SERVER_LOGGERS:
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, TokenRedaction) for f in logger.filters):
+            logger.addFilter(TokenRedaction())

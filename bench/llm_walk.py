@@ -24,6 +24,7 @@ from typing import Any
 from app.adapters.openai_chat import OpenAIChatModel
 from app.core.decider import MultiStepDecider
 from app.core.decision import Action
+from app.core.experience import Experience
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext
 from app.core.prompting import PromptGenerator, prompt_size
@@ -31,13 +32,26 @@ from app.core.topological_map import VerbalTopologicalMap
 from app.sim.worlds import open_world
 
 
-async def walk(base_url: str, model: str, dataset: str, episodes: int, max_steps: int) -> dict[str, Any]:
+def shots(path: Path | None, episode_index: int, n: int = 2) -> list[tuple[Experience, float]]:
+    """The session's retrieved experience: `n` experiences of a fill run's experiences.jsonl, different for each
+    episode (lines n·i … n·i + n − 1), fixed within it, as a session's retrieval is."""
+    if path is None:
+        return []
+    with path.open() as f:
+        lines = [line for i, line in enumerate(f) if n * episode_index <= i < n * episode_index + n]
+    return [(Experience.model_validate_json(line), 0.8) for line in lines]
+
+
+async def walk(
+    base_url: str, model: str, dataset: str, episodes: int, max_steps: int, experiences: Path | None = None
+) -> dict[str, Any]:
     """Per call: episode, step, wall seconds, prompt characters; the decider's own usage where it has one."""
     world = open_world(dataset)
     calls: list[dict[str, Any]] = []
     async with OpenAIChatModel(base_url, model, timeout=300.0, max_retries=1) as llm:
         decider = MultiStepDecider(llm, PromptGenerator(), repair_rounds=0)
-        for episode in world.episodes(dataset)[:episodes]:
+        for index, episode in enumerate(world.episodes(dataset)[:episodes]):
+            retrieved = shots(experiences, index)
             vmap = VerbalTopologicalMap()
             heading = episode.heading
             path = episode.path[:max_steps]
@@ -50,7 +64,7 @@ async def walk(base_url: str, model: str, dataset: str, episodes: int, max_steps
                     landmarks=[],
                     observation=obs,
                     map=vmap,
-                    experiences=[],
+                    experiences=retrieved,
                     max_steps=15,
                 )
                 chars, _tokens = prompt_size(PromptGenerator().build(ctx, images=False))
@@ -73,6 +87,7 @@ async def walk(base_url: str, model: str, dataset: str, episodes: int, max_steps
     return {
         "dataset": dataset,
         "episodes": episodes,
+        "experiences": str(experiences) if experiences else None,
         "calls": calls,
         "wall_s_p50": statistics.median(c["wall_s"] for c in calls) if calls else None,
         "wall_s_p50_from_step_2": statistics.median(later) if later else None,
@@ -86,9 +101,14 @@ def main() -> None:
     parser.add_argument("--dataset", default="r2r:val_unseen")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--max-steps", type=int, default=15)
+    parser.add_argument(
+        "--experiences", type=Path, help="a fill run's experiences.jsonl: 2 shots per episode"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
-    result = asyncio.run(walk(args.llm_base_url, args.llm_model, args.dataset, args.episodes, args.max_steps))
+    result = asyncio.run(
+        walk(args.llm_base_url, args.llm_model, args.dataset, args.episodes, args.max_steps, args.experiences)
+    )
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}: {len(result['calls'])} calls, p50 {result['wall_s_p50']} s")
 

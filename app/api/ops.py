@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 from typing import Any
 
 from fastapi import APIRouter
@@ -12,6 +13,7 @@ from sqlalchemy import text
 
 from app.api.deps import ResourcesDep
 
+log = logging.getLogger(__name__)
 router = APIRouter(tags=["operations"])
 
 
@@ -23,24 +25,31 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz", responses={503: {"description": "a dependency is not ready"}})
 async def readyz(resources: ResourcesDep) -> JSONResponse:
-    """SQL, the vector index and the embedder all answer."""
+    """SQL, the vector index and the embedder all answer. A failure is named by its type only (the probe is
+    unauthenticated: exception text can carry hosts and credentials); the log has the whole of it."""
     checks: dict[str, Any] = {}
+
+    def failed(what: str, exc: Exception) -> str:
+        log.warning("readiness: %s failed", what, exc_info=exc)
+        return f"unavailable ({type(exc).__name__})"
+
     try:
         async with resources.db() as db:
             await db.execute(text("SELECT 1"))
         checks["sql"] = "ok"
     except Exception as exc:  # noqa: BLE001 - readiness reports any failure
-        checks["sql"] = f"{type(exc).__name__}: {exc}"
+        checks["sql"] = failed("sql", exc)
     try:
         checks["index"] = "ok"
         checks["experiences_indexed"] = await asyncio.to_thread(resources.index.count)
     except Exception as exc:  # noqa: BLE001
-        checks["index"] = f"{type(exc).__name__}: {exc}"
+        checks["index"] = failed("index", exc)
     try:
+        # A cache hit after the first probe: cheap, and still proves the embedder object answers.
         vec = await asyncio.to_thread(resources.embedder.embed, ["ready"])
         checks["embedder"] = "ok" if vec.shape == (1, resources.embedder.dimension) else "bad dimension"
     except Exception as exc:  # noqa: BLE001
-        checks["embedder"] = f"{type(exc).__name__}: {exc}"
+        checks["embedder"] = failed("embedder", exc)
     task = resources.worker_task
     checks["worker"] = "off" if task is None else ("ok" if not task.done() else "stopped")
     ready = all(checks[k] == "ok" for k in ("sql", "index", "embedder")) and checks["worker"] != "stopped"

@@ -43,7 +43,9 @@ async def test_readyz_reports_a_broken_index(
     monkeypatch.setattr(resources.index, "count", broken)
     resp = await client.get("/readyz")
     assert resp.status_code == 503 and resp.json()["error"] == "NotReady"
-    assert "chroma is down" in resp.json()["checks"]["index"]
+    # named by type only: the probe is unauthenticated, exception text can carry hosts and credentials
+    assert resp.json()["checks"]["index"] == "unavailable (ConnectionError)"
+    assert "chroma is down" not in resp.text
 
 
 async def test_retrieval_failure_degrades_to_zero_shot(
@@ -101,3 +103,21 @@ def test_openapi_has_every_contract_route() -> None:
         ("get", "/metrics"),
     }
     assert expected <= {(m, p) for p, ops in paths.items() for m in ops}
+
+
+def test_websocket_tokens_never_reach_the_server_log(app_factory: AppFactory, caplog: Any) -> None:
+    """uvicorn logs a WebSocket handshake's path with its query; the `token=` value is redacted on the way."""
+    import logging
+
+    app_factory()  # creating an app attaches the filter to uvicorn's loggers
+    with (
+        caplog.at_level(logging.INFO, logger="uvicorn.error"),
+        caplog.at_level(logging.INFO, "uvicorn.access"),
+    ):
+        logging.getLogger("uvicorn.error").info(
+            '%s - "WebSocket %s" [accepted]', "127.0.0.1:5555", "/v1/events?token=s3cret-key&after_id=4"
+        )
+        logging.getLogger("uvicorn.access").info('"GET /dashboard?token=another HTTP/1.1" 200')
+    text = caplog.text
+    assert "s3cret-key" not in text and "another" not in text
+    assert "/v1/events?token=[redacted]&after_id=4" in text and "?token=[redacted] HTTP/1.1" in text
