@@ -10,6 +10,8 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.core.observation import MAX_IMAGE
+
 Role = Literal["robot", "viewer", "admin"]
 ROLES: tuple[Role, ...] = ("robot", "viewer", "admin")
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "[::1]"})
@@ -60,7 +62,7 @@ class Settings(BaseSettings):
     job_timeout_s: float = Field(default=600.0, gt=0)
 
     ws_queue_size: int = Field(default=256, ge=1)
-    max_image_chars: int = Field(default=2_000_000, ge=1)
+    max_image_chars: int = Field(default=2_000_000, ge=1, le=MAX_IMAGE)
     max_body_bytes: int = Field(default=32_000_000, ge=1024)
 
     @field_validator("api_keys")

@@ -7,6 +7,9 @@ import math
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 MAX_TEXT = 4000
+# The longest image a schema admits (base64 or a data/http URL; ~6 MB of JPEG); SEVLN_MAX_IMAGE_CHARS sets a lower
+# limit per deployment (2,000,000 by default).
+MAX_IMAGE = 8_000_000
 
 
 def _finite(value: float) -> float:
@@ -25,7 +28,7 @@ class View(_Frozen):
     heading: float
     elevation: float = 0.0
     text: str | None = Field(default=None, max_length=MAX_TEXT)
-    image: str | None = None
+    image: str | None = Field(default=None, max_length=MAX_IMAGE)
 
     _check = field_validator("heading", "elevation")(_finite)
 
@@ -51,7 +54,7 @@ class Candidate(_Frozen):
     elevation: float = 0.0
     distance: float | None = None
     text: str | None = Field(default=None, max_length=MAX_TEXT)
-    image: str | None = None
+    image: str | None = Field(default=None, max_length=MAX_IMAGE)
     position: tuple[float, float, float] | None = None
 
     _check = field_validator("heading", "elevation")(_finite)

@@ -179,7 +179,12 @@ async def test_validation_errors_are_422_with_a_sentence(client: httpx.AsyncClie
     big = _step(0)
     big["observation"]["views"][0]["image"] = "A" * 2_000_001
     resp = await client.post(url, json=big)
+    assert resp.status_code == 422 and "image" in resp.json()["detail"]  # the deployment's limit
+    huge = _step(0)
+    huge["observation"]["candidates"][0]["image"] = "A" * 8_000_001
+    resp = await client.post(url, json=huge)  # the schema's own limit, whatever the deployment allows
     assert resp.status_code == 422 and "image" in resp.json()["detail"]
+    assert openapi_max_image() == 8_000_000
 
     wordy = _step(0)
     wordy["observation"]["description"] = "x" * 5000
@@ -276,3 +281,13 @@ async def test_steps_alternating_between_two_api_processes_stay_consistent(
         async with resources.db() as db:
             rows = (await db.execute(select(StepRow.step_index).where(StepRow.session_id == sid))).all()
         assert sorted(r[0] for r in rows) == [0, 1]
+
+
+def openapi_max_image() -> int:
+    """The image length limit the published schema states for a candidate."""
+    import json as _json
+    from pathlib import Path
+
+    spec = _json.loads((Path(__file__).resolve().parents[2] / "openapi" / "openapi.json").read_text())
+    image = spec["components"]["schemas"]["Candidate"]["properties"]["image"]
+    return max(int(alt.get("maxLength", 0)) for alt in image.get("anyOf", [image]))
