@@ -88,16 +88,19 @@ class ChromaExperienceIndex:
             )
         keep = [i for i, e in enumerate(experiences) if e.status == "active"]
         drop = [e.id for e in experiences if e.status != "active"]
+        # Chroma refuses a write larger than its max batch (5,461 rows for the local client): write in chunks.
+        batch = max(int(getattr(self.client, "get_max_batch_size", lambda: 5000)()), 1)
         with self._lock, reachable():
-            if keep:
+            for start in range(0, len(keep), batch):
+                rows = keep[start : start + batch]
                 self._collection.upsert(
-                    ids=[experiences[i].id for i in keep],
-                    embeddings=vecs[keep],
-                    documents=[experiences[i].model_dump_json() for i in keep],
-                    metadatas=[_metadata(experiences[i]) for i in keep],
+                    ids=[experiences[i].id for i in rows],
+                    embeddings=vecs[rows],
+                    documents=[experiences[i].model_dump_json() for i in rows],
+                    metadatas=[_metadata(experiences[i]) for i in rows],
                 )
-            if drop:
-                self._collection.delete(ids=drop)
+            for start in range(0, len(drop), batch):
+                self._collection.delete(ids=drop[start : start + batch])
 
     def query(self, vector: np.ndarray, k: int) -> list[tuple[Experience, float]]:
         if k <= 0:

@@ -54,3 +54,18 @@ def test_matches_in_memory_index_and_persists(tmp_path: Path, embedder: Any) -> 
 def test_collection_is_named_after_the_model() -> None:
     assert collection_name("all-MiniLM-L6-v2") == "sevln-exp-all-MiniLM-L6-v2"
     assert collection_name("org/model v2") == "sevln-exp-org-model-v2"
+
+
+def test_an_upsert_larger_than_chromas_max_batch_is_written_in_chunks(tmp_path: Path) -> None:
+    """An import of more rows than Chroma takes in one write (5,461 locally) used to fail with a 503."""
+    client = make_client(path=tmp_path / "c")
+    limit = int(client.get_max_batch_size())
+    n = limit + 500
+    index = ChromaExperienceIndex(client, model_name="test-model", dimension=8)
+    exps = [Experience(id=f"exp_{i}", landmarks=["x"], instruction="go") for i in range(n)]
+    vecs = np.random.default_rng(0).standard_normal((n, 8)).astype(np.float32)
+    index.upsert(exps, vecs)
+    assert index.count() == n
+    gone = [e.model_copy(update={"status": "archived"}) for e in exps]
+    index.upsert(gone, vecs)  # the deletes are chunked too
+    assert index.count() == 0
