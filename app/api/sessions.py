@@ -53,17 +53,19 @@ async def get_session(session_id: str, service: SessionsDep, _caller: ReaderCall
 
 
 @router.post("/{session_id}/steps")
-async def post_step(session_id: str, body: StepIn, service: SessionsDep, _caller: RobotCaller) -> StepOut:
-    """Decide one step; re-sending the last step_index returns the stored decision."""
-    return await service.step(session_id, body)
+async def post_step(session_id: str, body: StepIn, service: SessionsDep, caller: RobotCaller) -> StepOut:
+    """Decide one step; re-sending the last step_index returns the stored decision. Only the key that started
+    the session (or an admin) may."""
+    return await service.step(session_id, body, caller)
 
 
 @router.post("/{session_id}/finish", status_code=status.HTTP_202_ACCEPTED)
 async def finish_session(
-    session_id: str, service: SessionsDep, _caller: RobotCaller, body: FinishIn | None = None
+    session_id: str, service: SessionsDep, caller: RobotCaller, body: FinishIn | None = None
 ) -> FinishOut:
-    """Close the episode and queue its reflection job."""
-    return await service.finish(session_id, body or FinishIn())
+    """Close the episode and queue its reflection job. Only the key that started the session (or an admin)
+    may."""
+    return await service.finish(session_id, body or FinishIn(), caller)
 
 
 @router.get("/{session_id}/map")

@@ -93,3 +93,50 @@ def test_open_mode_only_binds_loopback() -> None:
 def test_malformed_keys_are_refused() -> None:
     with pytest.raises(ValueError, match="key:role"):
         Settings(_env_file=None, api_keys="k:superuser")  # type: ignore[call-arg]
+
+
+async def test_only_the_starting_key_or_an_admin_steps_and_finishes_a_session(
+    app_factory: AppFactory,
+) -> None:
+    keys = "robot-a:robot,robot-b:robot,admin-key:admin"
+    async with running(app_factory(api_keys=keys)) as client:
+        made = await client.post(
+            "/v1/sessions", json={"instruction": "go to the kitchen"}, headers=_auth("robot-a")
+        )
+        sid = made.json()["id"]
+        step = {"step_index": 0, "observation": house.observation("hall0")}
+        other = await client.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("robot-b"))
+        assert other.status_code == 403 and error_of(other) == "Forbidden"
+        assert "started by another key" in other.json()["detail"]
+        own = await client.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("robot-a"))
+        assert own.status_code == 200
+        # the refused step left nothing behind: the owner's replay returns its own decision
+        again = await client.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("robot-a"))
+        assert again.json() == own.json()
+        theirs = await client.post(f"/v1/sessions/{sid}/finish", json={}, headers=_auth("robot-b"))
+        assert theirs.status_code == 403 and error_of(theirs) == "Forbidden"
+        assert (await client.get(f"/v1/sessions/{sid}", headers=_auth("admin-key"))).json()[
+            "status"
+        ] == "active"
+        unknown = await client.post("/v1/sessions/ses_nope/steps", json=step, headers=_auth("robot-b"))
+        assert unknown.status_code == 404
+        # an admin may close any session
+        closed = await client.post(f"/v1/sessions/{sid}/finish", json={}, headers=_auth("admin-key"))
+        assert closed.status_code == 202
+
+
+async def test_ownership_is_read_from_sql_by_another_api_process(app_factory: AppFactory) -> None:
+    """A second app on the same database (another API process) has no owner in memory: it reads created_by."""
+    keys = "robot-a:robot,robot-b:robot"
+    first = app_factory(api_keys=keys)
+    async with running(first) as client:
+        sid = (
+            await client.post("/v1/sessions", json={"instruction": "go"}, headers=_auth("robot-a"))
+        ).json()["id"]
+    async with running(app_factory(api_keys=keys)) as other:
+        step = {"step_index": 0, "observation": house.observation("hall0")}
+        refused = await other.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("robot-b"))
+        assert refused.status_code == 403
+        assert (
+            await other.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("robot-a"))
+        ).status_code == 200

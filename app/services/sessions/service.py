@@ -7,6 +7,7 @@ import logging
 import time
 import uuid
 import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -26,6 +27,7 @@ from app.observability import ServiceMetrics
 from app.services.environments.graphs import EnvironmentGraphs
 from app.services.errors import (
     AlreadyFinished,
+    Forbidden,
     Invalid,
     NotFound,
     PolicyUnavailable,
@@ -37,7 +39,7 @@ from app.services.events import repository as events_repo
 from app.services.events.service import EventService, Outbox
 from app.services.jobs.queue import JobHandoff, JobQueue, reflection_input
 from app.services.paging import BadCursor, Page, encode_cursor
-from app.services.principal import Principal
+from app.services.principal import OPEN, Principal
 from app.services.sessions import repository as repo
 from app.services.sessions.schemas import (
     FinishIn,
@@ -61,6 +63,7 @@ log = logging.getLogger(__name__)
 # committed) and the worker's sweep enqueues the job when the queue is back.
 QUEUE_SUBMIT_TIMEOUT_S = 2.0
 STATE_CACHE_SIZE = 512  # sessions whose latest state stays in memory (~40 kB each on R2R)
+OWNER_CACHE_SIZE = 100_000  # sessions whose owner (a short string) stays in memory
 
 
 def new_id(prefix: str) -> str:
@@ -115,6 +118,8 @@ class SessionService:
         self.handoff = handoff
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
         self._states = StateCache(STATE_CACHE_SIZE)
+        # Who started each session (Principal.actor), so a step checks ownership without reading SQL.
+        self._owners: OrderedDict[str, str | None] = OrderedDict()
         agent.usage_listeners.append(metrics.count_llm_usage)  # sevln_llm_tokens_total at /metrics
 
     def _lock(self, session_id: str) -> asyncio.Lock:
@@ -131,6 +136,31 @@ class SessionService:
         if row is None:
             raise NotFound(f"There is no session {session_id}.")
         return row
+
+    # -- ownership -------------------------------------------------------------------------------------
+    def _remember_owner(self, session_id: str, owner: str | None) -> None:
+        self._owners[session_id] = owner
+        self._owners.move_to_end(session_id)
+        while len(self._owners) > OWNER_CACHE_SIZE:
+            self._owners.popitem(last=False)
+
+    async def check_owner(self, session_id: str, principal: Principal) -> None:
+        """Only the key that started a session, or an admin, may step or finish it (403 otherwise; 404 for a
+        session that does not exist). Sessions from before ownership was recorded have no owner: any robot."""
+        if principal.role == "admin":
+            return
+        if session_id in self._owners:
+            owner = self._owners[session_id]
+        else:
+            async with self.db() as db:
+                row = await self._load(db, session_id, with_state=False)
+            owner = row.created_by
+            self._remember_owner(session_id, owner)
+        if owner is not None and owner != principal.actor:
+            raise Forbidden(
+                f"Session {session_id} was started by another key; only that key or an admin may step or "
+                "finish it."
+            )
 
     # -- create / read -----------------------------------------------------------------------------------
     async def create(self, body: SessionCreate, principal: Principal) -> SessionOut:
@@ -168,6 +198,7 @@ class SessionService:
             created_at=now,
             updated_at=now,
         )
+        self._remember_owner(row.id, principal.actor)
         outbox = Outbox()
         async with self.db.begin() as db:
             db.add(row)
@@ -233,8 +264,9 @@ class SessionService:
                 raise Invalid(f"Candidate {cand.viewpoint_id} is the viewpoint the robot stands on.")
             seen.add(cand.viewpoint_id)
 
-    async def step(self, session_id: str, body: StepIn) -> StepOut:
+    async def step(self, session_id: str, body: StepIn, principal: Principal = OPEN) -> StepOut:
         started = time.perf_counter()
+        await self.check_owner(session_id, principal)
         async with self._lock(session_id):
             found: EpisodeState | StepOut | None = self._states.get(session_id, body.step_index)
             if found is None:
@@ -348,8 +380,9 @@ class SessionService:
         return StepOut.model_validate(stored.response)
 
     # -- finish -------------------------------------------------------------------------------------------
-    async def finish(self, session_id: str, body: FinishIn) -> FinishOut:
+    async def finish(self, session_id: str, body: FinishIn, principal: Principal = OPEN) -> FinishOut:
         """Close the episode, score it when the environment is known, and queue (or hand over) reflection."""
+        await self.check_owner(session_id, principal)
         async with self._lock(session_id):
             cached = self._states.latest(session_id)
             self._states.drop(session_id)
