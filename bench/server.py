@@ -29,7 +29,9 @@ class EmbeddedServer:
     `embedder_processes` sets SEVLN_EMBEDDER_PROCESSES (None: the server's default, worker processes).
 
     Every SEVLN_ setting that could reach another database, index, queue or key set is overridden with the
-    embedded value, so a stray environment variable or .env file cannot send the benchmark elsewhere.
+    embedded value, so a stray environment variable or .env file cannot send the benchmark elsewhere. The
+    benchmark is the server's only, trusted client, so it admits every experience (SEVLN_EXPERIENCE_ADMISSION
+    =open), as the in-process mode does: a --no-evaluator run then evolves the same way in both modes.
     """
 
     def __init__(
@@ -70,6 +72,7 @@ class EmbeddedServer:
         env["SEVLN_CHROMA_PATH"] = str(var_dir / "chroma")
         env["SEVLN_WORKER_POLL_S"] = str(self.worker_poll_s)
         env["SEVLN_EMBEDDED_WORKER"] = "true"
+        env["SEVLN_EXPERIENCE_ADMISSION"] = "open"
         env.setdefault("TOKENIZERS_PARALLELISM", "false")
         if self.embedder_processes is not None:
             env["SEVLN_EMBEDDER_PROCESSES"] = str(self.embedder_processes)

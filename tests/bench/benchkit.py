@@ -30,14 +30,17 @@ def app_import_error() -> str | None:
 
 @asynccontextmanager
 async def service(tmp: Path, embedder: Any, llm: Any = None) -> AsyncIterator[httpx.AsyncClient]:
-    """The real app (SQLite + Chroma under tmp, embedded worker) behind an in-process httpx transport."""
+    """The real app (SQLite + Chroma under tmp, embedded worker) behind an in-process httpx transport, admitting
+    every experience as the benchmark's own server does (bench/server.py)."""
     reason = app_import_error()
     if reason:
         pytest.skip(reason)
     from app.main import create_app
     from app.settings import Settings
 
-    settings = Settings(_env_file=None, var_dir=tmp, worker_poll_s=0.05)  # type: ignore[call-arg]
+    settings = Settings(  # type: ignore[call-arg]
+        _env_file=None, var_dir=tmp, worker_poll_s=0.05, experience_admission="open"
+    )
     app = create_app(settings, embedder=embedder, llm=llm)
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
