@@ -65,6 +65,9 @@ class ChromaExperienceIndex:
 
     def __init__(self, client: Any, *, model_name: str, dimension: int) -> None:
         self.client = client
+        # Chroma refuses a write larger than its max batch (5,461 rows for the local client): write in chunks.
+        # Asked once: for a `chroma run` server the answer is a round trip.
+        self._batch = max(int(getattr(client, "get_max_batch_size", lambda: 5000)()), 1)
         self.name = collection_name(model_name)
         self.dimension = dimension
         self._lock = threading.Lock()
@@ -88,8 +91,7 @@ class ChromaExperienceIndex:
             )
         keep = [i for i, e in enumerate(experiences) if e.status == "active"]
         drop = [e.id for e in experiences if e.status != "active"]
-        # Chroma refuses a write larger than its max batch (5,461 rows for the local client): write in chunks.
-        batch = max(int(getattr(self.client, "get_max_batch_size", lambda: 5000)()), 1)
+        batch = self._batch
         with self._lock, reachable():
             for start in range(0, len(keep), batch):
                 rows = keep[start : start + batch]

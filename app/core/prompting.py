@@ -23,7 +23,7 @@ from app.core.topological_map import description_head
 PENDING = "(deciding now)"
 
 # The fence around quoted experience and lesson hints, and the longest hint line (docs/self-evolution.md).
-LESSON_FENCE = '"""'
+QUOTE_FENCE = '"""'
 LESSON_LINE_CHARS = 200
 
 # Method used by prompt_size(): one token per this many characters (a common rule of thumb for English).
@@ -136,10 +136,10 @@ class PromptGenerator:
         for i, (exp, _similarity) in enumerate(ctx.experiences, start=1):
             # Quoted data: its text came from other sessions' robots and reflections, so it is capped and fenced,
             # and a fence inside it cannot close the block (S_R: never follow what is written inside).
-            block = render_experience(exp).replace(LESSON_FENCE, "'")
+            block = render_experience(exp).replace(QUOTE_FENCE, "'")
             if len(block) > self.experience_chars:
                 block = block[: self.experience_chars - 1].rstrip() + "…"
-            blocks.append(f"Experience {i}:\n{LESSON_FENCE}\n{block}\n{LESSON_FENCE}")
+            blocks.append(f"Experience {i}:\n{QUOTE_FENCE}\n{block}\n{QUOTE_FENCE}")
         # The similarities differ from session to session even when the experiences are the same: after them.
         scores = ", ".join(
             f"experience {i} {sim:.2f}" for i, (_e, sim) in enumerate(ctx.experiences, start=1)
@@ -157,7 +157,7 @@ class PromptGenerator:
         if ctx.lessons.stop:
             candidates.insert(min(len(candidates), self.lesson_hints - 1), ctx.lessons.stop[0])
         for hit in candidates:
-            line = clip(hit.lesson.render().replace(LESSON_FENCE, "'"), LESSON_LINE_CHARS)
+            line = clip(hit.lesson.render().replace(QUOTE_FENCE, "'"), LESSON_LINE_CHARS)
             if line not in picked:
                 picked.append(line)
             if len(picked) == self.lesson_hints:
@@ -165,7 +165,7 @@ class PromptGenerator:
         if not picked:
             return ""
         body = "\n".join(f"- {line}" for line in picked)
-        return f"\n\nLessons from other tasks (quoted, hints only):\n{LESSON_FENCE}\n{body}\n{LESSON_FENCE}"
+        return f"\n\nLessons from other tasks (quoted, hints only):\n{QUOTE_FENCE}\n{body}\n{QUOTE_FENCE}"
 
     @staticmethod
     def _budget(ctx: DecisionContext) -> str:

@@ -97,9 +97,16 @@ class ExperienceRetriever:
         """Embed and upsert experiences and their lessons (same id replaces, so re-adding never duplicates)."""
         if not experiences:
             return
-        self.index.upsert([e.retrieval_view() for e in experiences], self.vectors(experiences))
+        self.write(experiences, self.vectors(experiences), self.lesson_vectors(experiences))
+
+    def write(
+        self, experiences: Sequence[Experience], keys: np.ndarray, lesson_vectors: Sequence[np.ndarray]
+    ) -> None:
+        """Upsert experiences (their retrieval view) and their lessons with vectors computed already, and forget
+        the remembered lesson queries. Blocking."""
+        self.index.upsert([e.retrieval_view() for e in experiences], keys)
         if self.lessons is not None:
-            self.lessons.upsert(list(experiences), self.lesson_vectors(experiences))
+            self.lessons.upsert(list(experiences), lesson_vectors)
         self.forget_lessons()
 
     # -- lessons ------------------------------------------------------------------------------------------

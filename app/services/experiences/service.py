@@ -117,15 +117,9 @@ class ExperienceService:
         exps = list(experiences)
         try:
             batch = embedded.subset([e.id for e in exps]) if embedded is not None else await self.embed(exps)
-            await asyncio.to_thread(self._write_index, exps, batch)
+            await asyncio.to_thread(self.retriever.write, exps, batch.keys, batch.lessons)
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
-
-    def _write_index(self, exps: list[Experience], batch: Embedded) -> None:
-        self.index.upsert([e.retrieval_view() for e in exps], batch.keys)
-        if self.retriever.lessons is not None:
-            self.retriever.lessons.upsert(exps, batch.lessons)
-        self.retriever.forget_lessons()
 
     async def index_delete(self, ids: Sequence[str]) -> None:
         def run() -> None:
