@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import gc
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +21,7 @@ from app.core.corrector import ExperienceCorrector
 from app.core.landmarks import LandmarkMatcher
 from app.core.policy import Policy
 from app.core.ports import ChatModel, Embedder
-from app.core.retrieval import ExperienceRetriever
+from app.core.retrieval import ExperienceRetriever, FleetRetrievers
 from app.core.scene import SceneDescriber
 from app.db.engine import Database, create_engine
 from app.db.migrate import upgrade_head
@@ -31,6 +32,7 @@ from app.services.events.bus import EventBus
 from app.services.events.service import EventFanout, EventService
 from app.services.events.tail import TICK_S
 from app.services.experiences.service import ExperienceService
+from app.services.fleets.service import FleetService
 from app.services.jobs.queue import JobQueue
 from app.services.jobs.service import JobService
 from app.services.sessions.service import SessionService
@@ -52,6 +54,7 @@ class Resources:
     chroma: Any
     index: ChromaExperienceIndex
     retriever: ExperienceRetriever
+    retrievers: FleetRetrievers
     agent: NavigationAgent
     llm: ChatModel | None
     bus: EventBus
@@ -61,6 +64,7 @@ class Resources:
     experiences: ExperienceService
     environments: EnvironmentService
     jobs: JobService
+    fleets: FleetService
     worker_wakeup: asyncio.Event = field(default_factory=asyncio.Event)
     worker_stop: asyncio.Event = field(default_factory=asyncio.Event)
     worker_task: asyncio.Task[None] | None = None
@@ -102,6 +106,21 @@ def build_agent(retriever: ExperienceRetriever, embedder: Embedder, llm: ChatMod
     )
 
 
+def fleet_retriever_opener(chroma: Any, embedder: Embedder) -> Callable[[str], ExperienceRetriever]:
+    """Opens a fleet's own Chroma collections (experiences and lessons) and a retriever over them."""
+
+    def open_fleet(fleet: str) -> ExperienceRetriever:
+        index = ChromaExperienceIndex(
+            chroma, model_name=embedder.model_name, dimension=embedder.dimension, fleet=fleet
+        )
+        lessons = ChromaLessonIndex(
+            chroma, model_name=embedder.model_name, dimension=embedder.dimension, fleet=fleet
+        )
+        return ExperienceRetriever(embedder, index, lessons)
+
+    return open_fleet
+
+
 async def open_resources(
     settings: Settings,
     metrics: ServiceMetrics,
@@ -132,6 +151,7 @@ async def open_resources(
     )
     llm = llm if llm is not None else build_llm(settings)
     retriever = ExperienceRetriever(embedder, index, lessons)
+    retrievers = FleetRetrievers(retriever, fleet_retriever_opener(chroma, embedder))
     agent = build_agent(retriever, embedder, llm)
     bus = EventBus(settings.ws_queue_size)
     events = EventService(bus, metrics, db)
@@ -139,6 +159,8 @@ async def open_resources(
     wakeup = asyncio.Event()
     queue = await open_queue(settings, wakeup)
     graphs = EnvironmentGraphs()
+    fleets = FleetService(db=db, bootstrap=settings.keys, cache_s=settings.key_cache_s)
+    await fleets.ensure_bootstrap_fleets()
     return Resources(
         settings=settings,
         engine=engine,
@@ -147,6 +169,7 @@ async def open_resources(
         chroma=chroma,
         index=index,
         retriever=retriever,
+        retrievers=retrievers,
         agent=agent,
         llm=llm,
         bus=bus,
@@ -155,6 +178,7 @@ async def open_resources(
         sessions=SessionService(
             db=db,
             agent=agent,
+            retrievers=retrievers,
             events=events,
             metrics=metrics,
             settings=settings,
@@ -165,6 +189,7 @@ async def open_resources(
         experiences=ExperienceService(db=db, retriever=retriever, index=index, agent=agent),
         environments=EnvironmentService(db=db),
         jobs=JobService(db=db, bus=bus),
+        fleets=fleets,
         worker_wakeup=wakeup,
         queue=queue,
         graphs=graphs,

@@ -11,7 +11,8 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from app.api import dashboard, environments, events, experiences, jobs, ops, overview, sessions
+from app.api import dashboard, environments, events, experiences, fleets, jobs, ops, overview, sessions
+from app.api.auth import document_roles
 from app.api.errors import install_error_handlers
 from app.api.middleware import RequestMetricsMiddleware
 from app.bootstrap import close_resources, freeze_startup_objects, open_resources
@@ -67,6 +68,8 @@ def create_app(
         )
 
     app.add_middleware(RequestMetricsMiddleware, metrics=metrics, max_body_bytes=settings.max_body_bytes)
-    for module in (sessions, environments, jobs, experiences, events, ops, overview, dashboard):
+    modules = (sessions, environments, jobs, experiences, events, fleets, ops, overview, dashboard)
+    for module in modules:
         app.include_router(module.router)
+    document_roles(app, [module.router for module in modules])
     return app

@@ -10,10 +10,11 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.core.fleet import DEFAULT_FLEET, valid_fleet_id
 from app.core.observation import MAX_IMAGE
 
-Role = Literal["robot", "viewer", "admin"]
-ROLES: tuple[Role, ...] = ("robot", "viewer", "admin")
+Role = Literal["robot", "viewer", "admin", "operator"]
+ROLES: tuple[Role, ...] = ("robot", "viewer", "admin", "operator")
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "[::1]"})
 
 
@@ -31,6 +32,9 @@ class Settings(BaseSettings):
     data_dir: Path | None = None
 
     api_keys: str = ""
+    # How long a key created through the API is trusted after its last look-up in SQL: a revocation or rotation
+    # reaches every other API process within this many seconds (this process at once).
+    key_cache_s: float = Field(default=5.0, ge=0)
 
     llm_base_url: str | None = None
     llm_model: str | None = None
@@ -72,13 +76,14 @@ class Settings(BaseSettings):
         return value
 
     @cached_property
-    def keys(self) -> dict[str, Role]:
-        """API key → role, from `key:role,key:role`."""
+    def keys(self) -> dict[str, tuple[Role, str]]:
+        """Bootstrap API key → (role, fleet), from `key:role` (fleet `default`) or `key:role@fleet`."""
         return _parse_keys(self.api_keys)
 
     @property
     def open_mode(self) -> bool:
-        """No keys configured: every caller is admin, and the server must stay on loopback."""
+        """No bootstrap keys: every caller is admin of the default fleet and operator, and the server must stay on
+        loopback (keys created through the API are then ignored: open mode knows no keys)."""
         return not self.keys
 
     @property
@@ -114,17 +119,20 @@ def default_embedder_workers() -> int:
     return 0 if cpus < 2 else min(cpus, 4)
 
 
-def _parse_keys(raw: str) -> dict[str, Role]:
-    keys: dict[str, Role] = {}
+def _parse_keys(raw: str) -> dict[str, tuple[Role, str]]:
+    keys: dict[str, tuple[Role, str]] = {}
     for item in (part.strip() for part in raw.split(",")):
         if not item:
             continue
-        key, sep, role = item.rpartition(":")
-        if not sep or not key or role not in ROLES:
+        key, sep, grant = item.rpartition(":")
+        role, _, fleet = grant.partition("@")
+        fleet = fleet or DEFAULT_FLEET
+        if not sep or not key or role not in ROLES or not valid_fleet_id(fleet):
             raise ValueError(
-                f"SEVLN_API_KEYS entries must look like key:role with role in {', '.join(ROLES)}"
+                "SEVLN_API_KEYS entries must look like key:role or key:role@fleet with role in "
+                f"{', '.join(ROLES)} and a fleet of lower-case letters, digits and dashes"
             )
-        keys[key] = role  # type: ignore[assignment]
+        keys[key] = (role, fleet)  # type: ignore[assignment]
     return keys
 
 

@@ -344,6 +344,14 @@ def load_cmd(
     ] = None,
     reflection_timeout: float = 120.0,
     request_timeout: float = 60.0,
+    fleets: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="robots split over this many fleets, checked for anything that crossed (with --api the servers "
+            "need the keys printed at start; 1: no key, open mode)",
+        ),
+    ] = 2,
 ) -> None:
     """Load benchmark of the scaled deployment, checked in PostgreSQL afterwards.
 
@@ -351,7 +359,7 @@ def load_cmd(
     finished session reflected. Without --api it starts the scaled topology as processes (two uvicorn APIs, one `sevln worker`, `chroma
     run`, a fresh database on the local PostgreSQL, a flushed database of the local Redis) and stops it
     afterwards. Writes OUT/load.json and OUT/load.md and prints the Markdown; exits 1 when any check fails."""
-    from bench.load import LoadConfig, run_load, write_report
+    from bench.load import LoadConfig, bootstrap_keys, run_load, write_report
     from bench.topology import (
         DEFAULT_REDIS,
         LOCAL_POSTGRES,
@@ -375,6 +383,7 @@ def load_cmd(
         seed=seed,
         reflection_timeout_s=reflection_timeout,
         request_timeout_s=request_timeout,
+        fleets=fleets,
     )
 
     def say(line: str) -> None:
@@ -385,6 +394,8 @@ def load_cmd(
         if not database:
             say("with --api, give --database-url (or SEVLN_DATABASE_URL) to check the database")
             raise typer.Exit(code=2)
+        if fleets > 1:
+            say(f"[load] the servers need SEVLN_API_KEYS={bootstrap_keys(cfg)}")
         report = asyncio.run(run_load(cfg, apis, conninfo_of(database)))
     else:
         postgres, redis = postgres_url or LOCAL_POSTGRES, redis_url or DEFAULT_REDIS
@@ -393,7 +404,11 @@ def load_cmd(
             say(f"cannot start the scaled topology: {why}")
             raise typer.Exit(code=2)
         topo = ScaledTopology(
-            out / "topology", postgres_url=postgres, redis_url=redis, embedder_processes=embedder_processes
+            out / "topology",
+            postgres_url=postgres,
+            redis_url=redis,
+            embedder_processes=embedder_processes,
+            extra_env={"SEVLN_API_KEYS": bootstrap_keys(cfg)} if fleets > 1 else None,
         )
         say("[load] starting the scaled topology ...")
         with topo:

@@ -18,6 +18,7 @@ from app.core.experience import Experience
 from app.core.observation import Observation
 from app.core.policy import Policy
 from app.core.ports import ChatModel, Embedder, ExperienceIndex, LessonIndex
+from app.core.retrieval import ExperienceRetriever
 from app.sim.runner import EpisodeRunner
 from app.sim.world import Episode, NavigationWorld
 from bench.config import BenchConfig, LLMEndpoint, builtin_param_types
@@ -66,9 +67,15 @@ class BenchAgent(NavigationAgent):
                 "cached_tokens": usage.cached_tokens,
             }
 
-    async def start(self, instruction: str, config: AgentConfig | None = None) -> EpisodeState:
+    async def start(
+        self,
+        instruction: str,
+        config: AgentConfig | None = None,
+        *,
+        retriever: ExperienceRetriever | None = None,
+    ) -> EpisodeState:
         t0 = time.perf_counter()
-        state = await super().start(instruction, config)
+        state = await super().start(instruction, config, retriever=retriever)
         probe = _PROBE.get()
         if probe is not None:
             probe.start_ms = (time.perf_counter() - t0) * 1000.0
@@ -84,10 +91,15 @@ class BenchAgent(NavigationAgent):
         return state
 
     async def step(
-        self, state: EpisodeState, observation: Observation, step_index: int | None = None
+        self,
+        state: EpisodeState,
+        observation: Observation,
+        step_index: int | None = None,
+        *,
+        retriever: ExperienceRetriever | None = None,
     ) -> StepResult:
         t0 = time.perf_counter()
-        result = await super().step(state, observation, step_index)
+        result = await super().step(state, observation, step_index, retriever=retriever)
         wall = (time.perf_counter() - t0) * 1000.0
         probe = _PROBE.get()
         if probe is not None:

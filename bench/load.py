@@ -13,6 +13,11 @@ Then, straight from PostgreSQL: every session a robot created has exactly `step_
 session has exactly one reflection job and it is done; every session's event seq is 1..k without gaps. Every
 request's status and latency is recorded; a 5xx anywhere fails the run.
 
+With `fleets` > 1 (the default is 2) robot i belongs to fleet `load-{(i // APIs) % fleets}` and calls with that fleet's
+robot key (`bootstrap_keys` is the SEVLN_API_KEYS the servers need); the checks then also find nothing that
+crossed: every session, its events, its job and the experience reflected from it are in the robot's fleet, and
+every experience a session retrieved belongs to its fleet.
+
 Every robot plays through bench.http_robot.HttpRobot (one per API, sharing the encoded observations).
 `sevln bench load` is the command line; `run_load` the coroutine (tests/scaled/test_load.py calls it).
 """
@@ -50,6 +55,13 @@ from bench.http_robot import (
 )
 
 KINDS = ("environment", "create", "step", "finish")
+CROSSING = (
+    "sessions_in_another_fleet",
+    "events_in_another_fleet",
+    "jobs_in_another_fleet",
+    "experiences_in_another_fleet",
+    "retrieved_from_another_fleet",
+)
 
 
 @dataclass(frozen=True)
@@ -66,6 +78,19 @@ class LoadConfig:
     step_retries: int = 6
     progress_every_s: float = 10.0
     agent_config: dict[str, Any] = field(default_factory=dict)
+    # Robots are split over this many fleets, each with its own robot key (1: no key, an open-mode server).
+    fleets: int = 2
+
+    def fleet_keys(self) -> list[tuple[str, str | None]]:
+        """(fleet, robot key) of each fleet the robots use."""
+        if self.fleets <= 1:
+            return [("default", None)]
+        return [(f"load-{i}", f"load-robot-{i}") for i in range(self.fleets)]
+
+
+def bootstrap_keys(cfg: LoadConfig) -> str:
+    """The SEVLN_API_KEYS the servers need for `cfg` (empty: open mode, one fleet)."""
+    return ",".join(f"{key}:robot@{fleet}" for fleet, key in cfg.fleet_keys() if key)
 
 
 @dataclass
@@ -87,6 +112,7 @@ class Track:
     robot: int
     episode_id: str
     scan: str
+    fleet: str
     walk: Walk = field(default_factory=Walk)
     finished: bool = False
     job_id: str | None = None
@@ -128,7 +154,7 @@ class LoadRun:
         self.run_id = uuid.uuid4().hex[:8]
         self.requests: list[Request] = []
         self.tracks: list[Track] = []
-        self.robots: list[HttpRobot] = []
+        self.robots: list[list[HttpRobot]] = []  # per API, per fleet
         self.robot_errors: list[str] = []
         self.t0 = 0.0
         self.stop_at = 0.0
@@ -138,7 +164,7 @@ class LoadRun:
     @property
     def retries(self) -> int:
         """Requests re-sent after a transport error or 502/503/504, over every API."""
-        return sum(robot.resends for robot in self.robots)
+        return sum(robot.resends for per_api in self.robots for robot in per_api)
 
     def _robot_for(self, api: int, client: httpx.AsyncClient) -> HttpRobot:
         """The HTTP robot of one API: re-sends up to step_retries times (0.1 s doubling, at most 2 s), and
@@ -170,7 +196,8 @@ class LoadRun:
             "config": dict(self.cfg.agent_config),
         }
         session = await robot.create_session(body)
-        track = Track(str(session["id"]), api, index, episode.id, episode.scan)
+        fleet = self.cfg.fleet_keys()[self._fleet_of(index)][0]
+        track = Track(str(session["id"]), api, index, episode.id, episode.scan, fleet)
         self.tracks.append(track)
         try:
             await robot.drive(track.session_id, episode, max_steps=CONTRACT_MAX_STEPS, walk=track.walk)
@@ -184,9 +211,13 @@ class LoadRun:
         job = (finished or {}).get("reflection_job")
         track.job_id = str(job["id"]) if job else None
 
+    def _fleet_of(self, index: int) -> int:
+        """Robot i's fleet: robots alternate over the APIs first, so every fleet uses every API."""
+        return (index // len(self.api_urls)) % len(self.cfg.fleet_keys())
+
     async def _robot(self, index: int) -> None:
-        api = index % len(self.robots)
-        robot = self.robots[api]
+        api = index % len(self.api_urls)
+        robot = self.robots[api][self._fleet_of(index)]
         n = 0
         while time.perf_counter() < self.stop_at:
             episode = self.episodes[(index + n * self.cfg.robots) % len(self.episodes)]
@@ -265,6 +296,7 @@ class LoadRun:
                     )
                 ).fetchall()
             }
+            crossed = await self._crossed(conn, ids)
             steps: dict[str, list[tuple[int, Any]]] = defaultdict(list)
             for sid, index, action in await (
                 await conn.execute(
@@ -367,8 +399,11 @@ class LoadRun:
                 elif experiences.get(sid, 0) == 0:
                     no_experience += 1
                 job_attempts_over_1 += sum(1 for j in js if j[2] > 1)
+        failures += crossed["failures"]
         return {
             "sessions_checked": len(self.tracks),
+            "fleets": len(self.cfg.fleet_keys()),
+            **{k: v for k, v in crossed.items() if k != "failures"},
             "sessions_missing": missing,
             "orphan_sessions": orphans,
             "lost_steps": lost,
@@ -386,16 +421,65 @@ class LoadRun:
             "failures": failures,
         }
 
+    async def _crossed(self, conn: Any, ids: list[str]) -> dict[str, Any]:
+        """What crossed from one fleet to another: sessions, events, jobs and reflected experiences not in the
+        robot's fleet, and retrieved experiences of another fleet."""
+        fleet_of = {t.session_id: t.fleet for t in self.tracks}
+        out: dict[str, Any] = {"failures": []}
+        queries = {
+            "sessions_in_another_fleet": "SELECT id, fleet_id FROM sessions WHERE id = ANY(%s)",
+            "events_in_another_fleet": "SELECT session_id, fleet_id FROM events WHERE session_id = ANY(%s)",
+            "jobs_in_another_fleet": "SELECT session_id, fleet_id FROM jobs WHERE session_id = ANY(%s)",
+            "experiences_in_another_fleet": (
+                "SELECT source_session_id, fleet_id FROM experiences WHERE source_session_id = ANY(%s)"
+            ),
+        }
+        for name, sql in queries.items():
+            rows = await (await conn.execute(sql, (ids,))).fetchall()
+            wrong = [(str(sid), str(f)) for sid, f in rows if fleet_of.get(str(sid)) != str(f)]
+            out[name] = len(wrong)
+            out["failures"] += [
+                f"{sid}: a row of {name.split('_in_')[0]} is in fleet {f}" for sid, f in wrong[:20]
+            ]
+        retrieved = await (
+            await conn.execute(
+                "SELECT s.id, r->>'id' FROM sessions s, json_array_elements(s.retrieved::json) r "
+                "WHERE s.id = ANY(%s)",
+                (ids,),
+            )
+        ).fetchall()
+        exp_ids = sorted({str(e) for _, e in retrieved})
+        exp_fleets: dict[str, set[str]] = defaultdict(set)
+        for eid, f in await (
+            await conn.execute("SELECT id, fleet_id FROM experiences WHERE id = ANY(%s)", (exp_ids,))
+        ).fetchall():
+            exp_fleets[str(eid)].add(str(f))
+        wrong_hits = [
+            (str(s), str(e)) for s, e in retrieved if fleet_of.get(str(s)) not in exp_fleets[str(e)]
+        ]
+        out["retrieved_from_another_fleet"] = len(wrong_hits)
+        out["experiences_retrieved"] = len(retrieved)
+        out["failures"] += [f"{s} retrieved {e}, not an experience of its fleet" for s, e in wrong_hits[:20]]
+        return out
+
     # -- the whole run ------------------------------------------------------------------------------------
     async def run(self) -> dict[str, Any]:
         cfg = self.cfg
         load_start = os.getloadavg()
         limits = httpx.Limits(max_connections=cfg.robots + 8, max_keepalive_connections=cfg.robots + 8)
         clients = [
-            httpx.AsyncClient(base_url=url, timeout=cfg.request_timeout_s, limits=limits)
+            [
+                httpx.AsyncClient(
+                    base_url=url,
+                    timeout=cfg.request_timeout_s,
+                    limits=limits,
+                    headers={"Authorization": f"Bearer {key}"} if key else None,
+                )
+                for _, key in cfg.fleet_keys()
+            ]
             for url in self.api_urls
         ]
-        self.robots = [self._robot_for(api, client) for api, client in enumerate(clients)]
+        self.robots = [[self._robot_for(api, c) for c in per_api] for api, per_api in enumerate(clients)]
         self.t0 = time.perf_counter()
         self.stop_at = self.t0 + cfg.duration_s
         started_at = time.time()
@@ -406,7 +490,7 @@ class LoadRun:
             progress.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await progress
-            for client in clients:
+            for client in (c for per_api in clients for c in per_api):
                 await client.aclose()
         load_wall = time.perf_counter() - self.t0
         load_end = os.getloadavg()
@@ -467,6 +551,7 @@ class LoadRun:
             "sessions_with_duplicate_jobs",
             "sessions_with_event_gaps",
             "sessions_with_event_count_mismatch",
+            *CROSSING,
         ):
             if checks[name]:
                 failures.append(f"{name.replace('_', ' ')}: {checks[name]}")
@@ -554,6 +639,8 @@ def markdown(report: dict[str, Any], command: str = "") -> str:
         f"| reflection wait after the load | {t['reflection_wait_s']} s |",
         f"| 5xx / 4xx / transport errors | {t['5xx']} / {t['4xx']} / {t['transport_errors']} |",
         f"| step retries (same step_index) | {t['retries']} |",
+        f"| fleets / rows or retrievals that crossed between them | {c.get('fleets', 1)} / "
+        f"{sum(c.get(k, 0) for k in CROSSING)} (of {c.get('experiences_retrieved', 0)} retrievals) |",
         f"| lost / duplicated / extra / mismatched steps | {c['lost_steps']} / {c['duplicated_steps']} / "
         f"{c['extra_steps']} / {c['mismatched_decisions']} |",
         f"| sessions with step gaps / step_count mismatch | {c['sessions_with_step_gaps']} / "

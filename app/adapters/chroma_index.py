@@ -19,14 +19,23 @@ import numpy as np
 
 from app.adapters.embedder import collection_safe
 from app.core.experience import Experience
+from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import StoreUnavailable
 
 COLLECTION_PREFIX = "sevln-exp-"
 
 
-def collection_name(model_name: str) -> str:
-    """The collection for vectors of `model_name` (3–63 chars, as Chroma requires)."""
-    return f"{COLLECTION_PREFIX}{collection_safe(model_name)}"[:63]
+def collection_name(model_name: str, fleet: str = DEFAULT_FLEET) -> str:
+    """The collection for vectors of `model_name` in `fleet` (3–63 chars, as Chroma requires)."""
+    return fleet_collection(f"{COLLECTION_PREFIX}{collection_safe(model_name)}", fleet)
+
+
+def fleet_collection(name: str, fleet: str) -> str:
+    """`name` for the default fleet (the collections from before fleets), `name--fleet` for the others: each
+    fleet searches only its own collections, with no metadata filter (which would turn HNSW into a scan)."""
+    if fleet == DEFAULT_FLEET:
+        return name[:63]
+    return f"{name[: 63 - len(fleet) - 2]}--{fleet}"
 
 
 @contextmanager
@@ -63,12 +72,14 @@ def make_client(*, path: Path | None = None, url: str | None = None) -> Any:
 class ChromaExperienceIndex:
     """ExperienceIndex over one Chroma collection. Methods are blocking: call them from a worker thread."""
 
-    def __init__(self, client: Any, *, model_name: str, dimension: int) -> None:
+    def __init__(self, client: Any, *, model_name: str, dimension: int, fleet: str = DEFAULT_FLEET) -> None:
         self.client = client
         # Chroma refuses a write larger than its max batch (5,461 rows for the local client): write in chunks.
         # Asked once: for a `chroma run` server the answer is a round trip.
         self._batch = max(int(getattr(client, "get_max_batch_size", lambda: 5000)()), 1)
-        self.name = collection_name(model_name)
+        self.name = collection_name(model_name, fleet)
+        # As recorded before fleets: the model part of the default fleet's (63-character) name.
+        self.model_name = collection_name(model_name)[len(COLLECTION_PREFIX) :]
         self.dimension = dimension
         self._lock = threading.Lock()
         self._collection = self._open()
@@ -78,7 +89,7 @@ class ChromaExperienceIndex:
             self.name,
             embedding_function=None,
             configuration={"hnsw": {"space": "cosine"}},
-            metadata={"embedding_model": self.name[len(COLLECTION_PREFIX) :], "dimension": self.dimension},
+            metadata={"embedding_model": self.model_name, "dimension": self.dimension},
         )
 
     def upsert(self, experiences: Sequence[Experience], vectors: np.ndarray) -> None:

@@ -15,27 +15,29 @@ from typing import Any
 
 import numpy as np
 
-from app.adapters.chroma_index import reachable
+from app.adapters.chroma_index import fleet_collection, reachable
 from app.adapters.embedder import collection_safe
 from app.adapters.lesson_records import KINDS, hit_of, lesson_records
 from app.core.experience import Experience
+from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
 from app.core.ports import LessonHit
 
 COLLECTION_PREFIX = "sevln-lessons-"
 
 
-def lesson_collection_name(kind: LessonKind, model_name: str) -> str:
-    """The collection of `kind` lessons keyed by vectors of `model_name` (3–63 chars, as Chroma requires)."""
-    return f"{COLLECTION_PREFIX}{kind}-{collection_safe(model_name)}"[:63]
+def lesson_collection_name(kind: LessonKind, model_name: str, fleet: str = DEFAULT_FLEET) -> str:
+    """The collection of `kind` lessons keyed by vectors of `model_name` in `fleet` (3–63 chars)."""
+    return fleet_collection(f"{COLLECTION_PREFIX}{kind}-{collection_safe(model_name)}", fleet)
 
 
 class ChromaLessonIndex:
     """LessonIndex over two Chroma collections. Methods are blocking: call them from a worker thread."""
 
-    def __init__(self, client: Any, *, model_name: str, dimension: int) -> None:
+    def __init__(self, client: Any, *, model_name: str, dimension: int, fleet: str = DEFAULT_FLEET) -> None:
         self.client = client
         self.model_name = model_name
+        self.fleet = fleet
         self.dimension = dimension
         self._lock = threading.Lock()
         self._collections = {kind: self._open(kind) for kind in KINDS}
@@ -43,7 +45,7 @@ class ChromaLessonIndex:
 
     def _open(self, kind: LessonKind) -> Any:
         return self.client.get_or_create_collection(
-            lesson_collection_name(kind, self.model_name),
+            lesson_collection_name(kind, self.model_name, self.fleet),
             embedding_function=None,
             configuration={"hnsw": {"space": "cosine"}},
             metadata={"embedding_model": self.model_name, "dimension": self.dimension, "kind": kind},

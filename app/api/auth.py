@@ -1,34 +1,38 @@
-"""API keys with roles: `Authorization: Bearer <key>` (WebSockets may use `?token=`)."""
+"""API keys with roles in fleets: `Authorization: Bearer <key>` (WebSockets may use `?token=`)."""
 
 from __future__ import annotations
 
-import hmac
-from collections.abc import Awaitable, Callable
-from typing import Annotated
+from collections.abc import Awaitable, Callable, Iterable
+from typing import Annotated, Any
 
-from fastapi import Depends, Request
+from fastapi import APIRouter, Depends, FastAPI, Request
+from fastapi.routing import APIRoute
 
 from app.services.errors import Forbidden, Unauthorized
-from app.services.principal import OPEN, Principal, fingerprint
+from app.services.fleets.service import FleetService
+from app.services.principal import OPEN, Principal
 from app.settings import Role, Settings
 
 
-def authenticate(settings: Settings, token: str | None) -> Principal:
-    """The principal for a bearer token; open mode (no keys configured) makes everyone admin."""
+async def authenticate(settings: Settings, fleets: FleetService, token: str | None) -> Principal:
+    """The principal for a bearer token; open mode (no bootstrap keys) makes everyone admin and operator."""
     if settings.open_mode:
         return OPEN
     if not token:
         raise Unauthorized("An API key is required: send 'Authorization: Bearer <key>'.")
-    for key, role in settings.keys.items():
-        if hmac.compare_digest(key.encode(), token.encode()):
-            return Principal(role=role, key_id=fingerprint(key))
-    raise Unauthorized("The API key is not valid.")
+    principal = await fleets.authenticate(token)
+    if principal is None:
+        raise Unauthorized("The API key is not valid.")
+    return principal
 
 
 def authorize(principal: Principal, roles: frozenset[Role]) -> Principal:
-    if principal.role == "admin" or principal.role in roles:
+    """A fleet's admin may do what any role of its fleet may; an operator only what names the operator role."""
+    if principal.operator and "operator" in roles:
         return principal
-    allowed = " or ".join(sorted(roles | {"admin"}))
+    if principal.role in roles or (principal.role == "admin" and roles - {"operator"}):
+        return principal
+    allowed = " or ".join(sorted(roles | ({"admin"} if roles - {"operator"} else set())))
     raise Forbidden(f"This needs the {allowed} role; the key has the {principal.role} role.")
 
 
@@ -40,18 +44,56 @@ def bearer_token(header: str | None) -> str | None:
 
 
 def require(*roles: Role) -> Callable[[Request], Awaitable[Principal]]:
-    """A dependency that authenticates the request and checks its role (admin may do everything)."""
+    """A dependency that authenticates the request and checks its role (admin may do everything in its fleet)."""
     wanted = frozenset(roles)
 
     async def dependency(request: Request) -> Principal:
-        settings: Settings = request.app.state.resources.settings
-        principal = authenticate(settings, bearer_token(request.headers.get("authorization")))
+        resources = request.app.state.resources
+        token = bearer_token(request.headers.get("authorization"))
+        principal = await authenticate(resources.settings, resources.fleets, token)
         return authorize(principal, wanted)
 
+    dependency.roles = wanted  # type: ignore[attr-defined]  # read by document_roles
     return dependency
+
+
+def route_roles(route: APIRoute) -> list[str] | None:
+    """The roles a route's `require(...)` admits (admin added where any fleet role is), or None if public."""
+    for dep in route.dependant.dependencies:
+        roles: frozenset[str] | None = getattr(dep.call, "roles", None)
+        if roles is not None:
+            admitted = set(roles) | ({"admin"} if set(roles) - {"operator"} else set())
+            return sorted(admitted)
+    return None
+
+
+def document_roles(app: FastAPI, routers: Iterable[APIRouter]) -> None:
+    """Write each operation's admitted roles into the OpenAPI document as `x-roles` (the contract says who may
+    call what; the role × fleet matrix test reads it back)."""
+    routers = list(routers)
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        for route in (r for router in routers for r in router.routes):
+            if not isinstance(route, APIRoute) or not route.include_in_schema:
+                continue
+            roles = route_roles(route)
+            for method in route.methods or ():
+                operation = schema["paths"].get(route.path_format, {}).get(method.lower())
+                if operation is not None:
+                    operation["x-roles"] = roles or []
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 RobotCaller = Annotated[Principal, Depends(require("robot"))]
 ReaderCaller = Annotated[Principal, Depends(require("robot", "viewer"))]
 ViewerCaller = Annotated[Principal, Depends(require("viewer"))]
 AdminCaller = Annotated[Principal, Depends(require("admin"))]
+# Fleet and key management: an operator, or a fleet's admin for its own fleet (the service checks which).
+KeyManagerCaller = Annotated[Principal, Depends(require("admin", "operator"))]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path, Request, Response, status
+from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 
 from app.api.auth import ReaderCaller, RobotCaller
 from app.services.environments.schemas import EnvironmentIn, EnvironmentOut
@@ -26,16 +26,21 @@ async def put_environment(
     body: EnvironmentIn,
     response: Response,
     service: EnvironmentsDep,
-    _caller: RobotCaller,
+    caller: RobotCaller,
 ) -> EnvironmentOut:
-    """Register (201) or replace (200) a navigation graph."""
-    out, created = await service.put(environment_id, body)
+    """Register (201) a navigation graph in the caller's fleet; replacing a different graph (200) needs the
+    fleet's admin (re-sending the same graph is a 200 for anyone)."""
+    out, created = await service.put(environment_id, body, caller)
     response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
     return out
 
 
 @router.get("/{environment_id}")
 async def get_environment(
-    environment_id: EnvId, service: EnvironmentsDep, _caller: ReaderCaller
+    environment_id: EnvId,
+    service: EnvironmentsDep,
+    caller: ReaderCaller,
+    version: Annotated[int | None, Query(ge=1, description="An earlier version of the graph.")] = None,
 ) -> EnvironmentOut:
-    return await service.get(environment_id)
+    """The graph now, or at an earlier `version` (every replacement keeps the one before)."""
+    return await service.get(environment_id, caller, version)

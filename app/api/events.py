@@ -14,23 +14,26 @@ from app.bootstrap import Resources
 from app.services.errors import ServiceError
 from app.services.events.bus import Subscription
 from app.services.events.service import EventService
+from app.services.principal import Principal
 
 router = APIRouter(tags=["events"])
 CLOSE_CODES = {401: 4401, 403: 4403, 404: 4404}
 TOO_SLOW = 1013
 
 
-async def _authorize(websocket: WebSocket, token: str | None) -> bool:
+async def _authorize(websocket: WebSocket, token: str | None) -> Principal | None:
+    """The viewer (or the fleet's admin) asking for a stream; None once the socket is closed with the reason."""
     resources: Resources = websocket.app.state.resources
     try:
-        principal = authenticate(
-            resources.settings, token or bearer_token(websocket.headers.get("authorization"))
+        principal = await authenticate(
+            resources.settings,
+            resources.fleets,
+            token or bearer_token(websocket.headers.get("authorization")),
         )
-        authorize(principal, frozenset({"viewer"}))
+        return authorize(principal, frozenset({"viewer"}))
     except ServiceError as exc:
         await websocket.close(code=CLOSE_CODES.get(exc.status_code, 4400), reason=exc.detail[:120])
-        return False
-    return True
+        return None
 
 
 async def _watch_disconnect(websocket: WebSocket, sub: Subscription, events: EventService) -> None:
@@ -56,12 +59,13 @@ async def _replay_all(
     events: EventService,
     last: int,
     *,
+    fleet: str,
     upto: int | None = None,
     skip: Collection[int] = (),
 ) -> int:
-    """Send the stored events with last < id <= upto (default: as far as the tail has delivered), a page at a
-    time; returns the last id read."""
-    async for message in events.replay_all(last, upto=upto, skip=skip):
+    """Send the fleet's stored events with last < id <= upto (default: as far as the tail has delivered), a
+    page at a time; returns the last id read."""
+    async for message in events.replay_all(last, upto=upto, skip=skip, fleet=fleet):
         await websocket.send_json(message)
         last = message["id"]
     return max(last, upto) if upto is not None else last
@@ -101,7 +105,7 @@ async def _pump(
         last = message["seq"]
 
 
-async def _serve(websocket: WebSocket, session_id: str | None, after: int | None) -> None:
+async def _serve(websocket: WebSocket, fleet: str, session_id: str | None, after: int | None) -> None:
     """A session stream subscribes, replays from SQL after `after` and goes live. The all-sessions stream with
     `after` first replays, unsubscribed, page by page up to what the tail has delivered (so a long replay
     holds no live backlog), then subscribes, replays the few events delivered meanwhile, and goes live."""
@@ -114,16 +118,20 @@ async def _serve(websocket: WebSocket, session_id: str | None, after: int | None
         await websocket.accept()
         late: set[int] = set()
         if session_id is not None:
-            sub = events.bus.subscribe(session_id)
+            sub = events.bus.subscribe(session_id, fleet=fleet)
             watcher = asyncio.create_task(_watch_disconnect(websocket, sub, events))
             last = await _replay_session(websocket, events, session_id, after or 0)
         else:
-            caught_up = await _replay_all(websocket, events, after) if after is not None else None
-            sub = events.bus.subscribe(None)
+            caught_up = (
+                await _replay_all(websocket, events, after, fleet=fleet) if after is not None else None
+            )
+            sub = events.bus.subscribe(None, fleet=fleet)
             position = await events.position()  # taken with the subscription: nothing falls in between
             watcher = asyncio.create_task(_watch_disconnect(websocket, sub, events))
             if caught_up is not None and caught_up < position.watermark:
-                await _replay_all(websocket, events, caught_up, upto=position.watermark, skip=position.late)
+                await _replay_all(
+                    websocket, events, caught_up, fleet=fleet, upto=position.watermark, skip=position.late
+                )
             last = position.watermark
             late = {i for i in position.late if after is None or i > after}
         await _pump(websocket, sub, events, session_id=session_id, last=last, late=late)
@@ -146,14 +154,15 @@ async def session_events(
     after_seq: Annotated[int, Query(ge=0)] = 0,
     token: str | None = None,
 ) -> None:
-    """Events of one session with seq > after_seq, then live ones."""
-    if not await _authorize(websocket, token):
+    """Events of one session with seq > after_seq, then live ones (a session of another fleet does not exist)."""
+    principal = await _authorize(websocket, token)
+    if principal is None:
         return
     resources: Resources = websocket.app.state.resources
-    if not await resources.events.session_exists(session_id):
+    if not await resources.events.session_exists(session_id, principal.fleet):
         await websocket.close(code=4404, reason=f"There is no session {session_id}.")
         return
-    await _serve(websocket, session_id, after_seq)
+    await _serve(websocket, principal.fleet, session_id, after_seq)
 
 
 @router.websocket("/v1/events")
@@ -162,7 +171,9 @@ async def all_events(
     after_id: Annotated[int | None, Query(ge=0)] = None,
     token: str | None = None,
 ) -> None:
-    """Live events of all sessions; with `after_id` (an extension) first those with a larger global id."""
-    if not await _authorize(websocket, token):
+    """Live events of all the fleet's sessions; with `after_id` (an extension) first those with a larger global
+    id."""
+    principal = await _authorize(websocket, token)
+    if principal is None:
         return
-    await _serve(websocket, None, after_id)
+    await _serve(websocket, principal.fleet, None, after_id)

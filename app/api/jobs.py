@@ -23,7 +23,7 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 async def get_job(
     job_id: str,
     service: JobsDep,
-    _caller: ReaderCaller,
+    caller: ReaderCaller,
     wait_s: Annotated[
         float,
         Query(
@@ -35,4 +35,4 @@ async def get_job(
     ] = 0.0,
 ) -> JobOut:
     """A background job: status, attempts, result (`experience_ids`) and the last error."""
-    return await service.get(job_id, wait_s)
+    return await service.get(job_id, caller.fleet, wait_s)

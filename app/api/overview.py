@@ -39,7 +39,7 @@ async def get_overview(
 @router.get("/sessions")
 async def list_session_summaries(
     service: OverviewDep,
-    _caller: ViewerCaller,
+    caller: ViewerCaller,
     status_: Annotated[Literal["active", "stopped", "finished"] | None, Query(alias="status")] = None,
     outcome: Annotated[
         Literal["failed"] | None,
@@ -54,6 +54,7 @@ async def list_session_summaries(
 ) -> SessionSummaryPage:
     """Sessions newest first, each with its latest step and reflection job."""
     return await service.sessions(
+        caller,
         status=status_,
         outcome=outcome,
         environment_id=environment_id,
@@ -64,6 +65,6 @@ async def list_session_summaries(
 
 
 @router.get("/sessions/{session_id}")
-async def get_session_summary(session_id: str, service: OverviewDep, _caller: ViewerCaller) -> SessionSummary:
+async def get_session_summary(session_id: str, service: OverviewDep, caller: ViewerCaller) -> SessionSummary:
     """One session as the list shows it, with its reference path and feedback."""
-    return await service.session(session_id)
+    return await service.session(session_id, caller)

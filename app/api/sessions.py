@@ -37,19 +37,21 @@ async def create_session(body: SessionCreate, service: SessionsDep, caller: Robo
 @router.get("")
 async def list_sessions(
     service: SessionsDep,
-    _caller: ReaderCaller,
+    caller: ReaderCaller,
     status_: Annotated[Literal["active", "stopped", "finished"] | None, Query(alias="status")] = None,
     environment_id: str | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: str | None = None,
 ) -> Page[SessionOut]:
     """Sessions, oldest first, with cursor paging."""
-    return await service.page(status=status_, environment_id=environment_id, limit=limit, cursor=cursor)
+    return await service.page(
+        caller, status=status_, environment_id=environment_id, limit=limit, cursor=cursor
+    )
 
 
 @router.get("/{session_id}")
-async def get_session(session_id: str, service: SessionsDep, _caller: ReaderCaller) -> SessionOut:
-    return await service.get(session_id)
+async def get_session(session_id: str, service: SessionsDep, caller: ReaderCaller) -> SessionOut:
+    return await service.get(session_id, caller)
 
 
 @router.post("/{session_id}/steps")
@@ -69,6 +71,6 @@ async def finish_session(
 
 
 @router.get("/{session_id}/map")
-async def get_map(session_id: str, service: SessionsDep, _caller: ReaderCaller) -> MapOut:
+async def get_map(session_id: str, service: SessionsDep, caller: ReaderCaller) -> MapOut:
     """The verbal topological map after the latest step."""
-    return await service.map(session_id)
+    return await service.map(session_id, caller)

@@ -25,6 +25,9 @@ class Provenance(BaseModel):
 
     outcome: OutcomeSource
     feedback_text: bool = False
+    # Whose episode it was: the fleet, and the actor (role:key fingerprint) that started the session.
+    fleet: str | None = None
+    key: str | None = None
 
     @property
     def verified(self) -> bool:

@@ -105,9 +105,17 @@ class NavigationAgent:
                 return list(found)
         return self.landmarks.extract(instruction)
 
-    async def start(self, instruction: str, config: AgentConfig | None = None) -> EpisodeState:
-        """Begin an episode: extract landmarks, retrieve N experiences (zero-shot if the index fails)."""
+    async def start(
+        self,
+        instruction: str,
+        config: AgentConfig | None = None,
+        *,
+        retriever: ExperienceRetriever | None = None,
+    ) -> EpisodeState:
+        """Begin an episode: extract landmarks, retrieve N experiences (zero-shot if the index fails) from
+        `retriever` (a fleet's; default: the agent's own)."""
         config = config or AgentConfig()
+        retriever = retriever or self.retriever
         if not instruction.strip():
             raise ValueError("the instruction is empty")
         if config.policy not in self.policies:
@@ -116,7 +124,7 @@ class NavigationAgent:
         t0 = time.perf_counter()
         note = None
         try:
-            hits = await self.retriever.retrieve(landmarks, instruction, config.shots, config.exclude)
+            hits = await retriever.retrieve(landmarks, instruction, config.shots, config.exclude)
         except Exception as exc:  # noqa: BLE001 - any index failure degrades to zero-shot, and says so
             hits = []
             note = f"experience retrieval failed ({type(exc).__name__}: {exc}); running zero-shot"
@@ -131,17 +139,20 @@ class NavigationAgent:
             retrieval_note=note,
         )
 
-    async def lessons_for(self, state: EpisodeState) -> LessonContext:
+    async def lessons_for(
+        self, state: EpisodeState, retriever: ExperienceRetriever | None = None
+    ) -> LessonContext:
         """Lessons for each sub-instruction of the episode's instruction and for its final target (none when the
         session asked for no experience, or when the lesson index fails: the step then decides without)."""
-        if state.config.shots == 0 or self.retriever.lessons is None:
+        retriever = retriever or self.retriever
+        if state.config.shots == 0 or retriever.lessons is None:
             return LessonContext()
         subs = split_instruction(state.instruction)
         exclude = state.config.exclude
 
         def find() -> LessonContext:
-            move = self.retriever.lessons_for([s.text for s in subs], "move", LESSON_SHOTS, exclude)
-            stop = self.retriever.lessons_for([subs[-1].target_text], "stop", LESSON_SHOTS, exclude)[0]
+            move = retriever.lessons_for([s.text for s in subs], "move", LESSON_SHOTS, exclude)
+            stop = retriever.lessons_for([subs[-1].target_text], "stop", LESSON_SHOTS, exclude)[0]
             return LessonContext(move=move, stop=stop)
 
         try:
@@ -151,9 +162,15 @@ class NavigationAgent:
             return LessonContext()
 
     async def step(
-        self, state: EpisodeState, observation: Observation, step_index: int | None = None
+        self,
+        state: EpisodeState,
+        observation: Observation,
+        step_index: int | None = None,
+        *,
+        retriever: ExperienceRetriever | None = None,
     ) -> StepResult:
-        """Decide one step; the state passed in is not modified (a new one is returned)."""
+        """Decide one step (lessons from `retriever`, a fleet's; default the agent's own); the state passed in
+        is not modified (a new one is returned)."""
         t0 = time.perf_counter()
         if state.status != "active":
             raise EpisodeStopped("the episode has stopped; no further steps are accepted")
@@ -165,7 +182,7 @@ class NavigationAgent:
         description, describe_usage = await self.describer.describe_counted(observation)
         self._report_usage("describe", describe_usage)
         vmap.observe(observation, description)
-        lessons = await self.lessons_for(state)
+        lessons = await self.lessons_for(state, retriever)
         ctx = DecisionContext(
             step_index=expected,
             instruction=state.instruction,

@@ -7,12 +7,13 @@ import asyncio
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from app.core.episode import Exclusion
 from app.core.experience import Experience, landmark_query_text
+from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
 from app.core.ports import Embedder, ExperienceIndex, LessonHit, LessonIndex
 
@@ -154,3 +155,42 @@ class ExperienceRetriever:
 
 def _path_of(value: object) -> str | None:
     return None if value is None else str(value)
+
+
+class FleetRetrievers:
+    """One ExperienceRetriever per fleet, each over that fleet's own indexes, opened on first use: what a
+    fleet retrieves can only be what was written for it (no filter to forget, no scan of other fleets)."""
+
+    def __init__(
+        self, default: ExperienceRetriever, open_fleet: Callable[[str], ExperienceRetriever] | None = None
+    ) -> None:
+        self.default = default
+        self._open = open_fleet
+        self._by_fleet: dict[str, ExperienceRetriever] = {DEFAULT_FLEET: default}
+        self._lock = threading.Lock()
+
+    def opened(self, fleet: str) -> ExperienceRetriever | None:
+        """The fleet's retriever if this process has opened it already."""
+        return self._by_fleet.get(fleet)
+
+    def open_sync(self, fleet: str) -> ExperienceRetriever:
+        """The fleet's retriever, opening its indexes when needed. Blocking (a vector-store round trip)."""
+        with self._lock:
+            found = self._by_fleet.get(fleet)
+            if found is None:
+                if self._open is None:
+                    raise ValueError(f"this store has no indexes for fleet '{fleet}'")
+                found = self._by_fleet[fleet] = self._open(fleet)
+            return found
+
+    async def get(self, fleet: str) -> ExperienceRetriever:
+        """The fleet's retriever; the first call per fleet opens its indexes off the event loop."""
+        found = self._by_fleet.get(fleet)
+        if found is not None:
+            return found
+        return await asyncio.to_thread(self.open_sync, fleet)
+
+    def all(self) -> list[tuple[str, ExperienceRetriever]]:
+        """The fleets opened so far, with their retrievers."""
+        with self._lock:
+            return list(self._by_fleet.items())

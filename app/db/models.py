@@ -1,4 +1,5 @@
-"""SQL schema: sessions, steps, environments, jobs, events, experiences and their history."""
+"""SQL schema: fleets and their keys; sessions, steps, environments, jobs, events, experiences and their history,
+each carrying the fleet it belongs to."""
 
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+from app.core.fleet import DEFAULT_FLEET
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -59,15 +62,59 @@ class Base(DeclarativeBase):
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON, datetime: UTCDateTime}
 
 
+def fleet_column(*, primary_key: bool = False, index: bool = True) -> Mapped[str]:
+    """The fleet a row belongs to; rows from before fleets existed belong to the default fleet."""
+    return mapped_column(
+        String(24),
+        primary_key=primary_key,
+        index=index and not primary_key,
+        default=DEFAULT_FLEET,
+        server_default=DEFAULT_FLEET,
+    )
+
+
+class FleetRow(Base):
+    """A tenant: its keys, sessions, environments, events and experiences are invisible to every other fleet."""
+
+    __tablename__ = "fleets"
+
+    id: Mapped[str] = mapped_column(String(24), primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    # Which new experiences land active in this fleet ("verified" / "open"); None: SEVLN_EXPERIENCE_ADMISSION.
+    admission: Mapped[str | None] = mapped_column(String(16))
+    created_by: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ApiKeyRow(Base):
+    """An API key created through the API: only its SHA-256 is stored; `revoked_at` ends it."""
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    fleet_id: Mapped[str] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"), index=True)
+    role: Mapped[str] = mapped_column(String(16))
+    label: Mapped[str] = mapped_column(String(200))
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    fingerprint: Mapped[str] = mapped_column(String(10))
+    created_by: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    rotated_at: Mapped[datetime | None]
+    revoked_at: Mapped[datetime | None]
+
+
 class SessionRow(Base):
     """One navigation episode; `state` is the agent's EpisodeState (map included) after the latest step."""
 
     __tablename__ = "sessions"
 
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    fleet_id: Mapped[str] = fleet_column()
     status: Mapped[str] = mapped_column(String(16), index=True)
     instruction: Mapped[str] = mapped_column(Text)
     environment_id: Mapped[str | None] = mapped_column(String(200), index=True)
+    # The version of the environment's graph the session was scored on at finish.
+    environment_version: Mapped[int | None] = mapped_column(Integer)
     external_id: Mapped[str | None] = mapped_column(String(200))
     config: Mapped[dict[str, Any]]
     meta: Mapped[dict[str, Any]] = mapped_column("metadata", JSON)
@@ -105,15 +152,31 @@ class StepRow(Base):
 
 
 class EnvironmentRow(Base):
-    """A registered navigation graph (contract wire form)."""
+    """A registered navigation graph (contract wire form), at its current version."""
 
     __tablename__ = "environments"
 
+    fleet_id: Mapped[str] = fleet_column(primary_key=True)
     id: Mapped[str] = mapped_column(String(200), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
     nodes: Mapped[list[Any]]
     edges: Mapped[list[Any]]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class EnvironmentVersionRow(Base):
+    """Every graph an environment ever had, so a past session's metrics can be recomputed on its version."""
+
+    __tablename__ = "environment_versions"
+
+    fleet_id: Mapped[str] = mapped_column(String(24), primary_key=True)
+    environment_id: Mapped[str] = mapped_column(String(200), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+    nodes: Mapped[list[Any]]
+    edges: Mapped[list[Any]]
+    created_by: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class JobRow(Base):
@@ -124,6 +187,7 @@ class JobRow(Base):
 
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
     kind: Mapped[str] = mapped_column(String(32))
+    fleet_id: Mapped[str] = fleet_column(index=False)
     status: Mapped[str] = mapped_column(String(16))
     session_id: Mapped[str | None] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
@@ -141,9 +205,10 @@ class EventRow(Base):
     """A state change of a session; `seq` is monotonic per session, `id` global (for replay of all streams)."""
 
     __tablename__ = "events"
-    __table_args__ = (UniqueConstraint("session_id", "seq"),)
+    __table_args__ = (UniqueConstraint("session_id", "seq"), Index("ix_events_fleet_id_id", "fleet_id", "id"))
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    fleet_id: Mapped[str] = fleet_column(index=False)
     session_id: Mapped[str] = mapped_column(String(40))
     seq: Mapped[int]
     type: Mapped[str] = mapped_column(String(40))
@@ -156,6 +221,7 @@ class ExperienceRow(Base):
 
     __tablename__ = "experiences"
 
+    fleet_id: Mapped[str] = fleet_column(primary_key=True)
     id: Mapped[str] = mapped_column(String(64), primary_key=True)
     status: Mapped[str] = mapped_column(String(16), index=True)
     version: Mapped[int] = mapped_column(Integer)
@@ -173,8 +239,11 @@ class ExperienceHistoryRow(Base):
 
     __tablename__ = "experience_history"
 
+    __table_args__ = (Index("ix_experience_history_fleet_experience", "fleet_id", "experience_id"),)
+
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    experience_id: Mapped[str] = mapped_column(String(64), index=True)
+    fleet_id: Mapped[str] = fleet_column(index=False)
+    experience_id: Mapped[str] = mapped_column(String(64))
     version: Mapped[int] = mapped_column(Integer)
     action: Mapped[str] = mapped_column(String(16))
     actor: Mapped[str] = mapped_column(String(100))

@@ -33,6 +33,7 @@ from app.observability import ServiceMetrics
 from app.services.environments.graphs import EnvironmentGraphs
 from app.services.events.service import EventService, Outbox
 from app.services.experiences.service import ExperienceService
+from app.services.fleets import repository as fleets_repo
 from app.services.jobs import repository as jobs_repo
 from app.services.jobs.queue import reflection_input
 from app.services.sessions import repository as sessions_repo
@@ -302,7 +303,14 @@ class ReflectionJobRunner:
 
     async def _inputs_of(self, db: AsyncSession, session: SessionRow) -> ReflectionInput:
         """agent.reflect's arguments from a session row read with its state."""
-        graph = await self.graphs.get(db, session.environment_id) if session.environment_id else None
+        graph = None
+        if session.environment_id:  # the graph the session was scored on, else the current one
+            if session.environment_version is not None:
+                graph = await self.graphs.at(
+                    db, session.fleet_id, session.environment_id, session.environment_version
+                )
+            if graph is None:
+                graph = await self.graphs.get(db, session.fleet_id, session.environment_id)
         return reflection_input(
             state=EpisodeState.model_validate(session.state),
             session_id=session.id,
@@ -327,10 +335,17 @@ class ReflectionJobRunner:
             ids = [experience.id] if experience is not None else []
             created = False
             if experience is not None:
-                experience.status = admitted_status(
-                    Provenance.model_validate(experience.metadata.get("provenance") or {"outcome": "none"}),
-                    self.admission,
+                provenance = Provenance.model_validate(
+                    experience.metadata.get("provenance") or {"outcome": "none"}
                 )
+                fleet = await fleets_repo.get_fleet(db, session.fleet_id) if session is not None else None
+                if session is not None:  # whose episode it was: the fleet and the key that drove it
+                    provenance = provenance.model_copy(
+                        update={"fleet": session.fleet_id, "key": session.created_by}
+                    )
+                    experience.metadata["provenance"] = provenance.model_dump()
+                policy = fleet.admission if fleet is not None and fleet.admission else self.admission
+                experience.status = admitted_status(provenance, policy)  # type: ignore[arg-type]
                 created = await self.experiences.insert_if_absent(db, experience, actor=self.actor)
                 if created:  # a re-run finds the row (maybe curated since): SQL's copy stays what is indexed
                     await self.experiences.index_upsert([experience], vectors)

@@ -52,7 +52,7 @@ async def test_overview_counts_the_load_the_backlog_the_store_and_the_curve(app_
         assert resp.status_code == 200, resp.text
         o = resp.json()
         steps = len(first["steps"]) + len(second["steps"]) + 1
-        assert o["caller"] == {"role": "admin", "actor": "admin:open"}
+        assert o["caller"] == {"role": "admin", "actor": "admin:open", "fleet_id": "default"}
         assert o["sessions"] == {"active": 1, "stopped": 0, "finished": 2, "total": 3}
         assert o["active_robots"] == 1
         assert o["steps"]["count"] == steps and not o["steps"]["sampled"]

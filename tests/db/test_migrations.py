@@ -44,3 +44,58 @@ async def test_processes_starting_together_migrate_a_fresh_postgresql_once(postg
         for engine in engines:
             await engine.dispose()
         postgres.drop_schema(schema)
+
+
+def _upgrade_to(connection, revision: str) -> None:  # type: ignore[no-untyped-def]
+    from alembic import command
+
+    from app.db.migrate import alembic_config
+
+    cfg = alembic_config()
+    cfg.attributes["connection"] = connection
+    command.upgrade(cfg, revision)
+
+
+async def test_rows_from_before_fleets_join_the_default_fleet(tmp_path: Path) -> None:
+    """A store created before fleets keeps every row, now in the `default` fleet; environments and experiences
+    are keyed by (fleet, id) afterwards, so another fleet may reuse an id."""
+    engine = create_engine(f"sqlite+aiosqlite:///{tmp_path / 'old.db'}")
+    try:
+        async with engine.begin() as conn:
+            await conn.run_sync(_upgrade_to, "0001")
+            now = "2026-12-01 10:00:00"
+            await conn.exec_driver_sql(
+                "INSERT INTO environments (id, nodes, edges, created_at, updated_at) "
+                f"VALUES ('scan1', '[]', '[]', '{now}', '{now}')"
+            )
+            await conn.exec_driver_sql(
+                "INSERT INTO experiences (id, status, version, instruction, landmark_tags, body, created_at, "
+                f"updated_at) VALUES ('exp1', 'active', 1, 'go', '', '{{}}', '{now}', '{now}')"
+            )
+            await conn.exec_driver_sql(
+                "INSERT INTO sessions (id, status, instruction, config, metadata, landmarks, retrieved, state, "
+                f"step_count, last_seq, created_at, updated_at) VALUES ('ses1', 'active', 'go', '{{}}', '{{}}', "
+                f"'[]', '[]', '{{}}', 0, 1, '{now}', '{now}')"
+            )
+            await conn.exec_driver_sql(
+                "INSERT INTO events (session_id, seq, type, ts, data) "
+                f"VALUES ('ses1', 1, 'session.created', '{now}', '{{}}')"
+            )
+        await upgrade_head(engine)
+        assert await schema_diff(engine) == []
+        async with engine.begin() as conn:
+            for table in ("environments", "experiences", "sessions", "events"):
+                fleets = (await conn.exec_driver_sql(f"SELECT fleet_id FROM {table}")).scalars().all()
+                assert fleets == ["default"], table
+            assert (await conn.exec_driver_sql("SELECT id FROM fleets")).scalars().all() == ["default"]
+            await conn.exec_driver_sql(
+                "INSERT INTO fleets (id, name, created_by, created_at) VALUES ('north', 'N', 'test', "
+                f"'{now}')"
+            )
+            await conn.exec_driver_sql(
+                "INSERT INTO environments (fleet_id, id, nodes, edges, created_at, updated_at) "
+                f"VALUES ('north', 'scan1', '[]', '[]', '{now}', '{now}')"
+            )
+            assert (await conn.exec_driver_sql("SELECT count(*) FROM environments")).scalar_one() == 2
+    finally:
+        await engine.dispose()

@@ -157,6 +157,7 @@ EVENT_MESSAGE: dict[str, Any] = {
         "ts": {"type": "string", "format": "date-time"},
         "data": {"type": "object"},
         "id": {"type": "integer", "minimum": 1},
+        "fleet_id": {"type": "string", "minLength": 1},
     },
     "required": ["seq", "type", "session_id", "ts", "data", "id"],
     "additionalProperties": False,
@@ -643,6 +644,7 @@ def test_event_message_shape_matches_the_code() -> None:
         session_id="ses_0123456789abcdef0123",
         ts=datetime(2026, 12, 15, 4, 31, 29, 6979, tzinfo=UTC),
         data={"job_id": "job_0123456789abcdef0123", "attempt": 1},
+        fleet_id="default",
     )
     message = service.to_message(row)
     assert set(message) == set(EVENT_MESSAGE["properties"])

@@ -1,13 +1,14 @@
 """Navigation graphs of registered environments, built once per version of the environment and kept in memory.
 
 Every finish (server-side metrics) and every reflection job needs the episode's graph; building it from the
-stored wire form costs ~2 ms per R2R scan (JSON and networkx). The cache is keyed by `updated_at`, read with a
-one-column query each time, so a PUT that replaces an environment (from any process) is seen at once."""
+stored wire form costs ~2 ms per R2R scan (JSON and networkx). The cache is keyed by (fleet, id, version); the
+current version is read with a one-column query each time, so a PUT that replaces an environment (from any
+process) is seen at once, and a past version (a session scored on it) stays readable."""
 
 from __future__ import annotations
 
 from collections import OrderedDict
-from datetime import datetime
+from typing import Any
 
 from sqlalchemy.ext.asyncio import AsyncSession
 
@@ -18,28 +19,41 @@ GRAPH_CACHE_SIZE = 128
 
 
 class EnvironmentGraphs:
-    """An LRU of (environment id → graph at one `updated_at`)."""
+    """An LRU of ((fleet, environment id, version) → graph)."""
 
     def __init__(self, size: int = GRAPH_CACHE_SIZE) -> None:
         self.size = size
-        self._items: OrderedDict[str, tuple[datetime, NavigationGraph]] = OrderedDict()
+        self._items: OrderedDict[tuple[str, str, int], NavigationGraph] = OrderedDict()
 
-    async def get(self, db: AsyncSession, environment_id: str) -> NavigationGraph | None:
-        """The environment's current graph, or None when it is not registered."""
-        version = await repo.updated_at(db, environment_id)
+    async def current(
+        self, db: AsyncSession, fleet: str, environment_id: str
+    ) -> tuple[int, NavigationGraph] | None:
+        """The fleet's environment's current version and graph, or None when it is not registered."""
+        version = await repo.current_version(db, fleet, environment_id)
         if version is None:
-            self._items.pop(environment_id, None)
             return None
-        item = self._items.get(environment_id)
-        if item is not None and item[0] == version:
-            self._items.move_to_end(environment_id)
-            return item[1]
-        row = await repo.get(db, environment_id)
+        graph = await self.at(db, fleet, environment_id, version)
+        return None if graph is None else (version, graph)
+
+    async def get(self, db: AsyncSession, fleet: str, environment_id: str) -> NavigationGraph | None:
+        """The current graph (None when the environment is not registered)."""
+        found = await self.current(db, fleet, environment_id)
+        return None if found is None else found[1]
+
+    async def at(
+        self, db: AsyncSession, fleet: str, environment_id: str, version: int
+    ) -> NavigationGraph | None:
+        """The graph of one version of the environment (None when there is no such version)."""
+        key = (fleet, environment_id, version)
+        graph = self._items.get(key)
+        if graph is not None:
+            self._items.move_to_end(key)
+            return graph
+        row: Any = await repo.get_version(db, fleet, environment_id, version)
         if row is None:
             return None
         graph = NavigationGraph.from_wire(row.nodes, row.edges)
-        self._items[environment_id] = (row.updated_at, graph)
-        self._items.move_to_end(environment_id)
+        self._items[key] = graph
         while len(self._items) > self.size:
             self._items.popitem(last=False)
         return graph

@@ -31,5 +31,10 @@ class EnvironmentOut(BaseModel):
     edges: list[tuple[str, str]]
     node_count: int
     edge_count: int
+    version: int = Field(
+        default=1,
+        description="1 when registered, +1 on every replacement; a session's metrics name the version they were "
+        "scored on (`environment_version`), and GET ?version=N returns that graph.",
+    )
     created_at: datetime
     updated_at: datetime

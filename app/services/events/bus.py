@@ -13,15 +13,19 @@ Message = dict[str, Any]
 
 @dataclass(eq=False)
 class Subscription:
-    """One listener: all sessions (`session_id` None) or one session."""
+    """One listener: all sessions of a fleet (`session_id` None) or one session. `fleet` None listens to every
+    fleet (in-process consumers only; every stream a client opens names its fleet)."""
 
     session_id: str | None
     queue: asyncio.Queue[Message | None]
+    fleet: str | None = None
     id: int = 0
     overflowed: bool = False
     closed: asyncio.Event = field(default_factory=asyncio.Event)
 
     def wants(self, message: Message) -> bool:
+        if self.fleet is not None and message.get("fleet_id") != self.fleet:
+            return False
         return self.session_id is None or message.get("session_id") == self.session_id
 
 
@@ -34,8 +38,10 @@ class EventBus:
         self._ids = itertools.count(1)
         self.dropped = 0
 
-    def subscribe(self, session_id: str | None = None) -> Subscription:
-        sub = Subscription(session_id=session_id, queue=asyncio.Queue(self.queue_size), id=next(self._ids))
+    def subscribe(self, session_id: str | None = None, fleet: str | None = None) -> Subscription:
+        sub = Subscription(
+            session_id=session_id, queue=asyncio.Queue(self.queue_size), fleet=fleet, id=next(self._ids)
+        )
         self._subs[sub.id] = sub
         return sub
 

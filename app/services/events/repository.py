@@ -13,10 +13,12 @@ from app.db.models import EventRow, utcnow
 
 
 class Sequenced(Protocol):
-    """What numbers a session's events: its id and the last `seq` used (a SessionRow, or a reservation)."""
+    """What numbers a session's events: its id, its fleet and the last `seq` used (a SessionRow, or a
+    reservation)."""
 
     id: str
     last_seq: int
+    fleet_id: str
 
 
 @dataclass
@@ -25,13 +27,21 @@ class Reserved:
 
     id: str
     last_seq: int
+    fleet_id: str
 
 
 def append(db: AsyncSession, session: Sequenced, type_: str, data: dict[str, Any]) -> EventRow:
     """Add the next event of `session` (the caller holds its row lock / the SQLite write lock). The row is
     written by the transaction's next flush (at the latest its commit), which also assigns its global id."""
     session.last_seq += 1
-    row = EventRow(session_id=session.id, seq=session.last_seq, type=type_, ts=utcnow(), data=data)
+    row = EventRow(
+        fleet_id=session.fleet_id,
+        session_id=session.id,
+        seq=session.last_seq,
+        type=type_,
+        ts=utcnow(),
+        data=data,
+    )
     db.add(row)
     return row
 
@@ -47,10 +57,12 @@ async def after_seq(db: AsyncSession, session_id: str, seq: int, limit: int = 10
 
 
 async def after_id(
-    db: AsyncSession, event_id: int, limit: int = 1000, *, upto: int | None = None
+    db: AsyncSession, event_id: int, limit: int = 1000, *, upto: int | None = None, fleet: str | None = None
 ) -> Sequence[EventRow]:
-    """Events with `event_id < id` (and `id <= upto`), oldest first."""
+    """Events with `event_id < id` (and `id <= upto`, and of `fleet`), oldest first."""
     stmt = select(EventRow).where(EventRow.id > event_id)
+    if fleet is not None:
+        stmt = stmt.where(EventRow.fleet_id == fleet)
     if upto is not None:
         stmt = stmt.where(EventRow.id <= upto)
     return (await db.execute(stmt.order_by(EventRow.id).limit(limit))).scalars().all()

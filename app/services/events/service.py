@@ -39,6 +39,7 @@ def to_message(row: EventRow) -> Message:
         "ts": row.ts.isoformat(),
         "data": row.data,
         "id": row.id,
+        "fleet_id": row.fleet_id,
     }
 
 
@@ -137,9 +138,10 @@ class EventService:
             self.fanout.ring(max(int(m["id"]) for m in messages))
 
     # -- replay from SQL ------------------------------------------------------------------------------------
-    async def session_exists(self, session_id: str) -> bool:
+    async def session_exists(self, session_id: str, fleet: str) -> bool:
         async with self.db() as db:
-            return await sessions_repo.get(db, session_id, with_state=False) is not None
+            row = await sessions_repo.get(db, session_id, with_state=False)
+        return row is not None and row.fleet_id == fleet
 
     async def replay_session(self, session_id: str, after_seq: int) -> AsyncIterator[Message]:
         """The session's events with seq > after_seq, oldest first, read in batches."""
@@ -154,7 +156,7 @@ class EventService:
                 return
 
     async def replay_all(
-        self, after_id: int, *, upto: int | None = None, skip: Collection[int] = ()
+        self, after_id: int, *, upto: int | None = None, skip: Collection[int] = (), fleet: str | None = None
     ) -> AsyncIterator[Message]:
         """Every session's events with after_id < id <= upto, oldest first, one page of REPLAY_BATCH rows
         in memory at a time (a short read transaction per page), leaving out the ids of `skip`. Without
@@ -166,7 +168,7 @@ class EventService:
             if bound is not None and last >= bound:
                 return
             async with self.db() as db:
-                rows = await events_repo.after_id(db, last, REPLAY_BATCH, upto=bound)
+                rows = await events_repo.after_id(db, last, REPLAY_BATCH, upto=bound, fleet=fleet)
             for row in rows:
                 last = row.id
                 if row.id not in skip:

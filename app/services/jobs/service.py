@@ -41,26 +41,26 @@ class JobService:
         self.db = db
         self.bus = bus
 
-    async def _read(self, job_id: str) -> JobOut:
+    async def _read(self, job_id: str, fleet: str) -> JobOut:
         async with self.db() as db:
             row = await repo.get(db, job_id)
-        if row is None:
+        if row is None or row.fleet_id != fleet:
             raise NotFound(f"There is no job {job_id}.")
         return job_out(row)
 
-    async def get(self, job_id: str, wait_s: float = 0.0) -> JobOut:
+    async def get(self, job_id: str, fleet: str, wait_s: float = 0.0) -> JobOut:
         """The job now, or, with `wait_s` > 0, as soon as it is done or failed (at most `wait_s` later).
 
         Waiting listens on the event bus for the session's reflection.done/failed (the worker may be another
         process: the fan-out brings its events here), so a robot learns of the new experience at once instead
         of polling."""
-        job = await self._read(job_id)
+        job = await self._read(job_id, fleet)
         if wait_s <= 0 or job.status in TERMINAL or self.bus is None:
             return job
         deadline = time.monotonic() + min(wait_s, MAX_WAIT_S)
-        sub = self.bus.subscribe(job.session_id)
+        sub = self.bus.subscribe(job.session_id, fleet=fleet)
         try:
-            job = await self._read(job_id)  # it may have finished before the subscription
+            job = await self._read(job_id, fleet)  # it may have finished before the subscription
             while job.status not in TERMINAL:
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -76,7 +76,7 @@ class JobService:
                     or (message.get("data") or {}).get("job_id") != job_id
                 ):
                     continue
-                job = await self._read(job_id)
+                job = await self._read(job_id, fleet)
         finally:
             self.bus.unsubscribe(sub)
         return job

@@ -1,5 +1,5 @@
-"""The overview's SQL: every read is bounded (newest rows by primary key, counts over indexed columns), so the
-page costs the same on a store of a hundred sessions or of a million."""
+"""The overview's SQL, always of one fleet: every read is bounded (newest rows by primary key, counts over
+indexed columns), so the page costs the same on a store of a hundred sessions or of a million."""
 
 from __future__ import annotations
 
@@ -19,24 +19,28 @@ HISTORY_MAX = 20_000
 SIZE_ACTIONS = ("created", "imported", "deleted")
 
 
-async def latest_event_id(db: AsyncSession) -> int:
-    return int((await db.execute(select(func.max(EventRow.id)))).scalar_one_or_none() or 0)
+async def latest_event_id(db: AsyncSession, fleet: str) -> int:
+    stmt = select(func.max(EventRow.id)).where(EventRow.fleet_id == fleet)
+    return int((await db.execute(stmt)).scalar_one_or_none() or 0)
 
 
-async def count_by_status(db: AsyncSession, column: Any) -> dict[str, int]:
-    """{status: rows} of one table's indexed `status` column."""
-    rows = await db.execute(select(column, func.count()).group_by(column))
+async def count_by_status(db: AsyncSession, table: Any, fleet: str) -> dict[str, int]:
+    """{status: rows} of one table's indexed `status` column, in one fleet."""
+    stmt = select(table.status, func.count()).where(table.fleet_id == fleet).group_by(table.status)
+    rows = await db.execute(stmt)
     return {str(status): int(n) for status, n in rows.all()}
 
 
-async def oldest_queued_job(db: AsyncSession) -> datetime | None:
-    stmt = select(func.min(JobRow.created_at)).where(JobRow.status == "queued")
+async def oldest_queued_job(db: AsyncSession, fleet: str) -> datetime | None:
+    stmt = select(func.min(JobRow.created_at)).where(JobRow.status == "queued", JobRow.fleet_id == fleet)
     return (await db.execute(stmt)).scalar_one_or_none()
 
 
-async def active_since(db: AsyncSession, since: datetime) -> int:
-    """Sessions still active that changed (decided a step, or started) at or after `since`."""
-    stmt = select(func.count()).where(SessionRow.status == "active", SessionRow.updated_at >= since)
+async def active_since(db: AsyncSession, since: datetime, fleet: str) -> int:
+    """Sessions of the fleet still active that changed (decided a step, or started) at or after `since`."""
+    stmt = select(func.count()).where(
+        SessionRow.status == "active", SessionRow.updated_at >= since, SessionRow.fleet_id == fleet
+    )
     return int((await db.execute(stmt)).scalar_one())
 
 
@@ -44,31 +48,35 @@ _TOTAL_MS = StepRow.response[("server_timing", "total_ms")].as_float()
 _POLICY_MS = StepRow.response[("server_timing", "policy_ms")].as_float()
 
 
-async def newest_steps(db: AsyncSession, limit: int) -> Sequence[Row[Any]]:
-    """(session_id, created_at, total_ms, policy_ms) of the newest `limit` steps, newest first (by id: the
-    primary key grows with time, and a filter on created_at would have no index to stop on)."""
+async def newest_steps(db: AsyncSession, limit: int, fleet: str) -> Sequence[Row[Any]]:
+    """(session_id, created_at, total_ms, policy_ms) of the fleet's newest `limit` steps, newest first (by id:
+    the primary key grows with time, and a filter on created_at would have no index to stop on)."""
     stmt = (
         select(
             StepRow.session_id, StepRow.created_at, _TOTAL_MS.label("total_ms"), _POLICY_MS.label("policy_ms")
         )
+        .join(SessionRow, SessionRow.id == StepRow.session_id)
+        .where(SessionRow.fleet_id == fleet)
         .order_by(StepRow.id.desc())
         .limit(limit)
     )
     return (await db.execute(stmt)).all()
 
 
-async def newest_finishes(db: AsyncSession, limit: int) -> Sequence[Row[Any]]:
-    """(session_id, ts, data) of the newest `session.finished` events, newest first."""
+async def newest_finishes(db: AsyncSession, limit: int, fleet: str) -> Sequence[Row[Any]]:
+    """(session_id, ts, data) of the fleet's newest `session.finished` events, newest first."""
     stmt = (
         select(EventRow.session_id, EventRow.ts, EventRow.data)
-        .where(EventRow.type == "session.finished")
+        .where(EventRow.type == "session.finished", EventRow.fleet_id == fleet)
         .order_by(EventRow.id.desc())
         .limit(limit)
     )
     return (await db.execute(stmt)).all()
 
 
-async def size_changes_since(db: AsyncSession, since: datetime) -> tuple[list[tuple[datetime, int]], bool]:
+async def size_changes_since(
+    db: AsyncSession, since: datetime, fleet: str
+) -> tuple[list[tuple[datetime, int]], bool]:
     """Changes of the store's size after `since`, newest first, as (at, +1 | -1); and whether they reach back
     to `since` (False when HISTORY_MAX rows ran out first)."""
     changes: list[tuple[datetime, int]] = []
@@ -76,7 +84,7 @@ async def size_changes_since(db: AsyncSession, since: datetime) -> tuple[list[tu
     while len(changes) < HISTORY_MAX:
         stmt = (
             select(ExperienceHistoryRow.id, ExperienceHistoryRow.at, ExperienceHistoryRow.action)
-            .where(ExperienceHistoryRow.action.in_(SIZE_ACTIONS))
+            .where(ExperienceHistoryRow.action.in_(SIZE_ACTIONS), ExperienceHistoryRow.fleet_id == fleet)
             .order_by(ExperienceHistoryRow.id.desc())
             .limit(HISTORY_CHUNK)
         )
@@ -107,6 +115,7 @@ def _failed() -> Any:
 async def sessions_newest_first(
     db: AsyncSession,
     *,
+    fleet: str,
     status: str | None,
     outcome: str | None,
     environment_id: str | None,
@@ -117,6 +126,7 @@ async def sessions_newest_first(
     stmt = select(SessionRow).options(
         defer(SessionRow.state), defer(SessionRow.retrieved), defer(SessionRow.landmarks)
     )
+    stmt = stmt.where(SessionRow.fleet_id == fleet)
     if status is not None:
         stmt = stmt.where(SessionRow.status == status)
     if outcome == "failed":

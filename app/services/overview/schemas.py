@@ -11,10 +11,11 @@ from app.services.sessions.schemas import WireAction
 
 
 class Caller(BaseModel):
-    """Who asked: the key's role and its actor name (role and key fingerprint, never the key)."""
+    """Who asked: the key's role, its actor name (role and key fingerprint, never the key) and its fleet."""
 
-    role: Literal["robot", "viewer", "admin"]
+    role: Literal["robot", "viewer", "admin", "operator"]
     actor: str
+    fleet_id: str = "default"
 
 
 class Percentiles(BaseModel):

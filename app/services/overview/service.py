@@ -83,20 +83,21 @@ class OverviewService:
         now = now or utcnow()
         since = now - timedelta(seconds=window_s)
         async with self.db() as db:
-            latest_event = await repo.latest_event_id(db)
-            sessions = await repo.count_by_status(db, SessionRow.status)
-            active_robots = await repo.active_since(db, since)
-            jobs = await repo.count_by_status(db, JobRow.status)
-            oldest_queued = await repo.oldest_queued_job(db)
-            experiences = await repo.count_by_status(db, ExperienceRow.status)
+            fleet = caller.fleet
+            latest_event = await repo.latest_event_id(db, fleet)
+            sessions = await repo.count_by_status(db, SessionRow, fleet)
+            active_robots = await repo.active_since(db, since, fleet)
+            jobs = await repo.count_by_status(db, JobRow, fleet)
+            oldest_queued = await repo.oldest_queued_job(db, fleet)
+            experiences = await repo.count_by_status(db, ExperienceRow, fleet)
             total_experiences = sum(experiences.values())
-            steps = await repo.newest_steps(db, STEP_SAMPLE)
-            finishes = await repo.newest_finishes(db, EVOLUTION_MAX)
+            steps = await repo.newest_steps(db, STEP_SAMPLE, fleet)
+            finishes = await repo.newest_finishes(db, EVOLUTION_MAX, fleet)
             scored = [(r.session_id, r.ts, r.data) for r in finishes if _sr_of(r.data) is not None]
             changes: list[tuple[datetime, int]] = []
             complete = True
             if scored:
-                changes, complete = await repo.size_changes_since(db, min(ts for _, ts, _ in scored))
+                changes, complete = await repo.size_changes_since(db, min(ts for _, ts, _ in scored), fleet)
         in_window = [s for s in steps if s.created_at >= since]
         sampled = len(steps) == STEP_SAMPLE and len(in_window) == len(steps)
         span_s = window_s
@@ -109,7 +110,7 @@ class OverviewService:
         return Overview(
             generated_at=now,
             window_s=window_s,
-            caller=Caller(role=caller.role, actor=caller.actor),
+            caller=Caller(role=caller.role, actor=caller.actor, fleet_id=caller.fleet),
             active_robots=active_robots,
             sessions=SessionCounts(
                 active=sessions.get("active", 0),
@@ -147,6 +148,7 @@ class OverviewService:
     # -- GET /v1/overview/sessions ---------------------------------------------------------------------------
     async def sessions(
         self,
+        caller: Principal,
         *,
         status: str | None = None,
         outcome: str | None = None,
@@ -160,9 +162,11 @@ class OverviewService:
         except BadCursor as exc:
             raise Invalid("The cursor is not one this server issued.") from exc
         async with self.db() as db:
-            latest_event = await repo.latest_event_id(db)  # first: the rows below are at least this new
+            # first: the rows below are at least this new
+            latest_event = await repo.latest_event_id(db, caller.fleet)
             rows = await repo.sessions_newest_first(
                 db,
+                fleet=caller.fleet,
                 status=status,
                 outcome=outcome,
                 environment_id=environment_id,
@@ -179,8 +183,8 @@ class OverviewService:
         nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
         return SessionSummaryPage(items=items, next_cursor=nxt, latest_event_id=latest_event)
 
-    async def session(self, session_id: str) -> SessionSummary:
-        page = await self.sessions(session_ids=[session_id], limit=1)
+    async def session(self, session_id: str, caller: Principal) -> SessionSummary:
+        page = await self.sessions(caller, session_ids=[session_id], limit=1)
         if not page.items:
             raise NotFound(f"There is no session {session_id}.")
         return page.items[0]

@@ -85,9 +85,15 @@ async def advance(
 
 
 async def page(
-    db: AsyncSession, *, status: str | None, environment_id: str | None, limit: int, cursor: str | None
+    db: AsyncSession,
+    *,
+    fleet: str,
+    status: str | None,
+    environment_id: str | None,
+    limit: int,
+    cursor: str | None,
 ) -> Sequence[SessionRow]:
-    stmt = select(SessionRow)
+    stmt = select(SessionRow).where(SessionRow.fleet_id == fleet)
     if status:
         stmt = stmt.where(SessionRow.status == status)
     if environment_id:

@@ -70,6 +70,8 @@ class SessionOut(BaseModel):
     config: AgentConfig
     created_at: datetime
     environment_id: str | None = None
+    # The version of the environment's graph the metrics were computed on (set at finish; v1.x, additive).
+    environment_version: int | None = None
     external_id: str | None = None
     metadata: dict[str, Any] = Field(default_factory=dict)
     step_count: int = 0

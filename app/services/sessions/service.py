@@ -20,6 +20,7 @@ from app.core.decision import TokenUsage
 from app.core.episode import EpisodeState
 from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
+from app.core.retrieval import FleetRetrievers
 from app.core.topological_map import VerbalTopologicalMap
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, StepRow, utcnow
@@ -80,6 +81,7 @@ def session_out(row: SessionRow) -> SessionOut:
         config=row.config,  # type: ignore[arg-type]
         created_at=row.created_at,
         environment_id=row.environment_id,
+        environment_version=row.environment_version,
         external_id=row.external_id,
         metadata=row.meta,
         step_count=row.step_count,
@@ -106,10 +108,13 @@ class SessionService:
         queue: JobQueue | None = None,
         graphs: EnvironmentGraphs | None = None,
         handoff: JobHandoff | None = None,
+        retrievers: FleetRetrievers | None = None,
     ) -> None:
         self.db = db
         self.graphs = graphs or EnvironmentGraphs()
         self.agent = agent
+        # Each fleet retrieves from its own indexes; without fleets configured, everything is the agent's.
+        self.retrievers = retrievers or FleetRetrievers(agent.retriever)
         self.events = events
         self.metrics = metrics
         self.settings = settings
@@ -118,8 +123,8 @@ class SessionService:
         self.handoff = handoff
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
         self._states = StateCache(STATE_CACHE_SIZE)
-        # Who started each session (Principal.actor), so a step checks ownership without reading SQL.
-        self._owners: OrderedDict[str, str | None] = OrderedDict()
+        # Each session's fleet and who started it (Principal.actor), so a step checks both without reading SQL.
+        self._owners: OrderedDict[str, tuple[str, str | None]] = OrderedDict()
         agent.usage_listeners.append(metrics.count_llm_usage)  # sevln_llm_tokens_total at /metrics
 
     def _lock(self, session_id: str) -> asyncio.Lock:
@@ -130,32 +135,42 @@ class SessionService:
         return lock
 
     async def _load(
-        self, db: AsyncSession, session_id: str, *, for_update: bool = False, with_state: bool = True
+        self,
+        db: AsyncSession,
+        session_id: str,
+        *,
+        fleet: str | None = None,
+        for_update: bool = False,
+        with_state: bool = True,
     ) -> SessionRow:
+        """The session row; with `fleet`, a session of another fleet does not exist (404, never 403)."""
         row = await repo.get(db, session_id, for_update=for_update, with_state=with_state)
-        if row is None:
+        if row is None or (fleet is not None and row.fleet_id != fleet):
             raise NotFound(f"There is no session {session_id}.")
         return row
 
     # -- ownership -------------------------------------------------------------------------------------
-    def _remember_owner(self, session_id: str, owner: str | None) -> None:
-        self._owners[session_id] = owner
+    def _remember_owner(self, session_id: str, fleet: str, owner: str | None) -> None:
+        self._owners[session_id] = (fleet, owner)
         self._owners.move_to_end(session_id)
         while len(self._owners) > OWNER_CACHE_SIZE:
             self._owners.popitem(last=False)
 
     async def check_owner(self, session_id: str, principal: Principal) -> None:
-        """Only the key that started a session, or an admin, may step or finish it (403 otherwise; 404 for a
-        session that does not exist). Sessions from before ownership was recorded have no owner: any robot."""
-        if principal.role == "admin":
-            return
+        """Only the key that started a session, or its fleet's admin, may step or finish it (403 otherwise; 404
+        for a session that does not exist or belongs to another fleet). Sessions from before ownership was
+        recorded have no owner: any robot of the fleet."""
         if session_id in self._owners:
-            owner = self._owners[session_id]
+            fleet, owner = self._owners[session_id]
         else:
             async with self.db() as db:
                 row = await self._load(db, session_id, with_state=False)
-            owner = row.created_by
-            self._remember_owner(session_id, owner)
+            fleet, owner = row.fleet_id, row.created_by
+            self._remember_owner(session_id, fleet, owner)
+        if fleet != principal.fleet:
+            raise NotFound(f"There is no session {session_id}.")
+        if principal.is_admin:
+            return
         if owner is not None and owner != principal.actor:
             raise Forbidden(
                 f"Session {session_id} was started by another key; only that key or an admin may step or "
@@ -172,7 +187,9 @@ class SessionService:
                 "(set SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL)."
             )
         try:
-            state = await self.agent.start(body.instruction, body.config)
+            state = await self.agent.start(
+                body.instruction, body.config, retriever=await self.retrievers.get(principal.fleet)
+            )
         except ValueError as exc:
             raise Invalid(sentence(str(exc))) from exc
         retrieved = [
@@ -182,6 +199,7 @@ class SessionService:
         now = utcnow()
         row = SessionRow(
             id=new_id("ses"),
+            fleet_id=principal.fleet,
             status="active",
             instruction=body.instruction,
             environment_id=body.environment_id,
@@ -198,7 +216,7 @@ class SessionService:
             created_at=now,
             updated_at=now,
         )
-        self._remember_owner(row.id, principal.actor)
+        self._remember_owner(row.id, principal.fleet, principal.actor)
         outbox = Outbox()
         async with self.db.begin() as db:
             db.add(row)
@@ -221,17 +239,28 @@ class SessionService:
         self.metrics.sessions.inc()
         return session_out(row)
 
-    async def get(self, session_id: str) -> SessionOut:
+    async def get(self, session_id: str, principal: Principal) -> SessionOut:
         async with self.db() as db:
-            return session_out(await self._load(db, session_id))
+            return session_out(await self._load(db, session_id, fleet=principal.fleet))
 
     async def page(
-        self, *, status: str | None, environment_id: str | None, limit: int, cursor: str | None
+        self,
+        principal: Principal,
+        *,
+        status: str | None,
+        environment_id: str | None,
+        limit: int,
+        cursor: str | None,
     ) -> Page[SessionOut]:
         try:
             async with self.db() as db:
                 rows = await repo.page(
-                    db, status=status, environment_id=environment_id, limit=limit + 1, cursor=cursor
+                    db,
+                    fleet=principal.fleet,
+                    status=status,
+                    environment_id=environment_id,
+                    limit=limit + 1,
+                    cursor=cursor,
                 )
         except BadCursor as exc:
             raise Invalid("The cursor is not one this server issued.") from exc
@@ -240,9 +269,9 @@ class SessionService:
         nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
         return Page[SessionOut](items=[session_out(r) for r in rows], next_cursor=nxt)
 
-    async def map(self, session_id: str) -> MapOut:
+    async def map(self, session_id: str, principal: Principal) -> MapOut:
         async with self.db() as db:
-            row = await self._load(db, session_id)
+            row = await self._load(db, session_id, fleet=principal.fleet)
         state = row.state
         return MapOut.model_validate(VerbalTopologicalMap.from_json(state.get("map") or {}).to_wire())
 
@@ -276,14 +305,19 @@ class SessionService:
             state = found
             self._check_observation(body.observation)
             try:
-                result = await self.agent.step(state, body.observation, body.step_index)
+                result = await self.agent.step(
+                    state,
+                    body.observation,
+                    body.step_index,
+                    retriever=await self.retrievers.get(principal.fleet),
+                )
             except InvalidDecision as exc:
                 raise Invalid(sentence(str(exc))) from exc
             except EpisodeStopped as exc:
                 raise SessionNotActive(
                     f"Session {session_id} has stopped; it accepts no more steps."
                 ) from exc
-            return await self._store_step(session_id, body, result, started)
+            return await self._store_step(session_id, principal.fleet, body, result, started)
 
     async def _state_for_step(self, session_id: str, body: StepIn) -> EpisodeState | StepOut:
         """The state to decide `body` from, read from SQL; or the stored answer when the step is a replay."""
@@ -302,13 +336,15 @@ class SessionService:
                 raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
             return EpisodeState.model_validate(row.state)
 
-    async def _store_step(self, session_id: str, body: StepIn, result: StepResult, started: float) -> StepOut:
+    async def _store_step(
+        self, session_id: str, fleet: str, body: StepIn, result: StepResult, started: float
+    ) -> StepOut:
         """Write the decided step (one transaction), publish its events, and answer it; a step stored first
         by another request is answered from SQL instead."""
         response = step_response(body.step_index, result)
         outbox = Outbox()
         try:
-            await self._write_step(session_id, body, result, response, outbox, started)
+            await self._write_step(session_id, fleet, body, result, response, outbox, started)
         except (_Raced, IntegrityError):
             # Another process stored this step first: return what it stored (same index) or refuse.
             self._states.drop(session_id)
@@ -323,6 +359,7 @@ class SessionService:
     async def _write_step(
         self,
         session_id: str,
+        fleet: str,
         body: StepIn,
         result: StepResult,
         response: StepOut,
@@ -350,7 +387,7 @@ class SessionService:
                     self._states.drop(session_id)
                     raise SessionNotActive(f"Session {session_id} is {row.status}; it accepts no more steps.")
                 raise _Raced()
-            seq = events_repo.Reserved(session_id, last_seq - events)
+            seq = events_repo.Reserved(session_id, last_seq - events, fleet)
             await self.events.emit(db, outbox, seq, "step.decided", step_event(body.step_index, result))
             if result.done:
                 reason = "stop" if decision.action.type == "stop" else "max_steps"
@@ -430,7 +467,11 @@ class SessionService:
         else:
             await db.refresh(row, ["state"])
             state = EpisodeState.model_validate(row.state)
-        graph = await self.graphs.get(db, row.environment_id) if row.environment_id else None
+        graph: NavigationGraph | None = None
+        if row.environment_id:
+            current = await self.graphs.current(db, row.fleet_id, row.environment_id)
+            if current is not None:
+                row.environment_version, graph = current  # scored on this version, kept for good
         metrics = await self._score(row, state, graph, body)
         now = utcnow()
         if row.status == "active":
@@ -466,6 +507,7 @@ class SessionService:
         return JobRow(
             id=new_id("job"),
             kind="reflection",
+            fleet_id=closed.row.fleet_id,
             status="queued",
             session_id=closed.row.id,
             attempts=0,

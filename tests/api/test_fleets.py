@@ -1,0 +1,182 @@
+"""Fleets and keys: bootstrap `key:role@fleet`, keys created, rotated and revoked through the API (hashed, in
+effect without a restart), and fleets that never see each other's sessions, jobs, events or overview."""
+
+from __future__ import annotations
+
+import hashlib
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+from starlette.websockets import WebSocketDisconnect
+
+from app.db.models import ApiKeyRow, EventRow, JobRow, SessionRow
+from app.settings import Settings
+from tests import house
+from tests.service import AppFactory, error_of, resources_of, running
+
+BOOTSTRAP = (
+    "op:operator,ra:robot@alpha,va:viewer@alpha,aa:admin@alpha,rb:robot@beta,vb:viewer@beta,ab:admin@beta"
+)
+
+
+def auth(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}
+
+
+def test_bootstrap_keys_name_their_fleet() -> None:
+    settings = Settings(_env_file=None, api_keys="a:robot,b:viewer@north-1,c:operator")  # type: ignore[call-arg]
+    assert settings.keys == {
+        "a": ("robot", "default"),
+        "b": ("viewer", "north-1"),
+        "c": ("operator", "default"),
+    }
+    for bad in ("a:robot@North", "a:robot@-x", "a:pilot@x", "a:robot@" + "x" * 25):
+        with pytest.raises(ValueError, match="key:role@fleet"):
+            Settings(_env_file=None, api_keys=bad)  # type: ignore[call-arg]
+
+
+async def test_keys_are_created_rotated_and_revoked_without_a_restart(app_factory: AppFactory) -> None:
+    async with running(app_factory(api_keys=BOOTSTRAP, key_cache_s=60.0)) as client:
+        made = await client.post("/v1/fleets", json={"id": "gamma", "name": "Gamma"}, headers=auth("op"))
+        assert made.status_code == 201 and made.json()["id"] == "gamma"
+        again = await client.post("/v1/fleets", json={"id": "gamma"}, headers=auth("op"))
+        assert again.status_code == 409 and error_of(again) == "Conflict"
+        assert (await client.post("/v1/fleets", json={"id": "delta"}, headers=auth("aa"))).status_code == 403
+        bad = await client.post("/v1/fleets", json={"id": "Not A Fleet"}, headers=auth("op"))
+        assert bad.status_code == 422
+
+        admin = (
+            await client.post(
+                "/v1/fleets/gamma/keys", json={"role": "admin", "label": "ops"}, headers=auth("op")
+            )
+        ).json()
+        robot = (
+            await client.post("/v1/fleets/gamma/keys", json={"role": "robot"}, headers=auth(admin["key"]))
+        ).json()
+        me = (await client.get("/v1/me", headers=auth(robot["key"]))).json()
+        assert me == {
+            "role": "robot",
+            "fleet_id": "gamma",
+            "fingerprint": robot["fingerprint"],
+            "operator": False,
+        }
+
+        # SQL holds the hash only; listings never show a secret.
+        async with resources_of(client).db() as db:
+            rows = (await db.execute(select(ApiKeyRow).where(ApiKeyRow.fleet_id == "gamma"))).scalars().all()
+        assert {r.key_hash for r in rows} == {
+            hashlib.sha256(k["key"].encode()).hexdigest() for k in (admin, robot)
+        }
+        listed = await client.get("/v1/fleets/gamma/keys", headers=auth(admin["key"]))
+        assert robot["key"] not in listed.text and admin["key"] not in listed.text
+        assert {k["role"] for k in listed.json()} == {"admin", "robot"}
+
+        # A fleet's admin manages its own fleet only, and never operator keys.
+        assert (await client.get("/v1/fleets/alpha/keys", headers=auth(admin["key"]))).status_code == 403
+        assert (
+            await client.post("/v1/fleets/gamma/keys", json={"role": "operator"}, headers=auth(admin["key"]))
+        ).status_code == 403
+        assert [f["id"] for f in (await client.get("/v1/fleets", headers=auth(admin["key"]))).json()] == [
+            "gamma"
+        ]
+        every = {f["id"] for f in (await client.get("/v1/fleets", headers=auth("op"))).json()}
+        assert {"default", "alpha", "beta", "gamma"} <= every
+        # The operator manages fleets and keys, and reads no fleet's sessions.
+        assert (await client.get("/v1/sessions", headers=auth("op"))).status_code == 403
+
+        # Rotation: the old secret stops at once (in this process), the new one works, same id and role.
+        rotated = await client.post(f"/v1/fleets/gamma/keys/{robot['id']}/rotate", headers=auth(admin["key"]))
+        assert rotated.status_code == 200
+        new = rotated.json()
+        assert new["id"] == robot["id"] and new["key"] != robot["key"] and new["rotated_at"]
+        assert (await client.get("/v1/sessions", headers=auth(robot["key"]))).status_code == 401
+        assert (await client.get("/v1/sessions", headers=auth(new["key"]))).status_code == 200
+
+        revoked = await client.delete(f"/v1/fleets/gamma/keys/{robot['id']}", headers=auth(admin["key"]))
+        assert revoked.status_code == 200 and revoked.json()["revoked_at"]
+        assert (await client.get("/v1/sessions", headers=auth(new["key"]))).status_code == 401
+        gone = await client.delete(f"/v1/fleets/gamma/keys/{robot['id']}", headers=auth(admin["key"]))
+        assert gone.status_code == 404
+        assert (
+            await client.post("/v1/fleets/nowhere/keys", json={"role": "robot"}, headers=auth("op"))
+        ).status_code == 404
+
+
+async def test_a_key_revoked_by_another_process_stops_within_the_cache_time(app_factory: AppFactory) -> None:
+    """Two API processes on one database: a revocation through one reaches the other within key_cache_s."""
+    first, second = (
+        app_factory(api_keys=BOOTSTRAP, key_cache_s=0.2),
+        app_factory(api_keys=BOOTSTRAP, key_cache_s=0.2),
+    )
+    async with running(first) as one, running(second) as two:
+        key = (await one.post("/v1/fleets/alpha/keys", json={"role": "viewer"}, headers=auth("aa"))).json()
+        assert (await two.get("/v1/sessions", headers=auth(key["key"]))).status_code == 200
+        assert (await one.delete(f"/v1/fleets/alpha/keys/{key['id']}", headers=auth("aa"))).status_code == 200
+        import asyncio
+
+        await asyncio.sleep(0.3)
+        assert (await two.get("/v1/sessions", headers=auth(key["key"]))).status_code == 401
+
+
+async def test_fleets_never_see_each_others_sessions_jobs_or_overview(app_factory: AppFactory) -> None:
+    async with running(app_factory(api_keys=BOOTSTRAP)) as client:
+        for key in ("aa", "ab"):
+            assert (
+                await client.put("/v1/environments/scan1", json=house.environment(), headers=auth(key))
+            ).status_code == 201
+        body = {"instruction": house.INSTRUCTION, "environment_id": "scan1"}
+        sa = (await client.post("/v1/sessions", json=body, headers=auth("ra"))).json()["id"]
+        sb = (await client.post("/v1/sessions", json=body, headers=auth("rb"))).json()["id"]
+        step = {"step_index": 0, "observation": house.observation("hall0")}
+        assert (
+            await client.post(f"/v1/sessions/{sa}/steps", json=step, headers=auth("rb"))
+        ).status_code == 404
+        assert (
+            await client.post(f"/v1/sessions/{sa}/steps", json=step, headers=auth("ab"))
+        ).status_code == 404
+        assert (
+            await client.post(f"/v1/sessions/{sa}/steps", json=step, headers=auth("aa"))
+        ).status_code == 200
+        finished = await client.post(
+            f"/v1/sessions/{sa}/finish", json={"reference_path": house.REFERENCE}, headers=auth("ra")
+        )
+        job = finished.json()["reflection_job"]["id"]
+        assert (await client.get(f"/v1/jobs/{job}", headers=auth("vb"))).status_code == 404
+        assert (await client.get(f"/v1/jobs/{job}", headers=auth("va"))).status_code == 200
+        listed = (await client.get("/v1/sessions", headers=auth("vb"))).json()["items"]
+        assert [s["id"] for s in listed] == [sb]
+        summaries = (await client.get("/v1/overview/sessions", headers=auth("vb"))).json()["items"]
+        assert [s["id"] for s in summaries] == [sb]
+        overview = (await client.get("/v1/overview", headers=auth("vb"))).json()
+        assert overview["caller"]["fleet_id"] == "beta" and overview["sessions"]["finished"] == 0
+        assert (await client.get(f"/v1/overview/sessions/{sa}", headers=auth("vb"))).status_code == 404
+
+        async with resources_of(client).db() as db:
+            fleets = dict((await db.execute(select(SessionRow.id, SessionRow.fleet_id))).all())
+            job_fleet = (await db.execute(select(JobRow.fleet_id).where(JobRow.id == job))).scalar_one()
+            event_fleets = set(
+                (await db.execute(select(EventRow.fleet_id).where(EventRow.session_id == sa))).scalars()
+            )
+        assert fleets == {sa: "alpha", sb: "beta"} and job_fleet == "alpha" and event_fleets == {"alpha"}
+
+
+def test_event_streams_carry_only_the_callers_fleet(app_factory: AppFactory) -> None:
+    with TestClient(app_factory(api_keys=BOOTSTRAP)) as tc:
+        body = {"instruction": house.INSTRUCTION}
+        sa = tc.post("/v1/sessions", json=body, headers=auth("ra")).json()["id"]
+        sb = tc.post("/v1/sessions", json=body, headers=auth("rb")).json()["id"]
+        with (
+            pytest.raises(WebSocketDisconnect) as info,
+            tc.websocket_connect(f"/v1/sessions/{sa}/events?token=vb") as ws,
+        ):
+            ws.receive_json()
+        assert info.value.code == 4404
+        with tc.websocket_connect("/v1/events?after_id=0&token=vb") as ws:
+            first = ws.receive_json()
+            assert first["session_id"] == sb and first["fleet_id"] == "beta"
+            tc.post(f"/v1/sessions/{sa}/finish", json={}, headers=auth("ra"))
+            tc.post(f"/v1/sessions/{sb}/finish", json={}, headers=auth("rb"))
+            seen = [ws.receive_json() for _ in range(2)]
+        assert {m["session_id"] for m in seen} == {sb}
+        assert [m["type"] for m in seen] == ["session.stopped", "session.finished"]
