@@ -13,7 +13,8 @@ from fastapi.responses import JSONResponse
 
 from app.api import dashboard, environments, events, experiences, jobs, ops, overview, sessions
 from app.api.errors import install_error_handlers
-from app.api.middleware import RequestMetricsMiddleware
+from app.api.middleware import BodyLimitMiddleware, LoopbackOnlyMiddleware, RequestMetricsMiddleware
+from app.api.rate_limits import RateLimitMiddleware, RequestRateLimit, parse_limits
 from app.bootstrap import close_resources, freeze_startup_objects, open_resources
 from app.core.ports import ChatModel, Embedder
 from app.observability import ServiceMetrics, redact_tokens_in_server_logs
@@ -57,6 +58,7 @@ def create_app(
     )
     app.state.settings = settings
     app.state.metrics = metrics
+    app.state.streams = events.StreamCounts()
     install_error_handlers(app)
 
     @app.exception_handler(Exception)
@@ -66,7 +68,15 @@ def create_app(
             {"error": "InternalError", "detail": "The server failed to handle the request."}, status_code=500
         )
 
-    app.add_middleware(RequestMetricsMiddleware, metrics=metrics, max_body_bytes=settings.max_body_bytes)
+    # outermost last: metrics see every answer, then open mode's guard, the rate limit, the body limit
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if limits := parse_limits(settings.rate_limit):
+        shared = settings.events_url or settings.queue_url
+        rate = RequestRateLimit(limits, redis_url=shared)
+        app.add_middleware(RateLimitMiddleware, limit=rate, open_mode=settings.open_mode)
+    if settings.open_mode:
+        app.add_middleware(LoopbackOnlyMiddleware)
+    app.add_middleware(RequestMetricsMiddleware, metrics=metrics)
     for module in (sessions, environments, jobs, experiences, events, ops, overview, dashboard):
         app.include_router(module.router)
     return app

@@ -107,6 +107,28 @@ class Settings(BaseSettings):
         """SEVLN_DEFAULT_POLICY, except that without an LLM the default stays builtin."""
         return self.default_policy if self.llm_configured else "builtin"
 
+    # Requests per API key (per client address in open mode) in the `limits` notation: "1200/minute",
+    # "20/second;1000/hour", or "off". Counted in Redis when SEVLN_EVENTS_URL or SEVLN_QUEUE_URL is set.
+    rate_limit: str = "1200/minute"
+    # Open event streams (WebSockets) per API key (per client address in open mode).
+    ws_max_per_key: int = Field(default=100, ge=1)
+    # `sevln serve` on SIGTERM: how long in-flight requests may take to finish before they are cut off.
+    shutdown_grace_s: float = Field(default=15.0, gt=0)
+
+    @field_validator("rate_limit")
+    @classmethod
+    def _check_rate_limit(cls, value: str) -> str:
+        from limits import parse_many
+
+        if value.strip().lower() not in ("", "off", "none", "0"):
+            try:
+                parse_many(value)
+            except ValueError as exc:
+                raise ValueError(
+                    "SEVLN_RATE_LIMIT must look like '1200/minute' or '20/second;1000/hour', or be off"
+                ) from exc
+        return value
+
 
 def default_embedder_workers() -> int:
     """Embedding worker processes when none are configured: one per CPU, at most 4; none on one CPU."""

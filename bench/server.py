@@ -73,6 +73,7 @@ class EmbeddedServer:
         env["SEVLN_WORKER_POLL_S"] = str(self.worker_poll_s)
         env["SEVLN_EMBEDDED_WORKER"] = "true"
         env["SEVLN_EXPERIENCE_ADMISSION"] = "open"
+        env["SEVLN_RATE_LIMIT"] = "off"  # every robot of a run is one loopback client: never throttle it
         env.setdefault("TOKENIZERS_PARALLELISM", "false")
         if self.embedder_processes is not None:
             env["SEVLN_EMBEDDER_PROCESSES"] = str(self.embedder_processes)

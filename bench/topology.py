@@ -162,6 +162,7 @@ class ScaledTopology:
             SEVLN_QUEUE_URL=self.redis_url,
             SEVLN_EVENTS_URL=self.redis_url,
             SEVLN_EMBEDDED_WORKER="false",
+            SEVLN_RATE_LIMIT="off",  # every robot of a run is one loopback client: never throttle it
             SEVLN_VAR_DIR=str(self.out_dir / "var"),
             HF_HUB_OFFLINE=env.get("HF_HUB_OFFLINE", "1"),
             TOKENIZERS_PARALLELISM="false",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections import Counter
 from collections.abc import Collection
 from typing import Annotated
 
@@ -14,13 +15,37 @@ from app.bootstrap import Resources
 from app.services.errors import ServiceError
 from app.services.events.bus import Subscription
 from app.services.events.service import EventService
+from app.services.principal import Principal
 
 router = APIRouter(tags=["events"])
 CLOSE_CODES = {401: 4401, 403: 4403, 404: 4404}
 TOO_SLOW = 1013
+TOO_MANY_STREAMS = 4429
 
 
-async def _authorize(websocket: WebSocket, token: str | None) -> bool:
+class StreamCounts:
+    """How many event streams each key (each client address in open mode) has open, against
+    SEVLN_WS_MAX_PER_KEY: every subscriber holds a queue and a task, so one key cannot open them without end."""
+
+    def __init__(self) -> None:
+        self._open: Counter[str] = Counter()
+
+    def acquire(self, who: str, cap: int) -> bool:
+        if self._open[who] >= cap:
+            return False
+        self._open[who] += 1
+        return True
+
+    def open_for(self, who: str) -> int:
+        return self._open[who]
+
+    def release(self, who: str) -> None:
+        self._open[who] -= 1
+        if self._open[who] <= 0:
+            del self._open[who]
+
+
+async def _authorize(websocket: WebSocket, token: str | None) -> Principal | None:
     resources: Resources = websocket.app.state.resources
     try:
         principal = authenticate(
@@ -29,8 +54,32 @@ async def _authorize(websocket: WebSocket, token: str | None) -> bool:
         authorize(principal, frozenset({"viewer"}))
     except ServiceError as exc:
         await websocket.close(code=CLOSE_CODES.get(exc.status_code, 4400), reason=exc.detail[:120])
-        return False
-    return True
+        return None
+    return principal
+
+
+async def _serve_capped(
+    websocket: WebSocket, principal: Principal, session_id: str | None, after: int | None
+) -> None:
+    """Serve the stream unless the caller already has SEVLN_WS_MAX_PER_KEY open: then accept and close it
+    with 4429 and a reason (a close before accepting would reach a real client as a bare HTTP 403)."""
+    resources: Resources = websocket.app.state.resources
+    settings = resources.settings
+    counts: StreamCounts = websocket.app.state.streams
+    client = websocket.client.host if websocket.client else "unknown"
+    who = f"addr:{client}" if settings.open_mode else f"key:{principal.key_id}"
+    cap = settings.ws_max_per_key
+    if not counts.acquire(who, cap):
+        await websocket.accept()
+        await websocket.close(
+            code=TOO_MANY_STREAMS,
+            reason=f"too many event streams for this key (at most {cap}); close one first",
+        )
+        return
+    try:
+        await _serve(websocket, session_id, after)
+    finally:
+        counts.release(who)
 
 
 async def _watch_disconnect(websocket: WebSocket, sub: Subscription, events: EventService) -> None:
@@ -147,13 +196,14 @@ async def session_events(
     token: str | None = None,
 ) -> None:
     """Events of one session with seq > after_seq, then live ones."""
-    if not await _authorize(websocket, token):
+    principal = await _authorize(websocket, token)
+    if principal is None:
         return
     resources: Resources = websocket.app.state.resources
     if not await resources.events.session_exists(session_id):
         await websocket.close(code=4404, reason=f"There is no session {session_id}.")
         return
-    await _serve(websocket, session_id, after_seq)
+    await _serve_capped(websocket, principal, session_id, after_seq)
 
 
 @router.websocket("/v1/events")
@@ -163,6 +213,7 @@ async def all_events(
     token: str | None = None,
 ) -> None:
     """Live events of all sessions; with `after_id` (an extension) first those with a larger global id."""
-    if not await _authorize(websocket, token):
+    principal = await _authorize(websocket, token)
+    if principal is None:
         return
-    await _serve(websocket, None, after_id)
+    await _serve_capped(websocket, principal, None, after_id)

@@ -1,34 +1,36 @@
-"""ASGI middleware of the service: request count and latency per route, and the request body size limit."""
+"""ASGI middleware of the service: request count and latency per route, the request body size limit (counted as
+the body arrives, chunked or not), and open mode's loopback-only guard."""
 
 from __future__ import annotations
 
+import ipaddress
 import time
 from typing import Any
+from urllib.parse import urlsplit
 
+from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.errors import error_response
 from app.observability import ServiceMetrics
 
+# What Starlette's TestClient and httpx's ASGITransport (as the tests use them, base_url "http://test") call the
+# client and the server. No network peer can be named so: uvicorn's client is the socket's address, or one a
+# trusted proxy forwarded; and a Host header only reaches a loopback server under a name that resolves there.
+IN_PROCESS_CLIENTS = frozenset({"testclient"})
+IN_PROCESS_HOSTS = frozenset({"testserver", "test"})
+
 
 class RequestMetricsMiddleware:
-    """Pure ASGI middleware: request count/latency per route template, and a request body size limit."""
+    """Pure ASGI middleware: request count/latency per route template (every answer, refusals included)."""
 
-    def __init__(self, app: ASGIApp, *, metrics: ServiceMetrics, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, *, metrics: ServiceMetrics) -> None:
         self.app = app
         self.metrics = metrics
-        self.max_body_bytes = max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
-            return
-        length = _content_length(scope)
-        if length is not None and length > self.max_body_bytes:
-            response = error_response(
-                413, "PayloadTooLarge", f"The request body is larger than {self.max_body_bytes} bytes."
-            )
-            await response(scope, receive, send)
             return
         start = time.perf_counter()
         status: dict[str, Any] = {"code": 500}
@@ -46,6 +48,145 @@ class RequestMetricsMiddleware:
             method = scope.get("method", "GET")
             self.metrics.requests.labels(method, template, str(status["code"])).inc()
             self.metrics.latency.labels(method, template).observe(time.perf_counter() - start)
+
+
+class BodyTooLarge(HTTPException):
+    """Raised from `receive` once the body passes the limit; FastAPI re-raises HTTP errors met while reading a
+    body, so the error handler answers it as 413 `PayloadTooLarge`."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"The request body is larger than {limit} bytes.")
+
+
+class BodyLimitMiddleware:
+    """Refuse bodies over `max_body_bytes` with 413: a declared Content-Length at once, before reading, and any
+    body (chunked included) as soon as the bytes received pass the limit; nothing is buffered here.
+
+    Starlette's own RequestBodyLimitMiddleware (FastAPI's `max_body_size`) counts the same way but answers a
+    declared over-long body in plain text from outside the app, which breaks the contract's error shape."""
+
+    def __init__(self, app: ASGIApp, *, max_body_bytes: int) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = _content_length(scope)
+        if length is not None and length > self.max_body_bytes:
+            await self._refuse(scope, receive, send)
+            return
+        received = 0
+        exceeded = started = refused = False
+
+        async def counting_receive() -> Message:
+            nonlocal received, exceeded
+            if exceeded:
+                raise BodyTooLarge(self.max_body_bytes)
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_body_bytes:
+                    exceeded = True
+                    raise BodyTooLarge(self.max_body_bytes)
+            return message
+
+        async def guarded_send(message: Message) -> None:
+            nonlocal started, refused
+            if exceeded and not started:
+                # whatever the app made of the refused read (a 400 from a parser, a 422 from a handler that
+                # caught it), the answer is the 413; what the app sends after it is dropped
+                started = refused = True
+                await self._refuse(scope, receive, send)
+                return
+            if refused:
+                return
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, guarded_send)
+        except Exception:
+            if not exceeded:
+                raise
+            if not started:
+                await self._refuse(scope, receive, send)
+
+    async def _refuse(self, scope: Scope, receive: Receive, send: Send) -> None:
+        detail = f"The request body is larger than {self.max_body_bytes} bytes."
+        await error_response(413, "PayloadTooLarge", detail, {"Connection": "close"})(scope, receive, send)
+
+
+class LoopbackOnlyMiddleware:
+    """Open mode (no API keys) makes every caller admin, so only this machine may call: refuse clients that are
+    not loopback whatever address the server was bound to (a same-host proxy forwards the real client, which
+    uvicorn puts in the scope), and requests whose Host or Origin is not a loopback name, which is what a DNS
+    rebinding page or a cross-site WebSocket sends. HTTP gets 403 `Forbidden`; a WebSocket is closed with 4403
+    before it is accepted."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        why = refusal(scope)
+        if why is None:
+            await self.app(scope, receive, send)
+            return
+        if scope["type"] == "websocket":
+            await receive()  # websocket.connect
+            await send({"type": "websocket.close", "code": 4403, "reason": why[:120]})
+            return
+        await error_response(403, "Forbidden", why)(scope, receive, send)
+
+
+def refusal(scope: Scope) -> str | None:
+    """Why open mode refuses this connection, or None when it is loopback through and through."""
+    client = scope.get("client")
+    if client is not None and not (client[0] in IN_PROCESS_CLIENTS or is_loopback_address(client[0])):
+        return (
+            f"This server runs without API keys and answers only this machine; {client[0]} is not loopback "
+            "(configure SEVLN_API_KEYS to serve other machines)."
+        )
+    headers = dict(scope.get("headers") or [])
+    host = headers.get(b"host", b"").decode("latin-1")
+    if host and not is_loopback_name(_hostname(host)):
+        return (
+            f"This server runs without API keys and answers only loopback names; the Host {host!r} is not one "
+            "(browse it as 127.0.0.1 or localhost)."
+        )
+    origin = headers.get(b"origin", b"").decode("latin-1")
+    if origin and origin != "null" and not is_loopback_name(urlsplit(origin).hostname or ""):
+        return (
+            f"This server runs without API keys and answers only pages served from this machine; the Origin "
+            f"{origin!r} is not one."
+        )
+    return None
+
+
+def is_loopback_address(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def is_loopback_name(host: str) -> bool:
+    """127.0.0.0/8, ::1, localhost and its subdomains (RFC 6761), and the in-process test clients' names."""
+    host = host.lower().rstrip(".")
+    return (
+        is_loopback_address(host)
+        or host == "localhost"
+        or host.endswith(".localhost")
+        or host in IN_PROCESS_HOSTS
+    )
+
+
+def _hostname(host_header: str) -> str:
+    return urlsplit(f"//{host_header}").hostname or ""
 
 
 def _content_length(scope: Scope) -> int | None:
