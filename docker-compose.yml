@@ -2,6 +2,8 @@
 # and Redis (arq job queue + event pub/sub). Every service has a health check and its data in a named volume.
 #   SEVLN_API_KEYS='robot-secret:robot,viewer-secret:viewer,admin-secret:admin' docker compose up --build
 # The APIs listen on 127.0.0.1:8001 and 127.0.0.1:8002 (put a load balancer in front of both).
+# SIGTERM (docker compose stop/down): an API drains in-flight requests for SEVLN_SHUTDOWN_GRACE_S (15 s) and its
+# worker hands running jobs back; stop_grace_period (compose's default is 10 s) leaves room for both before SIGKILL.
 # The embedded default in one container instead (SQLite + Chroma files in the sevln-data volume):
 #   SEVLN_API_KEYS=... docker compose --profile embedded up --build sevln
 x-sevln-env: &sevln-env
@@ -27,6 +29,7 @@ services:
     environment:
       <<: *sevln-env
       SEVLN_EMBEDDED_WORKER: "false"
+    stop_grace_period: 30s  # > SEVLN_SHUTDOWN_GRACE_S (15 s) of draining, plus closing
     ports:
       - "127.0.0.1:8001-8002:8000"
     deploy:
@@ -48,6 +51,7 @@ services:
     image: sevln:latest
     command: ["sevln", "worker"]
     environment: *sevln-env
+    stop_grace_period: 30s  # running jobs are cancelled and handed back at once; closing needs a few seconds
     depends_on:
       postgres: { condition: service_healthy }
       redis: { condition: service_healthy }
@@ -113,6 +117,9 @@ services:
       SEVLN_LLM_MODEL: ${SEVLN_LLM_MODEL:-}
       SEVLN_LLM_API_KEY: ${SEVLN_LLM_API_KEY:-}
       SEVLN_DATA_DIR: /shared-data
+    # > SEVLN_SHUTDOWN_GRACE_S (15 s) of draining, plus the embedded worker handing its job back (it waits at
+    # most 30 s for a database write in flight; normally it takes milliseconds)
+    stop_grace_period: 60s
     volumes:
       - sevln-data:/data
       - ${SEVLN_DATA_DIR:-./var/no-data}:/shared-data:ro

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -79,7 +80,15 @@ def serve(
         )
     bind = host or settings.host
     check_bind(settings, bind)
-    uvicorn.run(create_app(settings), host=bind, port=port or settings.port, log_level=log_level)
+    # SIGTERM: stop accepting, let in-flight requests finish for up to SEVLN_SHUTDOWN_GRACE_S, then the
+    # lifespan stops the embedded worker, which hands its leased job back (docs/service.md, "Shutdown")
+    uvicorn.run(
+        create_app(settings),
+        host=bind,
+        port=port or settings.port,
+        log_level=log_level,
+        timeout_graceful_shutdown=max(1, math.ceil(settings.shutdown_grace_s)),
+    )
 
 
 @cli.command()

@@ -3,6 +3,7 @@ the body arrives, chunked or not), and open mode's loopback-only guard."""
 
 from __future__ import annotations
 
+import asyncio
 import ipaddress
 import time
 from typing import Any
@@ -22,7 +23,8 @@ IN_PROCESS_HOSTS = frozenset({"testserver", "test"})
 
 
 class RequestMetricsMiddleware:
-    """Pure ASGI middleware: request count/latency per route template (every answer, refusals included)."""
+    """Pure ASGI middleware: request count/latency per route template (every answer, refusals included), and
+    a 503 for a request cut off by the end of the shutdown grace."""
 
     def __init__(self, app: ASGIApp, *, metrics: ServiceMetrics) -> None:
         self.app = app
@@ -33,15 +35,23 @@ class RequestMetricsMiddleware:
             await self.app(scope, receive, send)
             return
         start = time.perf_counter()
-        status: dict[str, Any] = {"code": 500}
+        status: dict[str, Any] = {"code": 500, "started": False}
 
         async def send_wrapper(message: Message) -> None:
             if message["type"] == "http.response.start":
-                status["code"] = message["status"]
+                status["code"], status["started"] = message["status"], True
             await send(message)
 
         try:
             await self.app(scope, receive, send_wrapper)
+        except asyncio.CancelledError:
+            # uvicorn cancels what is still running when SEVLN_SHUTDOWN_GRACE_S is over: say so (503, retry
+            # elsewhere or later) rather than leave uvicorn's bare 500
+            if not status["started"]:
+                status["code"] = 503
+                detail = "The server is shutting down; nothing more was done for this request, retry it."
+                await error_response(503, "Unavailable", detail, {"Retry-After": "1"})(scope, receive, send)
+            raise
         finally:
             route = scope.get("route")
             template = getattr(route, "path", None) or "unmatched"
