@@ -271,7 +271,7 @@ def test_keys_roles_and_refusals_are_explained(server: Server, robots: Robots, p
     assert "viewer or admin key" in alert.inner_text()
 
     sign_in(page, server.url, KEYS["viewer"], "#/experiences")
-    assert page.locator("#who .role").inner_text() == "Role: viewer"
+    assert page.locator("#who .role").inner_text() == "Role: viewer · Fleet: default"
     page.get_by_text("Read-only: this key has the viewer role").wait_for()
     page.locator("#experiences-table tbody tr").first.wait_for()
     assert page.get_by_role("button", name="Quarantine").count() == 0

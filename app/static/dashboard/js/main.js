@@ -64,7 +64,7 @@ function renderShell() {
   const role = ctx.open ? `${ctx.role} (open mode: the server has no keys)` : ctx.role;
   replace(
     who,
-    h("span", { class: "role", title: ctx.actor }, "Role: ", h("strong", {}, role)),
+    h("span", { class: "role", title: ctx.actor }, "Role: ", h("strong", {}, role), " · Fleet: ", h("strong", {}, ctx.fleet)),
     ctx.open
       ? null
       : h("button", { type: "button", class: "link", onclick: () => signOut() }, "Use another key"),
@@ -137,8 +137,8 @@ async function boot() {
   replace(main, h("p", { class: "muted" }, "Connecting to the server…"));
   try {
     const overview = await api("/v1/overview?window_s=60");
-    const { role, actor } = overview.caller;
-    ctx = { role, actor, open: actor === "admin:open", admin: role === "admin", overview };
+    const { role, actor, fleet_id: fleet = "default" } = overview.caller;
+    ctx = { role, actor, fleet, open: actor === "admin:open", admin: role === "admin", overview };
   } catch (err) {
     if (err instanceof ApiError && (err.status === 401 || err.status === 403)) {
       setKey("");
