@@ -69,3 +69,39 @@ def test_an_upsert_larger_than_chromas_max_batch_is_written_in_chunks(tmp_path: 
     gone = [e.model_copy(update={"status": "archived"}) for e in exps]
     index.upsert(gone, vecs)  # the deletes are chunked too
     assert index.count() == 0
+
+
+def test_each_fleet_has_its_own_collections(tmp_path: Path, embedder: Any) -> None:
+    """The default fleet keeps the collection names from before fleets; another fleet's are `name--fleet`,
+    within Chroma's 63 characters, and what one fleet writes the other never finds."""
+    from app.adapters.chroma_lessons import lesson_collection_name
+    from app.bootstrap import fleet_retriever_opener
+    from app.core.retrieval import FleetRetrievers
+
+    long_model = "sentence-transformers/" + "x" * 80
+    assert collection_name(long_model) == collection_name(long_model, "default")
+    north = collection_name(long_model, "north-1")
+    assert north.endswith("--north-1") and len(north) <= 63
+    assert len(collection_name(long_model, "z" * 24)) <= 63
+    assert lesson_collection_name("move", "m", "north-1") == "sevln-lessons-move-m--north-1"
+
+    client = make_client(path=tmp_path / "c")
+    default = ChromaExperienceIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
+    from app.adapters.chroma_lessons import ChromaLessonIndex
+    from app.core.retrieval import ExperienceRetriever
+
+    lessons = ChromaLessonIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
+    retrievers = FleetRetrievers(
+        ExperienceRetriever(embedder, default, lessons), fleet_retriever_opener(client, embedder)
+    )
+    north_r = retrievers.open_sync("north")
+    assert retrievers.open_sync("north") is north_r and retrievers.opened("south") is None
+    north_r.add([Experience(id="n1", landmarks=["sofa"], instruction="go to the sofa")])
+    retrievers.default.add([Experience(id="d1", landmarks=["stove"], instruction="go to the stove")])
+    assert [e.id for e, _ in north_r.retrieve_sync(["sofa"], "go to the sofa", 5)] == ["n1"]
+    assert [e.id for e, _ in retrievers.default.retrieve_sync(["sofa"], "go to the sofa", 5)] == ["d1"]
+    names = {c.name if hasattr(c, "name") else str(c) for c in client.list_collections()}
+    assert (
+        collection_name(embedder.model_name, "north") in names
+        and collection_name(embedder.model_name) in names
+    )
