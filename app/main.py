@@ -10,9 +10,10 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DataError
 
 from app.api import dashboard, environments, events, experiences, jobs, ops, overview, sessions
-from app.api.errors import install_error_handlers
+from app.api.errors import error_response, install_error_handlers
 from app.api.middleware import BodyLimitMiddleware, LoopbackOnlyMiddleware, RequestMetricsMiddleware
 from app.api.rate_limits import RateLimitMiddleware, RequestRateLimit, parse_limits
 from app.bootstrap import close_resources, freeze_startup_objects, open_resources
@@ -61,6 +62,13 @@ def create_app(
     app.state.streams = events.StreamCounts()
     install_error_handlers(app)
 
+    @app.exception_handler(DataError)
+    async def _unstorable(_request: Request, exc: DataError) -> JSONResponse:
+        # PostgreSQL refuses what SQLite stores (a NUL in a text, an id over its column's length): that is
+        # the request's fault, a 422 with a sentence, not a 500 (found by tests/api/test_schemathesis.py)
+        log.warning("the database refused a value of the request: %s", exc.orig)
+        return error_response(422, "ValidationError", unstorable_sentence(exc))
+
     @app.exception_handler(Exception)
     async def _unexpected(_request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error", exc_info=exc)
@@ -80,3 +88,13 @@ def create_app(
     for module in (sessions, environments, jobs, experiences, events, ops, overview, dashboard):
         app.include_router(module.router)
     return app
+
+
+def unstorable_sentence(exc: DataError) -> str:
+    """What to tell the client whose value the database refused (never the SQL or the column)."""
+    message = str(exc.orig)
+    if "NUL" in message or "0x00" in message:
+        return "A text of the request holds a NUL character (\\u0000), which the database cannot store."
+    if "too long" in message:
+        return "A value of the request is longer than the database stores for it."
+    return "A value of the request cannot be stored by the database."
