@@ -292,3 +292,14 @@ async def test_open_mode_refuses_a_cross_site_websocket(app_factory: AppFactory)
                 assert (await client.post("/v1/sessions", json={"instruction": "go"})).status_code == 201
             event = json.loads(await asyncio.wait_for(ws.recv(), timeout=10))
             assert event["type"] == "session.created"
+
+
+def test_loopback_names_and_addresses() -> None:
+    from app.api.middleware import is_loopback_address, is_loopback_name
+
+    for host in ("127.0.0.1", "127.8.9.10", "::1", "[::1]", "::ffff:127.0.0.1", "localhost"):
+        assert is_loopback_address(host), host
+    for host in ("10.0.0.1", "::ffff:10.0.0.1", "203.0.113.9", "2001:db8::1", "localhost.evil.example", ""):
+        assert not is_loopback_address(host), host
+    assert is_loopback_name("LOCALHOST.") and is_loopback_name("app.localhost")
+    assert not is_loopback_name("localhost.evil.example") and not is_loopback_name("evil.example")
