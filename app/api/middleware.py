@@ -15,11 +15,9 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.api.errors import error_response
 from app.observability import ServiceMetrics
 
-# What Starlette's TestClient and httpx's ASGITransport (as the tests use them, base_url "http://test") call the
-# client and the server. No network peer can be named so: uvicorn's client is the socket's address, or one a
-# trusted proxy forwarded; and a Host header only reaches a loopback server under a name that resolves there.
+# What Starlette's TestClient calls its client. No network peer can be named so: uvicorn's client is the
+# socket's address, or the one a trusted proxy forwarded.
 IN_PROCESS_CLIENTS = frozenset({"testclient"})
-IN_PROCESS_HOSTS = frozenset({"testserver", "test"})
 
 
 class RequestMetricsMiddleware:
@@ -169,7 +167,8 @@ def refusal(scope: Scope) -> str | None:
             "(browse it as 127.0.0.1 or localhost)."
         )
     origin = headers.get(b"origin", b"").decode("latin-1")
-    if origin and origin != "null" and not is_loopback_name(urlsplit(origin).hostname or ""):
+    # "null" too: a sandboxed frame of any site sends it
+    if origin and not is_loopback_name(urlsplit(origin).hostname or ""):
         return (
             f"This server runs without API keys and answers only pages served from this machine; the Origin "
             f"{origin!r} is not one."
@@ -189,14 +188,21 @@ def is_loopback_address(host: str) -> bool:
 
 
 def is_loopback_name(host: str) -> bool:
-    """127.0.0.0/8, ::1, localhost and its subdomains (RFC 6761), and the in-process test clients' names."""
+    """A Host or Origin name that no one else can point at this machine: loopback addresses, localhost and
+    *.localhost, names under the reserved .test (RFC 6761) and single labels. DNS rebinding needs a name of
+    the public DNS, which has a dot and no reserved top level; the in-process test clients use `testserver`,
+    `test` and `bench.test`."""
     host = host.lower().rstrip(".")
-    return (
-        is_loopback_address(host)
-        or host == "localhost"
-        or host.endswith(".localhost")
-        or host in IN_PROCESS_HOSTS
-    )
+    if not host:
+        return False
+    if is_loopback_address(host):
+        return True
+    try:
+        ipaddress.ip_address(host.strip("[]"))
+        return False  # an address that is not loopback
+    except ValueError:
+        pass
+    return "." not in host or host.endswith((".localhost", ".test"))
 
 
 def _hostname(host_header: str) -> str:

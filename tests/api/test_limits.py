@@ -275,6 +275,8 @@ async def test_open_mode_refuses_a_dns_rebinding_host(app_factory: AppFactory) -
             "/v1/sessions", headers={"Host": "127.0.0.1:8000", "Origin": "http://evil.example"}
         )
         assert crossed.status_code == 403 and "the Origin 'http://evil.example'" in crossed.json()["detail"]
+        sandboxed = await rebound.get("/v1/sessions", headers={"Host": "127.0.0.1:8000", "Origin": "null"})
+        assert sandboxed.status_code == 403  # a sandboxed frame of any site sends Origin: null
         for host in ("localhost:8000", "127.0.0.1", "[::1]:8000", "app.localhost"):
             assert (await rebound.get("/v1/sessions", headers={"Host": host})).status_code == 200, host
 
@@ -301,5 +303,7 @@ def test_loopback_names_and_addresses() -> None:
         assert is_loopback_address(host), host
     for host in ("10.0.0.1", "::ffff:10.0.0.1", "203.0.113.9", "2001:db8::1", "localhost.evil.example", ""):
         assert not is_loopback_address(host), host
-    assert is_loopback_name("LOCALHOST.") and is_loopback_name("app.localhost")
-    assert not is_loopback_name("localhost.evil.example") and not is_loopback_name("evil.example")
+    for name in ("LOCALHOST.", "app.localhost", "127.0.0.1", "[::1]", "testserver", "bench.test"):
+        assert is_loopback_name(name), name
+    for name in ("localhost.evil.example", "evil.example", "10.0.0.5", "[2001:db8::1]", "test.example", ""):
+        assert not is_loopback_name(name), name
