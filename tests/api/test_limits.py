@@ -275,6 +275,8 @@ async def test_open_mode_refuses_a_dns_rebinding_host(app_factory: AppFactory) -
             "/v1/sessions", headers={"Host": "127.0.0.1:8000", "Origin": "http://evil.example"}
         )
         assert crossed.status_code == 403 and "the Origin 'http://evil.example'" in crossed.json()["detail"]
+        sandboxed = await rebound.get("/v1/sessions", headers={"Host": "127.0.0.1:8000", "Origin": "null"})
+        assert sandboxed.status_code == 403  # a sandboxed frame of any site sends Origin: null
         for host in ("localhost:8000", "127.0.0.1", "[::1]:8000", "app.localhost"):
             assert (await rebound.get("/v1/sessions", headers={"Host": host})).status_code == 200, host
 
@@ -292,3 +294,16 @@ async def test_open_mode_refuses_a_cross_site_websocket(app_factory: AppFactory)
                 assert (await client.post("/v1/sessions", json={"instruction": "go"})).status_code == 201
             event = json.loads(await asyncio.wait_for(ws.recv(), timeout=10))
             assert event["type"] == "session.created"
+
+
+def test_loopback_names_and_addresses() -> None:
+    from app.api.middleware import is_loopback_address, is_loopback_name
+
+    for host in ("127.0.0.1", "127.8.9.10", "::1", "[::1]", "::ffff:127.0.0.1", "localhost"):
+        assert is_loopback_address(host), host
+    for host in ("10.0.0.1", "::ffff:10.0.0.1", "203.0.113.9", "2001:db8::1", "localhost.evil.example", ""):
+        assert not is_loopback_address(host), host
+    for name in ("LOCALHOST.", "app.localhost", "127.0.0.1", "[::1]", "testserver", "bench.test"):
+        assert is_loopback_name(name), name
+    for name in ("localhost.evil.example", "evil.example", "10.0.0.5", "[2001:db8::1]", "test.example", ""):
+        assert not is_loopback_name(name), name
