@@ -64,6 +64,11 @@ class Settings(BaseSettings):
     ws_queue_size: int = Field(default=256, ge=1)
     max_image_chars: int = Field(default=2_000_000, ge=1, le=MAX_IMAGE)
     max_body_bytes: int = Field(default=32_000_000, ge=1024)
+    # POST /v1/experiences/import streams its body: it counts the bytes itself (chunked uploads too) against
+    # this limit, applies `import_batch` lines per SQL transaction, and may pause between batches.
+    max_import_bytes: int = Field(default=4_000_000_000, ge=1024)
+    import_batch: int = Field(default=256, ge=1, le=5000)
+    import_pause_s: float = Field(default=0.0, ge=0, le=10)
 
     @field_validator("api_keys")
     @classmethod

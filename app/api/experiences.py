@@ -9,6 +9,7 @@ from fastapi.responses import StreamingResponse
 
 from app.api.auth import AdminCaller, ViewerCaller
 from app.core.experience import Experience, ExperienceStatus
+from app.services.errors import PayloadTooLarge
 from app.services.experiences.schemas import (
     ExperienceCreate,
     ExperiencePatch,
@@ -17,7 +18,7 @@ from app.services.experiences.schemas import (
     SearchHit,
     SearchIn,
 )
-from app.services.experiences.service import ExperienceService
+from app.services.experiences.service import ExperienceService, ImportLimits
 from app.services.paging import Page
 
 
@@ -85,8 +86,22 @@ async def export_experiences(
     openapi_extra={"requestBody": {"required": True, "content": {JSONL: {"schema": {"type": "string"}}}}},
 )
 async def import_experiences(request: Request, service: ExperiencesDep, caller: AdminCaller) -> ImportResult:
-    """JSON Lines of experiences: new ids are created, newer versions update, the rest are skipped."""
-    return await service.import_lines(await request.body(), caller)
+    """JSON Lines of experiences, read as they arrive and applied in batches: new ids are created, newer
+    versions update, the rest are skipped; re-sending a file finishes what an interrupted import left."""
+    settings = request.app.state.resources.settings
+    limits = ImportLimits(
+        max_bytes=settings.max_import_bytes,
+        max_line_bytes=settings.max_body_bytes,
+        batch=settings.import_batch,
+        pause_s=settings.import_pause_s,
+    )
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > limits.max_bytes:
+        raise PayloadTooLarge(
+            f"The import body is larger than {limits.max_bytes} bytes (SEVLN_MAX_IMPORT_BYTES); nothing was "
+            "applied. Split the file."
+        )
+    return await service.import_stream(request.stream(), caller, limits)
 
 
 @router.get("/{experience_id}")

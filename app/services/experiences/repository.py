@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.db.models import ExperienceHistoryRow, ExperienceRow
@@ -30,6 +31,28 @@ async def get_many(db: AsyncSession, ids: Sequence[str], *, chunk: int = 500) ->
         stmt = select(ExperienceRow).where(ExperienceRow.id.in_(ids[start : start + chunk])).with_for_update()
         found.update({row.id: row for row in (await db.execute(stmt)).scalars()})
     return found
+
+
+async def versions(db: AsyncSession, ids: Sequence[str], *, chunk: int = 500) -> dict[str, int]:
+    """The stored version of each of these ids that exists (a plain read: no lock, no bodies)."""
+    found: dict[str, int] = {}
+    for start in range(0, len(ids), chunk):
+        stmt = select(ExperienceRow.id, ExperienceRow.version).where(
+            ExperienceRow.id.in_(ids[start : start + chunk])
+        )
+        found.update({row_id: version for row_id, version in (await db.execute(stmt)).all()})
+    return found
+
+
+async def insert_many(
+    db: AsyncSession, rows: Sequence[dict[str, Any]], history: Sequence[dict[str, Any]]
+) -> None:
+    """New experience rows and their history rows in two multi-row INSERTs (no ORM objects: an import batch
+    costs the event loop a few milliseconds, not a flush of a thousand objects)."""
+    if rows:
+        await db.execute(insert(ExperienceRow), list(rows))
+    if history:
+        await db.execute(insert(ExperienceHistoryRow), list(history))
 
 
 async def page(

@@ -69,6 +69,17 @@ class ExperienceCreate(BaseModel):
         return self
 
 
+class ExperienceImport(ExperienceCreate):
+    """One line of POST /v1/experiences/import: an exported experience (the public body plus its id, version and
+    timestamps), held to the same limits as a created one so a bad line is a 422 naming it, never a database
+    error."""
+
+    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")
+    version: int = Field(default=1, ge=1, le=2**31 - 1)
+    created_at: datetime | None = None
+    updated_at: datetime | None = None
+
+
 class ExperiencePatch(BaseModel):
     """PATCH /v1/experiences/{id}: only the fields sent change; `version`, when sent, must be the current one."""
 

@@ -21,10 +21,19 @@ from app.core.ports import ExperienceIndex
 from app.core.retrieval import ExperienceRetriever
 from app.db.engine import Database
 from app.db.models import ExperienceHistoryRow, ExperienceRow, utcnow
-from app.services.errors import Conflict, Invalid, NotFound, Unavailable, VersionMismatch, validation_sentence
+from app.services.errors import (
+    Conflict,
+    Invalid,
+    NotFound,
+    PayloadTooLarge,
+    Unavailable,
+    VersionMismatch,
+    validation_sentence,
+)
 from app.services.experiences import repository as repo
 from app.services.experiences.schemas import (
     ExperienceCreate,
+    ExperienceImport,
     ExperiencePatch,
     HistoryEntry,
     ImportResult,
@@ -309,46 +318,111 @@ class ExperienceService:
                 return
             cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
 
-    async def import_lines(self, data: bytes, principal: Principal) -> ImportResult:
-        """Create unknown ids, update those whose incoming version is newer, skip the rest."""
-        incoming = _parse_lines(data)
-        created = updated = skipped = 0
-        touched: list[Experience] = []
-        vectors = await self.embed(incoming)
+    async def import_stream(
+        self, chunks: AsyncIterator[bytes], principal: Principal, limits: ImportLimits
+    ) -> ImportResult:
+        """Apply a JSON Lines body as it arrives, batch by batch (docs/service.md, "Importing"): create unknown
+        ids, update those whose incoming version is newer, skip the rest. Every line before a bad one is
+        applied and the import stops there; a body past `limits.max_bytes` stops with 413."""
+        result = ImportResult(created=0, updated=0, skipped=0)
+        reader = LineReader(limits.max_line_bytes)
+        seen: set[str] = set()
+        pending: list[tuple[int, bytes]] = []
+        received = 0
+
+        async def apply(batch: list[tuple[int, bytes]]) -> None:
+            exps, error = await asyncio.to_thread(_validate_lines, batch, seen)
+            await self._import_batch(exps, principal, limits, result)
+            if error is not None:
+                raise Invalid(f"{error} {_applied(result)} Fix that line and send the file again.")
+            if limits.pause_s > 0:
+                await asyncio.sleep(limits.pause_s)
+
+        async for chunk in chunks:
+            received += len(chunk)
+            if received > limits.max_bytes:
+                raise PayloadTooLarge(
+                    f"The import body is larger than {limits.max_bytes} bytes (SEVLN_MAX_IMPORT_BYTES). "
+                    f"{_applied(result, stopped=True)} Send the rest in another request."
+                )
+            lines, too_long = reader.feed(chunk)
+            pending.extend(lines)
+            while len(pending) >= limits.batch or (too_long is not None and pending):
+                batch, pending = pending[: limits.batch], pending[limits.batch :]
+                await apply(batch)
+            if too_long is not None:
+                raise Invalid(
+                    f"Line {too_long} is longer than {limits.max_line_bytes} bytes. {_applied(result)} "
+                    "Fix that line and send the file again."
+                )
+        pending.extend(reader.close())
+        while pending:
+            batch, pending = pending[: limits.batch], pending[limits.batch :]
+            await apply(batch)
+        return result
+
+    async def _import_batch(
+        self, incoming: Sequence[Experience], principal: Principal, limits: ImportLimits, result: ImportResult
+    ) -> None:
+        """One batch of an import: decide from a read, embed and index off the write lock, then one short
+        write transaction that re-checks each id (a concurrent edit wins over a stale line)."""
+        if not incoming:
+            return
+        async with self.db() as db:
+            known = await repo.versions(db, [e.id for e in incoming])
+        todo = [e for e in incoming if e.id not in known or e.version > known[e.id]]
+        result.skipped += len(incoming) - len(todo)
+        if not todo:
+            return
+        try:
+            await self._index_in_chunks(todo, limits.embed_chunk, limits.index_chunk)
+        except Unavailable as exc:
+            raise Unavailable(f"{exc.detail.rstrip('.')}; {_applied(result, stopped=True)}") from exc
+        creates: list[Experience] = []
+        updates = 0
         async with self.db.begin() as db:
-            existing = await repo.get_many(db, [e.id for e in incoming])
-            for exp in incoming:
+            existing = await repo.get_many(db, [e.id for e in todo])
+            for exp in todo:
                 row = existing.get(exp.id)
                 if row is None:
-                    await self.insert(db, exp, actor=principal.actor, action="imported", flush=False)
-                    created += 1
+                    creates.append(exp)
                 elif exp.version > row.version:
-                    before = dict(row.body)
-                    _apply(row, exp)
-                    after = _dump(exp)
-                    db.add(
-                        ExperienceHistoryRow(
-                            experience_id=exp.id,
-                            version=exp.version,
-                            action="imported",
-                            actor=principal.actor,
-                            at=utcnow(),
-                            changes={
-                                k: {"from": before.get(k), "to": after[k]}
-                                for k in after
-                                if before.get(k) != after[k]
-                            },
-                            snapshot=after,
-                        )
-                    )
-                    updated += 1
-                else:
-                    skipped += 1
-                    continue
-                touched.append(exp)
-            if touched:
-                await self.index_upsert(touched, vectors)
-        return ImportResult(created=created, updated=updated, skipped=skipped)
+                    self._replace(db, row, exp, actor=principal.actor)
+                    updates += 1
+            await repo.insert_many(
+                db, [_row_values(e) for e in creates], [_history_values(e, principal.actor) for e in creates]
+            )
+        result.created += len(creates)
+        result.updated += updates
+        result.skipped += len(todo) - len(creates) - updates
+
+    async def _index_in_chunks(self, exps: Sequence[Experience], embed_chunk: int, index_chunk: int) -> None:
+        """Embed and index in small pieces, each its own thread call: a robot's embedding or query waits for at
+        most one piece of the import, never for the whole batch."""
+        for start in range(0, len(exps), index_chunk):
+            part = list(exps[start : start + index_chunk])
+            pieces = [await self.embed(part[i : i + embed_chunk]) for i in range(0, len(part), embed_chunk)]
+            keys = np.concatenate([p.keys for p in pieces]) if pieces else np.zeros((0, 0))
+            lessons = [v for p in pieces for v in p.lessons]
+            await self.index_upsert(part, Embedded(part, keys, lessons))
+
+    def _replace(self, db: AsyncSession, row: ExperienceRow, exp: Experience, *, actor: str) -> None:
+        before = dict(row.body)
+        _apply(row, exp)
+        after = _dump(exp)
+        db.add(
+            ExperienceHistoryRow(
+                experience_id=exp.id,
+                version=exp.version,
+                action="imported",
+                actor=actor,
+                at=utcnow(),
+                changes={
+                    k: {"from": before.get(k), "to": after[k]} for k in after if before.get(k) != after[k]
+                },
+                snapshot=after,
+            )
+        )
 
     async def reindex(self, *, batch: int = 256) -> int:
         """Rebuild the vector indexes (experiences and lessons) from SQL (every status; they keep `active`)."""
@@ -368,22 +442,124 @@ class ExperienceService:
             cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
 
 
-def _parse_lines(data: bytes) -> list[Experience]:
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise Invalid("The import body is not UTF-8 text.") from exc
+@dataclass(frozen=True)
+class ImportLimits:
+    """How an import reads and writes: the most bytes in a body and in one line, lines per SQL transaction,
+    texts per embedding call, experiences per index write, and a pause between batches (yields to robots)."""
+
+    max_bytes: int
+    max_line_bytes: int
+    batch: int = 256
+    embed_chunk: int = 64
+    index_chunk: int = 256
+    pause_s: float = 0.0
+
+
+class LineReader:
+    """Splits a byte stream into numbered lines as it arrives (blank lines are counted and dropped), holding at
+    most one unfinished line, of at most `max_line_bytes`."""
+
+    def __init__(self, max_line_bytes: int) -> None:
+        self.max_line_bytes = max_line_bytes
+        self._rest = bytearray()
+        self._number = 0
+
+    def feed(self, chunk: bytes) -> tuple[list[tuple[int, bytes]], int | None]:
+        """The lines this chunk completes, and the number of a line found longer than the limit (the lines
+        returned are those before it; nothing after it is read)."""
+        self._rest += chunk
+        out: list[tuple[int, bytes]] = []
+        start = 0
+        while (end := self._rest.find(b"\n", start)) >= 0:
+            if end - start > self.max_line_bytes:
+                return out, self._number + 1
+            self._number += 1
+            line = bytes(self._rest[start:end])
+            if line.strip():
+                out.append((self._number, line))
+            start = end + 1
+        del self._rest[:start]
+        if len(self._rest) > self.max_line_bytes:
+            return out, self._number + 1
+        return out, None
+
+    def close(self) -> list[tuple[int, bytes]]:
+        """The last line, when the body does not end with a newline."""
+        rest, self._rest = bytes(self._rest), bytearray()
+        if not rest.strip():
+            return []
+        self._number += 1
+        return [(self._number, rest)]
+
+
+def _validate_lines(
+    lines: Sequence[tuple[int, bytes]], seen: set[str]
+) -> tuple[list[Experience], str | None]:
+    """The experiences of these lines, validated with the public schema, up to the first bad line, and what is
+    wrong with that line (None when every line is good). Blocking: run it in a thread."""
     out: list[Experience] = []
-    seen: set[str] = set()
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
+    for number, raw in lines:
         try:
-            exp = Experience.model_validate_json(line)
+            body = ExperienceImport.model_validate_json(raw)
         except ValidationError as exc:
-            raise Invalid(f"Line {number}: {validation_sentence(list(exc.errors()))}") from exc
-        if exp.id in seen:
-            raise Invalid(f"Line {number}: experience {exp.id} appears twice in the file.")
+            return out, f"Line {number}: {_line_problem(exc)}"
+        if body.id in seen:
+            return out, f"Line {number}: experience {body.id} appears twice in the file."
+        now = utcnow()
+        exp = Experience.model_validate(
+            {
+                **body.model_dump(exclude={"created_at", "updated_at"}),
+                "created_at": body.created_at or now,
+                "updated_at": body.updated_at or body.created_at or now,
+            }
+        )
         seen.add(exp.id)
         out.append(exp)
-    return out
+    return out, None
+
+
+def _line_problem(exc: ValidationError) -> str:
+    errors = list(exc.errors())
+    if errors and errors[0].get("type") in ("json_invalid", "json_type", "model_type"):
+        return "not a JSON object."
+    if errors and not errors[0].get("loc"):  # a rule over the whole line, not one field
+        return str(errors[0].get("msg", "is not valid")).removeprefix("Value error, ").rstrip(".") + "."
+    return validation_sentence(errors)
+
+
+def _applied(result: ImportResult, *, stopped: bool = False) -> str:
+    done = result.created + result.updated + result.skipped
+    where = "before the import stopped" if stopped else "before it"
+    return (
+        f"The {done} line{'' if done == 1 else 's'} {where} {'was' if done == 1 else 'were'} applied "
+        f"(created {result.created}, "
+        f"updated {result.updated}, skipped {result.skipped})."
+    )
+
+
+def _row_values(exp: Experience) -> dict[str, Any]:
+    return {
+        "id": exp.id,
+        "status": exp.status,
+        "version": exp.version,
+        "instruction": exp.instruction,
+        "landmark_tags": repo.landmark_tags(exp.landmarks),
+        "environment_id": exp.environment_id,
+        "source_session_id": exp.source_session_id,
+        "body": _dump(exp),
+        "created_at": exp.created_at,
+        "updated_at": exp.updated_at,
+    }
+
+
+def _history_values(exp: Experience, actor: str) -> dict[str, Any]:
+    body = _dump(exp)
+    return {
+        "experience_id": exp.id,
+        "version": exp.version,
+        "action": "imported",
+        "actor": actor,
+        "at": utcnow(),
+        "changes": {"fields": sorted(body)},
+        "snapshot": body,
+    }
