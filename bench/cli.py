@@ -1,4 +1,4 @@
-"""`sevln bench`: run (the default), compare A B, verify REPORT, perf, load, paper, overhead.
+"""`sevln bench`: run (the default), compare A B, verify REPORT, perf, load, paper, overhead, import-load.
 
 app.cli mounts `bench_app` from the `sevln.commands` entry point; `python -m bench` runs it alone. Every command
 imports what it runs when it runs, so `sevln` itself starts fast.
@@ -492,3 +492,50 @@ def overhead_cmd(
     text = json.dumps(report, indent=2) + "\n"
     out.write_text(text)
     typer.echo(text, nl=False)
+
+
+@bench_app.command("import-load")
+def import_load_cmd(
+    ctx: typer.Context,
+    out: Annotated[
+        Path, typer.Option(help="folder for import-load.json, import-load.md and the server log")
+    ] = Path("bench-out/import-load"),
+    lines: Annotated[int, typer.Option(min=1)] = 100_000,
+    robots: Annotated[int, typer.Option(min=1)] = 8,
+    seed_lines: Annotated[
+        int, typer.Option(min=0, help="experiences imported before the robots start")
+    ] = 1000,
+    baseline: Annotated[float, typer.Option(min=1, help="seconds of steps before the import")] = 60.0,
+    after: Annotated[float, typer.Option(min=1, help="seconds of steps after the import")] = 30.0,
+    batch: Annotated[int, typer.Option(min=1, max=5000, help="SEVLN_IMPORT_BATCH of the server")] = 256,
+    pause: Annotated[float, typer.Option(min=0, max=10, help="SEVLN_IMPORT_PAUSE_S of the server")] = 0.0,
+    embedder_processes: Annotated[int | None, typer.Option(help="SEVLN_EMBEDDER_PROCESSES")] = None,
+    seed: int = 0,
+) -> None:
+    """A large import into the embedded default while robots keep stepping over HTTP.
+
+    Step latency before, during and after a chunked POST /v1/experiences/import of N lines; the import's time and
+    rate. Writes OUT/import-load.json and OUT/import-load.md, prints the Markdown; exits 1 when the import did
+    not create every line or the step p99 during it is over 250 ms."""
+    from bench.import_load import ImportLoadOptions, import_load_markdown, run_import_load
+
+    opts = ImportLoadOptions(
+        lines=lines,
+        robots=robots,
+        seed_lines=seed_lines,
+        baseline_s=baseline,
+        after_s=after,
+        batch=batch,
+        pause_s=pause,
+        embedder_processes=embedder_processes,
+        seed=seed,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    result = asyncio.run(run_import_load(opts, out=out, log=lambda line: typer.echo(line, err=True)))
+    result["command"] = command_line(ctx)
+    (out / "import-load.json").write_text(json.dumps(result, indent=1) + "\n")
+    text = import_load_markdown(result, result["command"])
+    (out / "import-load.md").write_text(text)
+    typer.echo(text)
+    if not result["ok"]:
+        raise typer.Exit(code=1)

@@ -450,8 +450,8 @@ class ImportLimits:
     max_bytes: int
     max_line_bytes: int
     batch: int = 256
-    embed_chunk: int = 64
-    index_chunk: int = 256
+    embed_chunk: int = 32
+    index_chunk: int = 64
     pause_s: float = 0.0
 
 
