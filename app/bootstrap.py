@@ -109,9 +109,11 @@ async def open_resources(
     embedder: Embedder | None = None,
     llm: ChatModel | None = None,
     follow_events: bool = True,
+    sync_index: bool = True,
 ) -> Resources:
     """Create and connect everything the service needs (migrating SQL to head first). `follow_events=False`
-    (`sevln worker`, which serves no stream) writes and rings events but does not tail the log."""
+    (`sevln worker`, which serves no stream) writes and rings events but does not tail the log;
+    `sync_index=False` leaves the experience outbox as it is (`sevln reindex`)."""
     engine = create_engine(settings.sql_url)
     await upgrade_head(engine)
     db = Database(engine)
@@ -139,6 +141,9 @@ async def open_resources(
     wakeup = asyncio.Event()
     queue = await open_queue(settings, wakeup)
     graphs = EnvironmentGraphs()
+    experiences = ExperienceService(db=db, retriever=retriever, index=index, agent=agent)
+    if sync_index:  # what a crash left between an SQL commit and its index write (docs/service.md)
+        await experiences.sync_index()
     return Resources(
         settings=settings,
         engine=engine,
@@ -162,7 +167,7 @@ async def open_resources(
             queue=queue,
             graphs=graphs,
         ),
-        experiences=ExperienceService(db=db, retriever=retriever, index=index, agent=agent),
+        experiences=experiences,
         environments=EnvironmentService(db=db),
         jobs=JobService(db=db, bus=bus),
         worker_wakeup=wakeup,

@@ -105,8 +105,30 @@ def worker(
 
 
 @cli.command()
-def reindex() -> None:
-    """Rebuild the Chroma experience index from SQL (the system of record)."""
+def reindex(
+    check: Annotated[
+        bool, typer.Option("--check", help="only compare SQL with the index; exit 1 when they differ")
+    ] = False,
+) -> None:
+    """Rebuild the Chroma experience index from SQL (the system of record), or with --check report where the
+    index differs from it (active ids it lacks, entries SQL lacks or holds inactive, other versions)."""
+    if check:
+        found = asyncio.run(_check_index(Settings()))
+        for kind, ids in (
+            ("missing from the index", found.missing),
+            ("in the index, not active in SQL", found.extra),
+            ("at another version in the index", found.stale),
+        ):
+            if ids:
+                shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
+                typer.echo(f"{len(ids)} {kind}: {shown}")
+        typer.echo(
+            f"{found.sql_active} active in SQL, {found.indexed} in the index, {found.pending_marks} outbox "
+            f"marks pending: {'consistent' if found.consistent else 'DIVERGENT'}"
+        )
+        if not found.consistent:
+            raise typer.Exit(code=1)
+        return
     count = asyncio.run(_reindex(Settings()))
     typer.echo(f"reindexed {count} experiences")
 
@@ -115,9 +137,20 @@ async def _reindex(settings: Settings) -> int:
     from app.bootstrap import close_resources, open_resources
     from app.observability import ServiceMetrics
 
-    resources = await open_resources(settings, ServiceMetrics())
+    resources = await open_resources(settings, ServiceMetrics(), sync_index=False)
     try:
         return await resources.experiences.reindex()
+    finally:
+        await close_resources(resources, owns_llm=True)
+
+
+async def _check_index(settings: Settings) -> Any:
+    from app.bootstrap import close_resources, open_resources
+    from app.observability import ServiceMetrics
+
+    resources = await open_resources(settings, ServiceMetrics(), follow_events=False, sync_index=False)
+    try:
+        return await resources.experiences.divergence()
     finally:
         await close_resources(resources, owns_llm=True)
 

@@ -137,6 +137,15 @@ class ChromaExperienceIndex:
         with self._lock, reachable():
             return list(self._collection.get(include=[])["ids"])
 
+    def versions(self) -> dict[str, int]:
+        """Every entry's experience version, by id (for `sevln reindex --check`)."""
+        with self._lock, reachable():
+            got = self._collection.get(include=["metadatas"])
+        return {
+            i: int((m or {}).get("version", 0))
+            for i, m in zip(got["ids"], got["metadatas"] or [], strict=True)
+        }
+
     def clear(self) -> None:
         """Drop and recreate the collection (for a full reindex)."""
         with self._lock, reachable():

@@ -30,6 +30,10 @@ class InMemoryExperienceIndex:
             self._items.pop(i, None)
         self._matrix = None
 
+    def versions(self) -> dict[str, int]:
+        """Every entry's experience version, by id."""
+        return {i: exp.version for i, (exp, _) in self._items.items()}
+
     def count(self) -> int:
         return len(self._items)
 

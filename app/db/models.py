@@ -181,3 +181,14 @@ class ExperienceHistoryRow(Base):
     at: Mapped[datetime] = mapped_column(default=utcnow)
     changes: Mapped[dict[str, Any]]
     snapshot: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+
+
+class ExperienceOutboxRow(Base):
+    """An experience whose index entry may lag its SQL row: added in the transaction of the change, removed
+    once the index holds what SQL holds (docs/service.md, "Record first, index second")."""
+
+    __tablename__ = "experience_outbox"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    experience_id: Mapped[str] = mapped_column(String(64), index=True)
+    at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -333,7 +333,7 @@ class ReflectionJobRunner:
                 )
                 created = await self.experiences.insert_if_absent(db, experience, actor=self.actor)
                 if created:  # a re-run finds the row (maybe curated since): SQL's copy stays what is indexed
-                    await self.experiences.index_upsert([experience], vectors)
+                    await self.experiences.mark(db, [experience.id])
             _finish(job, status="done", result={"experience_ids": ids})
             if session is not None:
                 await self.events.emit(
@@ -356,7 +356,9 @@ class ReflectionJobRunner:
                             "status": experience.status,
                         },
                     )
-        self.events.publish(outbox)
+        if created and experience is not None:  # record first, index second: a crash here leaves the mark
+            await self.experiences.sync_index([experience.id], written=[experience], embedded=vectors)
+        self.events.publish(outbox)  # after the index write: whoever hears "done" retrieves the experience
         self.metrics.jobs.labels("reflection", "done").inc()
 
     async def _fail(self, lease: Lease, exc: BaseException) -> bool:

@@ -5,10 +5,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import insert, select
+from sqlalchemy import delete, func, insert, select
 from sqlalchemy.ext.asyncio import AsyncSession
 
-from app.db.models import ExperienceHistoryRow, ExperienceRow
+from app.db.models import ExperienceHistoryRow, ExperienceOutboxRow, ExperienceRow, utcnow
 from app.services.paging import after_cursor
 
 
@@ -24,11 +24,15 @@ async def get(db: AsyncSession, experience_id: str, *, for_update: bool = False)
     return (await db.execute(stmt)).scalar_one_or_none()
 
 
-async def get_many(db: AsyncSession, ids: Sequence[str], *, chunk: int = 500) -> dict[str, ExperienceRow]:
-    """Rows for these ids (locked for update where the database supports it), by id."""
+async def get_many(
+    db: AsyncSession, ids: Sequence[str], *, chunk: int = 500, lock: bool = True
+) -> dict[str, ExperienceRow]:
+    """Rows for these ids (locked for update where the database supports it, unless `lock` is False), by id."""
     found: dict[str, ExperienceRow] = {}
     for start in range(0, len(ids), chunk):
-        stmt = select(ExperienceRow).where(ExperienceRow.id.in_(ids[start : start + chunk])).with_for_update()
+        stmt = select(ExperienceRow).where(ExperienceRow.id.in_(ids[start : start + chunk]))
+        if lock:
+            stmt = stmt.with_for_update()
         found.update({row.id: row for row in (await db.execute(stmt)).scalars()})
     return found
 
@@ -86,3 +90,46 @@ async def history(db: AsyncSession, experience_id: str) -> Sequence[ExperienceHi
         .order_by(ExperienceHistoryRow.id)
     )
     return (await db.execute(stmt)).scalars().all()
+
+
+async def mark(db: AsyncSession, ids: Sequence[str]) -> None:
+    """Outbox marks for these experiences: their index entries must be brought in line with SQL."""
+    if ids:
+        now = utcnow()
+        await db.execute(insert(ExperienceOutboxRow), [{"experience_id": i, "at": now} for i in ids])
+
+
+async def marks(db: AsyncSession, ids: Sequence[str] | None, *, limit: int) -> list[tuple[int, str]]:
+    """The oldest outbox marks (mark id, experience id), of these experiences or of any."""
+    stmt = select(ExperienceOutboxRow.id, ExperienceOutboxRow.experience_id).order_by(ExperienceOutboxRow.id)
+    if ids is not None:
+        stmt = stmt.where(ExperienceOutboxRow.experience_id.in_(list(ids)))
+    return [(int(m), str(e)) for m, e in (await db.execute(stmt.limit(limit))).all()]
+
+
+async def unmark(db: AsyncSession, mark_ids: Sequence[int]) -> None:
+    """Drop these marks (and only these: a change marked meanwhile keeps its own)."""
+    if mark_ids:
+        await db.execute(delete(ExperienceOutboxRow).where(ExperienceOutboxRow.id.in_(list(mark_ids))))
+
+
+async def pending_marks(db: AsyncSession) -> int:
+    return int((await db.execute(select(func.count()).select_from(ExperienceOutboxRow))).scalar_one())
+
+
+async def index_state(db: AsyncSession, *, chunk: int = 5000) -> dict[str, tuple[str, int]]:
+    """Every experience's status and version, by id (what the index should mirror)."""
+    out: dict[str, tuple[str, int]] = {}
+    last = ""
+    while True:
+        stmt = (
+            select(ExperienceRow.id, ExperienceRow.status, ExperienceRow.version)
+            .where(ExperienceRow.id > last)
+            .order_by(ExperienceRow.id)
+            .limit(chunk)
+        )
+        rows = (await db.execute(stmt)).all()
+        out.update({str(i): (str(s), int(v)) for i, s, v in rows})
+        if len(rows) < chunk:
+            return out
+        last = str(rows[-1][0])

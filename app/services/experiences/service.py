@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import uuid
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass
@@ -44,6 +45,9 @@ from app.services.paging import BadCursor, Page, encode_cursor
 from app.services.principal import Principal
 
 EXPORT_BATCH = 500
+INDEX_PIECE = 64  # experiences per index write (far under Chroma's max batch; a short hold of its lock)
+SYNC_BATCH = 500  # outbox marks handled per round of a sync
+log = logging.getLogger(__name__)
 
 
 def to_experience(row: ExperienceRow) -> Experience:
@@ -106,6 +110,8 @@ class ExperienceService:
         self.retriever = retriever
         self.index = index
         self.agent = agent
+        self._sync_lock = asyncio.Lock()
+        self._behind = False
 
     # -- index ------------------------------------------------------------------------------------------
     async def embed(self, experiences: Sequence[Experience]) -> Embedded:
@@ -120,13 +126,18 @@ class ExperienceService:
 
     async def index_upsert(self, experiences: Sequence[Experience], embedded: Embedded | None = None) -> None:
         """Upsert experiences (their retrieval view) and their lessons into the vector indexes, embedding first
-        unless `embedded` is given (blocking work off the loop)."""
+        unless `embedded` is given (blocking work off the loop), INDEX_PIECE at a time: the index's lock is
+        held for one small write at once, so a robot's retrieval never waits for a whole import batch."""
         if not experiences:
             return
         exps = list(experiences)
         try:
             batch = embedded.subset([e.id for e in exps]) if embedded is not None else await self.embed(exps)
-            await asyncio.to_thread(self.retriever.write, exps, batch.keys, batch.lessons)
+            for start in range(0, len(exps), INDEX_PIECE):
+                end = start + INDEX_PIECE
+                await asyncio.to_thread(
+                    self.retriever.write, exps[start:end], batch.keys[start:end], batch.lessons[start:end]
+                )
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
@@ -141,6 +152,67 @@ class ExperienceService:
             await asyncio.to_thread(run)
         except Exception as exc:  # noqa: BLE001
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
+
+    # -- record first, index second (docs/service.md) -------------------------------------------------------
+    async def mark(self, db: AsyncSession, ids: Sequence[str]) -> None:
+        """Note, in the caller's transaction, that these experiences' index entries must follow SQL."""
+        await repo.mark(db, ids)
+
+    async def sync_index(
+        self,
+        ids: Sequence[str] | None = None,
+        *,
+        written: Sequence[Experience] = (),
+        embedded: Embedded | None = None,
+        strict: bool = False,
+    ) -> int:
+        """Bring the index in line with SQL for the marked experiences — these ids, or every marked one — and
+        drop the marks it handled; returns how many experiences it looked at. `written` (with `embedded`, their
+        vectors) are what the caller just committed: used as they are when SQL still holds that version. An
+        index failure leaves the marks for the next sync (start-up, or the next one here) and raises only when
+        `strict`."""
+        async with self._sync_lock:
+            try:
+                if self._behind and ids is not None:  # an earlier sync failed: catch up on its marks first
+                    await self._sync_marked(None, (), None)
+                return await self._sync_marked(ids, written, embedded)
+            except Unavailable as exc:
+                self._behind = True
+                log.warning("the experience index is behind SQL until the next sync: %s", exc.detail)
+                if strict:
+                    raise
+                return 0
+
+    async def _sync_marked(
+        self, ids: Sequence[str] | None, written: Sequence[Experience], embedded: Embedded | None
+    ) -> int:
+        seen = 0
+        while True:
+            async with self.db() as db:
+                marks = await repo.marks(db, ids, limit=SYNC_BATCH)
+            if not marks:
+                if ids is None:
+                    self._behind = False
+                return seen
+            targets = {experience_id for _, experience_id in marks}
+            async with self.db() as db:
+                versions = await repo.versions(db, sorted(targets))
+                mine = {e.id: e for e in written if e.id in targets and versions.get(e.id) == e.version}
+                others = [i for i in targets if i in versions and i not in mine]
+                loaded = [to_experience(r) for r in (await repo.get_many(db, others, lock=False)).values()]
+            absent = sorted(i for i in targets if i not in versions)
+            if mine:
+                vectors = embedded.subset(list(mine)) if embedded is not None else None
+                await self.index_upsert(list(mine.values()), vectors)
+            if loaded:
+                await self.index_upsert(loaded)
+            if absent:
+                await self.index_delete(absent)
+            async with self.db.begin() as db:
+                await repo.unmark(db, [mark_id for mark_id, _ in marks])
+            seen += len(targets)
+            if ids is not None and len(marks) < SYNC_BATCH:
+                return seen
 
     # -- writes inside a caller's transaction -------------------------------------------------------------
     async def insert(
@@ -183,7 +255,8 @@ class ExperienceService:
             if await repo.get(db, exp.id) is not None:
                 raise Conflict(f"An experience with id {exp.id} already exists.")
             await self.insert(db, exp, actor=principal.actor)
-            await self.index_upsert([exp], vectors)
+            await self.mark(db, [exp.id])
+        await self.sync_index([exp.id], written=[exp], embedded=vectors)
         return exp
 
     async def get(self, experience_id: str) -> Experience:
@@ -238,7 +311,8 @@ class ExperienceService:
                     snapshot=_dump(updated),
                 )
             )
-            await self.index_upsert([updated])
+            await self.mark(db, [experience_id])
+        await self.sync_index([experience_id], written=[updated])
         return updated
 
     async def delete(self, experience_id: str, principal: Principal) -> None:
@@ -259,7 +333,8 @@ class ExperienceService:
                 )
             )
             await db.execute(sql_delete(ExperienceRow).where(ExperienceRow.id == experience_id))
-            await self.index_delete([experience_id])
+            await self.mark(db, [experience_id])
+        await self.sync_index([experience_id])
 
     async def history(self, experience_id: str) -> list[HistoryEntry]:
         async with self.db() as db:
@@ -374,12 +449,9 @@ class ExperienceService:
         result.skipped += len(incoming) - len(todo)
         if not todo:
             return
-        try:
-            await self._index_in_chunks(todo, limits.embed_chunk, limits.index_chunk)
-        except Unavailable as exc:
-            raise Unavailable(f"{exc.detail.rstrip('.')}; {_applied(result, stopped=True)}") from exc
+        embedded = await self._embed_in_chunks(todo, limits.embed_chunk)
+        written: list[Experience] = []
         creates: list[Experience] = []
-        updates = 0
         async with self.db.begin() as db:
             existing = await repo.get_many(db, [e.id for e in todo])
             for exp in todo:
@@ -388,23 +460,33 @@ class ExperienceService:
                     creates.append(exp)
                 elif exp.version > row.version:
                     self._replace(db, row, exp, actor=principal.actor)
-                    updates += 1
+                else:
+                    continue
+                written.append(exp)
             await repo.insert_many(
                 db, [_row_values(e) for e in creates], [_history_values(e, principal.actor) for e in creates]
             )
+            await self.mark(db, [e.id for e in written])
         result.created += len(creates)
-        result.updated += updates
-        result.skipped += len(todo) - len(creates) - updates
+        result.updated += len(written) - len(creates)
+        result.skipped += len(todo) - len(written)
+        try:
+            await self.sync_index([e.id for e in written], written=written, embedded=embedded, strict=True)
+        except Unavailable as exc:
+            raise Unavailable(
+                f"{exc.detail.rstrip('.')}. {_applied(result, stopped=True)} They are saved; the index catches "
+                "up with them at the next start or write, and sending the file again finishes the import."
+            ) from exc
 
-    async def _index_in_chunks(self, exps: Sequence[Experience], embed_chunk: int, index_chunk: int) -> None:
-        """Embed and index in small pieces, each its own thread call: a robot's embedding or query waits for at
-        most one piece of the import, never for the whole batch."""
-        for start in range(0, len(exps), index_chunk):
-            part = list(exps[start : start + index_chunk])
-            pieces = [await self.embed(part[i : i + embed_chunk]) for i in range(0, len(part), embed_chunk)]
-            keys = np.concatenate([p.keys for p in pieces]) if pieces else np.zeros((0, 0))
-            lessons = [v for p in pieces for v in p.lessons]
-            await self.index_upsert(part, Embedded(part, keys, lessons))
+    async def _embed_in_chunks(self, exps: Sequence[Experience], chunk: int) -> Embedded:
+        """Vectors for these experiences, `chunk` at a time, each its own thread call: a robot's embedding waits
+        behind at most one small piece of an import, never a whole batch."""
+        pieces = [await self.embed(exps[i : i + chunk]) for i in range(0, len(exps), chunk)]
+        return Embedded(
+            list(exps),
+            np.concatenate([p.keys for p in pieces]),
+            [v for p in pieces for v in p.lessons],
+        )
 
     def _replace(self, db: AsyncSession, row: ExperienceRow, exp: Experience, *, actor: str) -> None:
         before = dict(row.body)
@@ -425,7 +507,10 @@ class ExperienceService:
         )
 
     async def reindex(self, *, batch: int = 256) -> int:
-        """Rebuild the vector indexes (experiences and lessons) from SQL (every status; they keep `active`)."""
+        """Rebuild the vector indexes (experiences and lessons) from SQL (every status; they keep `active`);
+        the outbox marks taken before it started are then handled."""
+        async with self.db() as db:
+            before = await repo.marks(db, None, limit=2**31 - 1)
         for index in (self.index, self.retriever.lessons):
             clear = getattr(index, "clear", None)
             if clear is not None:
@@ -436,22 +521,63 @@ class ExperienceService:
             async with self.db() as db:
                 rows = await repo.page(db, limit=batch, cursor=cursor)
             if not rows:
-                return total
+                break
             await self.index_upsert([to_experience(r) for r in rows])
             total += len(rows)
             cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
+        async with self.db.begin() as db:
+            await repo.unmark(db, [mark_id for mark_id, _ in before])
+        return total
+
+    async def divergence(self) -> Divergence:
+        """How the experience index differs from SQL: active experiences it lacks, entries SQL does not hold
+        active (deleted, quarantined, archived), entries at another version; and the outbox marks pending."""
+        versions = getattr(self.index, "versions", None)
+        if versions is None:
+            raise Unavailable("This experience index cannot list its entries.")
+        async with self.db() as db:
+            state = await repo.index_state(db)
+            pending = await repo.pending_marks(db)
+        try:
+            indexed: dict[str, int] = await asyncio.to_thread(versions)
+        except Exception as exc:  # noqa: BLE001
+            raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
+        active = {i: v for i, (status, v) in state.items() if status == "active"}
+        return Divergence(
+            missing=sorted(set(active) - set(indexed)),
+            extra=sorted(i for i in indexed if i not in active),
+            stale=sorted(i for i in indexed if i in active and indexed[i] != active[i]),
+            pending_marks=pending,
+            sql_active=len(active),
+            indexed=len(indexed),
+        )
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """`sevln reindex --check`: ids by kind of difference between SQL and the experience index."""
+
+    missing: list[str]
+    extra: list[str]
+    stale: list[str]
+    pending_marks: int
+    sql_active: int
+    indexed: int
+
+    @property
+    def consistent(self) -> bool:
+        return not (self.missing or self.extra or self.stale)
 
 
 @dataclass(frozen=True)
 class ImportLimits:
     """How an import reads and writes: the most bytes in a body and in one line, lines per SQL transaction,
-    texts per embedding call, experiences per index write, and a pause between batches (yields to robots)."""
+    texts per embedding call, and a pause between batches (yields to robots)."""
 
     max_bytes: int
     max_line_bytes: int
     batch: int = 256
     embed_chunk: int = 32
-    index_chunk: int = 64
     pause_s: float = 0.0
 
 

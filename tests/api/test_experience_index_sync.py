@@ -1,0 +1,74 @@
+"""Record first, index second, seen from the API: an index write that fails after the SQL commit loses nothing —
+the change is saved, its outbox mark stays, and the next write (or start) brings the index in line."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import httpx
+import pytest
+
+from app.core.ports import StoreUnavailable
+from tests.service import AppFactory, error_of, resources_of, running
+
+BODY: dict[str, Any] = {"landmarks": ["sofa", "lamp"], "instruction": "Walk past the sofa to the lamp."}
+
+
+def _fail_index_writes(client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch, times: int) -> None:
+    """The next `times` writes to the real index fail as an unreachable Chroma server does."""
+    index = resources_of(client).index
+    real = index.upsert
+    left = [times]
+
+    def upsert(experiences: Any, vectors: Any) -> None:
+        if left[0] > 0:
+            left[0] -= 1
+            raise StoreUnavailable("the Chroma server cannot be reached (ConnectError: refused)")
+        real(experiences, vectors)
+
+    monkeypatch.setattr(index, "upsert", upsert)
+
+
+async def test_a_create_whose_index_write_fails_is_saved_and_indexed_by_the_next_write(
+    client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    experiences = resources_of(client).experiences
+    _fail_index_writes(client, monkeypatch, 1)
+    first = await client.post("/v1/experiences", json={**BODY, "id": "exp_first"})
+    assert first.status_code == 201, first.text
+    lag = await experiences.divergence()
+    assert lag.missing == ["exp_first"] and lag.pending_marks == 1
+
+    second = await client.post("/v1/experiences", json={**BODY, "id": "exp_second"})
+    assert second.status_code == 201
+    now = await experiences.divergence()
+    assert now.consistent and now.pending_marks == 0 and now.indexed == 2
+    hits = (await client.post("/v1/experiences/search", json={"landmarks": ["sofa", "lamp"]})).json()
+    assert {h["experience"]["id"] for h in hits} == {"exp_first", "exp_second"}
+
+
+async def test_an_import_whose_index_write_fails_stops_with_503_and_a_resend_finishes_it(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    lines = [{**BODY, "id": f"exp_i{i}", "instruction": f"Walk past the sofa to lamp {i}."} for i in range(6)]
+    data = "".join(json.dumps(x) + "\n" for x in lines)
+    first_half = "".join(json.dumps(x) + "\n" for x in lines[:3])
+    async with running(app_factory(import_batch=2)) as client:
+        experiences = resources_of(client).experiences
+        assert (await client.post("/v1/experiences/import", content=first_half)).status_code == 200
+        _fail_index_writes(client, monkeypatch, 1)
+        resp = await client.post("/v1/experiences/import", content=data)
+        assert resp.status_code == 503 and error_of(resp) == "Unavailable"
+        detail = resp.json()["detail"]
+        assert (
+            "The 4 lines before the import stopped were applied (created 1, updated 0, skipped 3)." in detail
+        )
+        assert "They are saved" in detail
+        lag = await experiences.divergence()
+        assert lag.missing == ["exp_i3"] and lag.pending_marks == 1
+
+        again = await client.post("/v1/experiences/import", content=data)
+        assert again.json() == {"created": 2, "updated": 0, "skipped": 4}
+        done = await experiences.divergence()
+        assert done.consistent and done.indexed == 6 and done.pending_marks == 0
