@@ -128,9 +128,11 @@ async def open_resources(
     embedder: Embedder | None = None,
     llm: ChatModel | None = None,
     follow_events: bool = True,
+    sync_index: bool = True,
 ) -> Resources:
     """Create and connect everything the service needs (migrating SQL to head first). `follow_events=False`
-    (`sevln worker`, which serves no stream) writes and rings events but does not tail the log."""
+    (`sevln worker`, which serves no stream) writes and rings events but does not tail the log;
+    `sync_index=False` leaves the experience outbox as it is (`sevln reindex`)."""
     engine = create_engine(settings.sql_url)
     await upgrade_head(engine)
     db = Database(engine)
@@ -161,6 +163,9 @@ async def open_resources(
     graphs = EnvironmentGraphs()
     fleets = FleetService(db=db, bootstrap=settings.keys, cache_s=settings.key_cache_s)
     await fleets.ensure_bootstrap_fleets()
+    experiences = ExperienceService(db=db, retriever=retriever, index=index, agent=agent)
+    if sync_index:  # what a crash left between an SQL commit and its index write (docs/service.md)
+        await experiences.sync_index()
     return Resources(
         settings=settings,
         engine=engine,
@@ -186,7 +191,7 @@ async def open_resources(
             queue=queue,
             graphs=graphs,
         ),
-        experiences=ExperienceService(db=db, retriever=retriever, index=index, agent=agent),
+        experiences=experiences,
         environments=EnvironmentService(db=db),
         jobs=JobService(db=db, bus=bus),
         fleets=fleets,

@@ -78,7 +78,11 @@ def create_app(
         )
 
     # outermost last: metrics see every answer, then open mode's guard, the rate limit, the body limit
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        own_limit=frozenset({"/v1/experiences/import"}),  # SEVLN_MAX_IMPORT_BYTES, counted as it streams
+    )
     if limits := parse_limits(settings.rate_limit):
         shared = settings.events_url or settings.queue_url
         rate = RequestRateLimit(limits, redis_url=shared)

@@ -71,14 +71,16 @@ class BodyLimitMiddleware:
     body (chunked included) as soon as the bytes received pass the limit; nothing is buffered here.
 
     Starlette's own RequestBodyLimitMiddleware (FastAPI's `max_body_size`) counts the same way but answers a
-    declared over-long body in plain text from outside the app, which breaks the contract's error shape."""
+    declared over-long body in plain text from outside the app, which breaks the contract's error shape.
+    Paths in `own_limit` (the streamed experience import) count their bytes themselves, against their own limit."""
 
-    def __init__(self, app: ASGIApp, *, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, *, max_body_bytes: int, own_limit: frozenset[str] = frozenset()) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.own_limit = own_limit
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
+        if scope["type"] != "http" or scope.get("path") in self.own_limit:
             await self.app(scope, receive, send)
             return
         length = _content_length(scope)

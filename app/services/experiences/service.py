@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import uuid
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass
@@ -21,10 +22,19 @@ from app.core.ports import ExperienceIndex
 from app.core.retrieval import ExperienceRetriever
 from app.db.engine import Database
 from app.db.models import ExperienceHistoryRow, ExperienceRow, utcnow
-from app.services.errors import Conflict, Invalid, NotFound, Unavailable, VersionMismatch, validation_sentence
+from app.services.errors import (
+    Conflict,
+    Invalid,
+    NotFound,
+    PayloadTooLarge,
+    Unavailable,
+    VersionMismatch,
+    validation_sentence,
+)
 from app.services.experiences import repository as repo
 from app.services.experiences.schemas import (
     ExperienceCreate,
+    ExperienceImport,
     ExperiencePatch,
     HistoryEntry,
     ImportResult,
@@ -35,6 +45,9 @@ from app.services.paging import BadCursor, Page, encode_cursor
 from app.services.principal import Principal
 
 EXPORT_BATCH = 500
+INDEX_PIECE = 64  # experiences per index write (far under Chroma's max batch; a short hold of its lock)
+SYNC_BATCH = 500  # outbox marks handled per round of a sync
+log = logging.getLogger(__name__)
 
 
 def to_experience(row: ExperienceRow) -> Experience:
@@ -97,6 +110,8 @@ class ExperienceService:
         self.retriever = retriever
         self.index = index
         self.agent = agent
+        self._sync_lock = asyncio.Lock()
+        self._behind = False
 
     # -- index ------------------------------------------------------------------------------------------
     async def embed(self, experiences: Sequence[Experience]) -> Embedded:
@@ -111,13 +126,18 @@ class ExperienceService:
 
     async def index_upsert(self, experiences: Sequence[Experience], embedded: Embedded | None = None) -> None:
         """Upsert experiences (their retrieval view) and their lessons into the vector indexes, embedding first
-        unless `embedded` is given (blocking work off the loop)."""
+        unless `embedded` is given (blocking work off the loop), INDEX_PIECE at a time: the index's lock is
+        held for one small write at once, so a robot's retrieval never waits for a whole import batch."""
         if not experiences:
             return
         exps = list(experiences)
         try:
             batch = embedded.subset([e.id for e in exps]) if embedded is not None else await self.embed(exps)
-            await asyncio.to_thread(self.retriever.write, exps, batch.keys, batch.lessons)
+            for start in range(0, len(exps), INDEX_PIECE):
+                end = start + INDEX_PIECE
+                await asyncio.to_thread(
+                    self.retriever.write, exps[start:end], batch.keys[start:end], batch.lessons[start:end]
+                )
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
@@ -132,6 +152,67 @@ class ExperienceService:
             await asyncio.to_thread(run)
         except Exception as exc:  # noqa: BLE001
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
+
+    # -- record first, index second (docs/service.md) -------------------------------------------------------
+    async def mark(self, db: AsyncSession, ids: Sequence[str]) -> None:
+        """Note, in the caller's transaction, that these experiences' index entries must follow SQL."""
+        await repo.mark(db, ids)
+
+    async def sync_index(
+        self,
+        ids: Sequence[str] | None = None,
+        *,
+        written: Sequence[Experience] = (),
+        embedded: Embedded | None = None,
+        strict: bool = False,
+    ) -> int:
+        """Bring the index in line with SQL for the marked experiences — these ids, or every marked one — and
+        drop the marks it handled; returns how many experiences it looked at. `written` (with `embedded`, their
+        vectors) are what the caller just committed: used as they are when SQL still holds that version. An
+        index failure leaves the marks for the next sync (start-up, or the next one here) and raises only when
+        `strict`."""
+        async with self._sync_lock:
+            try:
+                if self._behind and ids is not None:  # an earlier sync failed: catch up on its marks first
+                    await self._sync_marked(None, (), None)
+                return await self._sync_marked(ids, written, embedded)
+            except Unavailable as exc:
+                self._behind = True
+                log.warning("the experience index is behind SQL until the next sync: %s", exc.detail)
+                if strict:
+                    raise
+                return 0
+
+    async def _sync_marked(
+        self, ids: Sequence[str] | None, written: Sequence[Experience], embedded: Embedded | None
+    ) -> int:
+        seen = 0
+        while True:
+            async with self.db() as db:
+                marks = await repo.marks(db, ids, limit=SYNC_BATCH)
+            if not marks:
+                if ids is None:
+                    self._behind = False
+                return seen
+            targets = {experience_id for _, experience_id in marks}
+            async with self.db() as db:
+                versions = await repo.versions(db, sorted(targets))
+                mine = {e.id: e for e in written if e.id in targets and versions.get(e.id) == e.version}
+                others = [i for i in targets if i in versions and i not in mine]
+                loaded = [to_experience(r) for r in (await repo.get_many(db, others, lock=False)).values()]
+            absent = sorted(i for i in targets if i not in versions)
+            if mine:
+                vectors = embedded.subset(list(mine)) if embedded is not None else None
+                await self.index_upsert(list(mine.values()), vectors)
+            if loaded:
+                await self.index_upsert(loaded)
+            if absent:
+                await self.index_delete(absent)
+            async with self.db.begin() as db:
+                await repo.unmark(db, [mark_id for mark_id, _ in marks])
+            seen += len(targets)
+            if ids is not None and len(marks) < SYNC_BATCH:
+                return seen
 
     # -- writes inside a caller's transaction -------------------------------------------------------------
     async def insert(
@@ -174,7 +255,8 @@ class ExperienceService:
             if await repo.get(db, exp.id) is not None:
                 raise Conflict(f"An experience with id {exp.id} already exists.")
             await self.insert(db, exp, actor=principal.actor)
-            await self.index_upsert([exp], vectors)
+            await self.mark(db, [exp.id])
+        await self.sync_index([exp.id], written=[exp], embedded=vectors)
         return exp
 
     async def get(self, experience_id: str) -> Experience:
@@ -229,7 +311,8 @@ class ExperienceService:
                     snapshot=_dump(updated),
                 )
             )
-            await self.index_upsert([updated])
+            await self.mark(db, [experience_id])
+        await self.sync_index([experience_id], written=[updated])
         return updated
 
     async def delete(self, experience_id: str, principal: Principal) -> None:
@@ -250,7 +333,8 @@ class ExperienceService:
                 )
             )
             await db.execute(sql_delete(ExperienceRow).where(ExperienceRow.id == experience_id))
-            await self.index_delete([experience_id])
+            await self.mark(db, [experience_id])
+        await self.sync_index([experience_id])
 
     async def history(self, experience_id: str) -> list[HistoryEntry]:
         async with self.db() as db:
@@ -309,49 +393,124 @@ class ExperienceService:
                 return
             cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
 
-    async def import_lines(self, data: bytes, principal: Principal) -> ImportResult:
-        """Create unknown ids, update those whose incoming version is newer, skip the rest."""
-        incoming = _parse_lines(data)
-        created = updated = skipped = 0
-        touched: list[Experience] = []
-        vectors = await self.embed(incoming)
+    async def import_stream(
+        self, chunks: AsyncIterator[bytes], principal: Principal, limits: ImportLimits
+    ) -> ImportResult:
+        """Apply a JSON Lines body as it arrives, batch by batch (docs/service.md, "Importing"): create unknown
+        ids, update those whose incoming version is newer, skip the rest. Every line before a bad one is
+        applied and the import stops there; a body past `limits.max_bytes` stops with 413."""
+        result = ImportResult(created=0, updated=0, skipped=0)
+        reader = LineReader(limits.max_line_bytes)
+        seen: set[str] = set()
+        pending: list[tuple[int, bytes]] = []
+        received = 0
+
+        async def apply(batch: list[tuple[int, bytes]]) -> None:
+            exps, error = await asyncio.to_thread(_validate_lines, batch, seen)
+            await self._import_batch(exps, principal, limits, result)
+            if error is not None:
+                raise Invalid(f"{error} {_applied(result)} Fix that line and send the file again.")
+            if limits.pause_s > 0:
+                await asyncio.sleep(limits.pause_s)
+
+        async for chunk in chunks:
+            received += len(chunk)
+            if received > limits.max_bytes:
+                raise PayloadTooLarge(
+                    f"The import body is larger than {limits.max_bytes} bytes (SEVLN_MAX_IMPORT_BYTES). "
+                    f"{_applied(result, stopped=True)} Send the rest in another request."
+                )
+            lines, too_long = reader.feed(chunk)
+            pending.extend(lines)
+            while len(pending) >= limits.batch or (too_long is not None and pending):
+                batch, pending = pending[: limits.batch], pending[limits.batch :]
+                await apply(batch)
+            if too_long is not None:
+                raise Invalid(
+                    f"Line {too_long} is longer than {limits.max_line_bytes} bytes. {_applied(result)} "
+                    "Fix that line and send the file again."
+                )
+        pending.extend(reader.close())
+        while pending:
+            batch, pending = pending[: limits.batch], pending[limits.batch :]
+            await apply(batch)
+        return result
+
+    async def _import_batch(
+        self, incoming: Sequence[Experience], principal: Principal, limits: ImportLimits, result: ImportResult
+    ) -> None:
+        """One batch of an import: decide from a read, embed and index off the write lock, then one short
+        write transaction that re-checks each id (a concurrent edit wins over a stale line)."""
+        if not incoming:
+            return
+        async with self.db() as db:
+            known = await repo.versions(db, [e.id for e in incoming])
+        todo = [e for e in incoming if e.id not in known or e.version > known[e.id]]
+        result.skipped += len(incoming) - len(todo)
+        if not todo:
+            return
+        embedded = await self._embed_in_chunks(todo, limits.embed_chunk)
+        written: list[Experience] = []
+        creates: list[Experience] = []
         async with self.db.begin() as db:
-            existing = await repo.get_many(db, [e.id for e in incoming])
-            for exp in incoming:
+            existing = await repo.get_many(db, [e.id for e in todo])
+            for exp in todo:
                 row = existing.get(exp.id)
                 if row is None:
-                    await self.insert(db, exp, actor=principal.actor, action="imported", flush=False)
-                    created += 1
+                    creates.append(exp)
                 elif exp.version > row.version:
-                    before = dict(row.body)
-                    _apply(row, exp)
-                    after = _dump(exp)
-                    db.add(
-                        ExperienceHistoryRow(
-                            experience_id=exp.id,
-                            version=exp.version,
-                            action="imported",
-                            actor=principal.actor,
-                            at=utcnow(),
-                            changes={
-                                k: {"from": before.get(k), "to": after[k]}
-                                for k in after
-                                if before.get(k) != after[k]
-                            },
-                            snapshot=after,
-                        )
-                    )
-                    updated += 1
+                    self._replace(db, row, exp, actor=principal.actor)
                 else:
-                    skipped += 1
                     continue
-                touched.append(exp)
-            if touched:
-                await self.index_upsert(touched, vectors)
-        return ImportResult(created=created, updated=updated, skipped=skipped)
+                written.append(exp)
+            await repo.insert_many(
+                db, [_row_values(e) for e in creates], [_history_values(e, principal.actor) for e in creates]
+            )
+            await self.mark(db, [e.id for e in written])
+        result.created += len(creates)
+        result.updated += len(written) - len(creates)
+        result.skipped += len(todo) - len(written)
+        try:
+            await self.sync_index([e.id for e in written], written=written, embedded=embedded, strict=True)
+        except Unavailable as exc:
+            raise Unavailable(
+                f"{exc.detail.rstrip('.')}. {_applied(result, stopped=True)} They are saved; the index catches "
+                "up with them at the next start or write, and sending the file again finishes the import."
+            ) from exc
+
+    async def _embed_in_chunks(self, exps: Sequence[Experience], chunk: int) -> Embedded:
+        """Vectors for these experiences, `chunk` at a time, each its own thread call: a robot's embedding waits
+        behind at most one small piece of an import, never a whole batch."""
+        pieces = [await self.embed(exps[i : i + chunk]) for i in range(0, len(exps), chunk)]
+        return Embedded(
+            list(exps),
+            np.concatenate([p.keys for p in pieces]),
+            [v for p in pieces for v in p.lessons],
+        )
+
+    def _replace(self, db: AsyncSession, row: ExperienceRow, exp: Experience, *, actor: str) -> None:
+        before = dict(row.body)
+        _apply(row, exp)
+        after = _dump(exp)
+        db.add(
+            ExperienceHistoryRow(
+                experience_id=exp.id,
+                version=exp.version,
+                action="imported",
+                actor=actor,
+                at=utcnow(),
+                changes={
+                    k: {"from": before.get(k), "to": after[k]} for k in after if before.get(k) != after[k]
+                },
+                snapshot=after,
+            )
+        )
 
     async def reindex(self, *, batch: int = 256) -> int:
-        """Rebuild the vector indexes (experiences and lessons) from SQL (every status; they keep `active`)."""
+        """Rebuild the vector indexes (experiences and lessons) from SQL (every status; they keep `active`);
+        the outbox marks taken before it started are then handled."""
+        async with self.db() as db:
+            before = await repo.marks(db, None, limit=2**31 - 1)
         for index in (self.index, self.retriever.lessons):
             clear = getattr(index, "clear", None)
             if clear is not None:
@@ -362,28 +521,171 @@ class ExperienceService:
             async with self.db() as db:
                 rows = await repo.page(db, limit=batch, cursor=cursor)
             if not rows:
-                return total
+                break
             await self.index_upsert([to_experience(r) for r in rows])
             total += len(rows)
             cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
+        async with self.db.begin() as db:
+            await repo.unmark(db, [mark_id for mark_id, _ in before])
+        return total
 
-
-def _parse_lines(data: bytes) -> list[Experience]:
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise Invalid("The import body is not UTF-8 text.") from exc
-    out: list[Experience] = []
-    seen: set[str] = set()
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
+    async def divergence(self) -> Divergence:
+        """How the experience index differs from SQL: active experiences it lacks, entries SQL does not hold
+        active (deleted, quarantined, archived), entries at another version; and the outbox marks pending."""
+        versions = getattr(self.index, "versions", None)
+        if versions is None:
+            raise Unavailable("This experience index cannot list its entries.")
+        async with self.db() as db:
+            state = await repo.index_state(db)
+            pending = await repo.pending_marks(db)
         try:
-            exp = Experience.model_validate_json(line)
+            indexed: dict[str, int] = await asyncio.to_thread(versions)
+        except Exception as exc:  # noqa: BLE001
+            raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
+        active = {i: v for i, (status, v) in state.items() if status == "active"}
+        return Divergence(
+            missing=sorted(set(active) - set(indexed)),
+            extra=sorted(i for i in indexed if i not in active),
+            stale=sorted(i for i in indexed if i in active and indexed[i] != active[i]),
+            pending_marks=pending,
+            sql_active=len(active),
+            indexed=len(indexed),
+        )
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """`sevln reindex --check`: ids by kind of difference between SQL and the experience index."""
+
+    missing: list[str]
+    extra: list[str]
+    stale: list[str]
+    pending_marks: int
+    sql_active: int
+    indexed: int
+
+    @property
+    def consistent(self) -> bool:
+        return not (self.missing or self.extra or self.stale)
+
+
+@dataclass(frozen=True)
+class ImportLimits:
+    """How an import reads and writes: the most bytes in a body and in one line, lines per SQL transaction,
+    texts per embedding call, and a pause between batches (yields to robots)."""
+
+    max_bytes: int
+    max_line_bytes: int
+    batch: int = 256
+    embed_chunk: int = 32
+    pause_s: float = 0.0
+
+
+class LineReader:
+    """Splits a byte stream into numbered lines as it arrives (blank lines are counted and dropped), holding at
+    most one unfinished line, of at most `max_line_bytes`."""
+
+    def __init__(self, max_line_bytes: int) -> None:
+        self.max_line_bytes = max_line_bytes
+        self._rest = bytearray()
+        self._number = 0
+
+    def feed(self, chunk: bytes) -> tuple[list[tuple[int, bytes]], int | None]:
+        """The lines this chunk completes, and the number of a line found longer than the limit (the lines
+        returned are those before it; nothing after it is read)."""
+        self._rest += chunk
+        out: list[tuple[int, bytes]] = []
+        start = 0
+        while (end := self._rest.find(b"\n", start)) >= 0:
+            if end - start > self.max_line_bytes:
+                return out, self._number + 1
+            self._number += 1
+            line = bytes(self._rest[start:end])
+            if line.strip():
+                out.append((self._number, line))
+            start = end + 1
+        del self._rest[:start]
+        if len(self._rest) > self.max_line_bytes:
+            return out, self._number + 1
+        return out, None
+
+    def close(self) -> list[tuple[int, bytes]]:
+        """The last line, when the body does not end with a newline."""
+        rest, self._rest = bytes(self._rest), bytearray()
+        if not rest.strip():
+            return []
+        self._number += 1
+        return [(self._number, rest)]
+
+
+def _validate_lines(
+    lines: Sequence[tuple[int, bytes]], seen: set[str]
+) -> tuple[list[Experience], str | None]:
+    """The experiences of these lines, validated with the public schema, up to the first bad line, and what is
+    wrong with that line (None when every line is good). Blocking: run it in a thread."""
+    out: list[Experience] = []
+    for number, raw in lines:
+        try:
+            body = ExperienceImport.model_validate_json(raw)
         except ValidationError as exc:
-            raise Invalid(f"Line {number}: {validation_sentence(list(exc.errors()))}") from exc
-        if exp.id in seen:
-            raise Invalid(f"Line {number}: experience {exp.id} appears twice in the file.")
+            return out, f"Line {number}: {_line_problem(exc)}"
+        if body.id in seen:
+            return out, f"Line {number}: experience {body.id} appears twice in the file."
+        now = utcnow()
+        exp = Experience.model_validate(
+            {
+                **body.model_dump(exclude={"created_at", "updated_at"}),
+                "created_at": body.created_at or now,
+                "updated_at": body.updated_at or body.created_at or now,
+            }
+        )
         seen.add(exp.id)
         out.append(exp)
-    return out
+    return out, None
+
+
+def _line_problem(exc: ValidationError) -> str:
+    errors = list(exc.errors())
+    if errors and errors[0].get("type") in ("json_invalid", "json_type", "model_type"):
+        return "not a JSON object."
+    if errors and not errors[0].get("loc"):  # a rule over the whole line, not one field
+        return str(errors[0].get("msg", "is not valid")).removeprefix("Value error, ").rstrip(".") + "."
+    return validation_sentence(errors)
+
+
+def _applied(result: ImportResult, *, stopped: bool = False) -> str:
+    done = result.created + result.updated + result.skipped
+    where = "before the import stopped" if stopped else "before it"
+    return (
+        f"The {done} line{'' if done == 1 else 's'} {where} {'was' if done == 1 else 'were'} applied "
+        f"(created {result.created}, "
+        f"updated {result.updated}, skipped {result.skipped})."
+    )
+
+
+def _row_values(exp: Experience) -> dict[str, Any]:
+    return {
+        "id": exp.id,
+        "status": exp.status,
+        "version": exp.version,
+        "instruction": exp.instruction,
+        "landmark_tags": repo.landmark_tags(exp.landmarks),
+        "environment_id": exp.environment_id,
+        "source_session_id": exp.source_session_id,
+        "body": _dump(exp),
+        "created_at": exp.created_at,
+        "updated_at": exp.updated_at,
+    }
+
+
+def _history_values(exp: Experience, actor: str) -> dict[str, Any]:
+    body = _dump(exp)
+    return {
+        "experience_id": exp.id,
+        "version": exp.version,
+        "action": "imported",
+        "actor": actor,
+        "at": utcnow(),
+        "changes": {"fields": sorted(body)},
+        "snapshot": body,
+    }
