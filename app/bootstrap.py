@@ -163,7 +163,9 @@ async def open_resources(
     graphs = EnvironmentGraphs()
     fleets = FleetService(db=db, bootstrap=settings.keys, cache_s=settings.key_cache_s)
     await fleets.ensure_bootstrap_fleets()
-    experiences = ExperienceService(db=db, retriever=retriever, index=index, agent=agent)
+    experiences = ExperienceService(
+        db=db, retriever=retriever, index=index, agent=agent, retrievers=retrievers
+    )
     if sync_index:  # what a crash left between an SQL commit and its index write (docs/service.md)
         await experiences.sync_index()
     return Resources(

@@ -34,7 +34,7 @@ JSONL = "application/x-ndjson"
 @router.get("")
 async def list_experiences(
     service: ExperiencesDep,
-    _caller: ViewerCaller,
+    caller: ViewerCaller,
     landmark: str | None = None,
     status_: Annotated[ExperienceStatus | None, Query(alias="status")] = None,
     environment_id: str | None = None,
@@ -44,6 +44,7 @@ async def list_experiences(
 ) -> Page[Experience]:
     """Experiences, oldest first, filtered and paged by cursor."""
     return await service.page(
+        caller,
         limit=limit,
         cursor=cursor,
         landmark=landmark,
@@ -62,22 +63,22 @@ async def create_experience(
 
 @router.post("/search")
 async def search_experiences(
-    body: SearchIn, service: ExperiencesDep, _caller: ViewerCaller
+    body: SearchIn, service: ExperiencesDep, caller: ViewerCaller
 ) -> list[SearchHit]:
     """Active experiences most similar to the landmarks (extracted from `query` when not given)."""
-    return await service.search(body)
+    return await service.search(body, caller)
 
 
 @router.get("/export", response_class=StreamingResponse, responses={200: {"content": {JSONL: {}}}})
 async def export_experiences(
     service: ExperiencesDep,
-    _caller: AdminCaller,
+    caller: AdminCaller,
     landmark: str | None = None,
     status_: Annotated[ExperienceStatus | None, Query(alias="status")] = None,
     environment_id: str | None = None,
 ) -> StreamingResponse:
     """Every matching experience as JSON Lines (one contract experience object per line)."""
-    stream = service.export(landmark=landmark, status=status_, environment_id=environment_id)
+    stream = service.export(caller, landmark=landmark, status=status_, environment_id=environment_id)
     return StreamingResponse(stream, media_type=JSONL)
 
 
@@ -105,8 +106,8 @@ async def import_experiences(request: Request, service: ExperiencesDep, caller: 
 
 
 @router.get("/{experience_id}")
-async def get_experience(experience_id: str, service: ExperiencesDep, _caller: ViewerCaller) -> Experience:
-    return await service.get(experience_id)
+async def get_experience(experience_id: str, service: ExperiencesDep, caller: ViewerCaller) -> Experience:
+    return await service.get(experience_id, caller)
 
 
 @router.patch("/{experience_id}")
@@ -125,7 +126,7 @@ async def delete_experience(experience_id: str, service: ExperiencesDep, caller:
 
 @router.get("/{experience_id}/history")
 async def experience_history(
-    experience_id: str, service: ExperiencesDep, _caller: ViewerCaller
+    experience_id: str, service: ExperiencesDep, caller: ViewerCaller
 ) -> list[HistoryEntry]:
     """Every create, edit, status change and delete, oldest first (kept after a delete)."""
-    return await service.history(experience_id)
+    return await service.history(experience_id, caller)

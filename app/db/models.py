@@ -259,5 +259,6 @@ class ExperienceOutboxRow(Base):
     __tablename__ = "experience_outbox"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    fleet_id: Mapped[str] = fleet_column(index=False)
     experience_id: Mapped[str] = mapped_column(String(64), index=True)
     at: Mapped[datetime] = mapped_column(default=utcnow)

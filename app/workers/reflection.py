@@ -26,6 +26,7 @@ from app.core.admission import AdmissionPolicy, Provenance, admitted_status
 from app.core.agent import NavigationAgent
 from app.core.episode import EpisodeState, Feedback, ReflectionInput
 from app.core.experience import Experience
+from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import StoreUnavailable
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, utcnow
@@ -334,6 +335,7 @@ class ReflectionJobRunner:
             session = await sessions_repo.get(db, lease.session_id, for_update=True, with_state=False)
             ids = [experience.id] if experience is not None else []
             created = False
+            fleet_id = session.fleet_id if session is not None else DEFAULT_FLEET
             if experience is not None:
                 provenance = Provenance.model_validate(
                     experience.metadata.get("provenance") or {"outcome": "none"}
@@ -346,9 +348,11 @@ class ReflectionJobRunner:
                     experience.metadata["provenance"] = provenance.model_dump()
                 policy = fleet.admission if fleet is not None and fleet.admission else self.admission
                 experience.status = admitted_status(provenance, policy)  # type: ignore[arg-type]
-                created = await self.experiences.insert_if_absent(db, experience, actor=self.actor)
+                created = await self.experiences.insert_if_absent(
+                    db, experience, fleet=fleet_id, actor=self.actor
+                )
                 if created:  # a re-run finds the row (maybe curated since): SQL's copy stays what is indexed
-                    await self.experiences.mark(db, [experience.id])
+                    await self.experiences.mark(db, [experience.id], fleet=fleet_id)
             _finish(job, status="done", result={"experience_ids": ids})
             if session is not None:
                 await self.events.emit(
@@ -372,7 +376,9 @@ class ReflectionJobRunner:
                         },
                     )
         if created and experience is not None:  # record first, index second: a crash here leaves the mark
-            await self.experiences.sync_index([experience.id], written=[experience], embedded=vectors)
+            await self.experiences.sync_index(
+                [experience.id], fleet=fleet_id, written=[experience], embedded=vectors
+            )
         self.events.publish(outbox)  # after the index write: whoever hears "done" retrieves the experience
         self.metrics.jobs.labels("reflection", "done").inc()
 

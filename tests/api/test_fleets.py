@@ -180,3 +180,84 @@ def test_event_streams_carry_only_the_callers_fleet(app_factory: AppFactory) -> 
             seen = [ws.receive_json() for _ in range(2)]
         assert {m["session_id"] for m in seen} == {sb}
         assert [m["type"] for m in seen] == ["session.stopped", "session.finished"]
+
+
+async def test_experience_stays_in_its_fleet_until_an_admin_shares_it(app_factory: AppFactory) -> None:
+    """Each fleet retrieves only what its own sessions taught it, under its own admission policy; sharing is
+    an export by one fleet's admin imported by the other's."""
+    async with running(app_factory(api_keys=BOOTSTRAP)) as client:
+        opened = await client.patch("/v1/fleets/alpha", json={"admission": "open"}, headers=auth("aa"))
+        assert opened.status_code == 200 and opened.json()["admission"] == "open"
+        assert (
+            await client.patch("/v1/fleets/alpha", json={"admission": "open"}, headers=auth("ab"))
+        ).status_code == 403
+        for key in ("aa", "ab"):
+            await client.put("/v1/environments/scan1", json=house.environment(), headers=auth(key))
+
+        async def episode(robot: str, feedback: dict | None = None) -> tuple[str, dict]:
+            body = {"instruction": house.INSTRUCTION, "environment_id": "scan1"}
+            made = (await client.post("/v1/sessions", json=body, headers=auth(robot))).json()
+            for i, vp in enumerate(house.REFERENCE):
+                step = {"step_index": i, "observation": house.observation(vp)}
+                out = (
+                    await client.post(f"/v1/sessions/{made['id']}/steps", json=step, headers=auth(robot))
+                ).json()
+                if out["done"]:
+                    break
+            finish = {"reference_path": house.REFERENCE, **({"feedback": feedback} if feedback else {})}
+            done = (
+                await client.post(f"/v1/sessions/{made['id']}/finish", json=finish, headers=auth(robot))
+            ).json()
+            job = (
+                await client.get(f"/v1/jobs/{done['reflection_job']['id']}?wait_s=20", headers=auth(robot))
+            ).json()
+            assert job["status"] == "done", job
+            return made["id"], job
+
+        comment = {"success": True, "comment": "fine"}
+        _, ja = await episode("ra", comment)
+        _, jb = await episode("rb", comment)
+        (ea,), (eb,) = ja["result"]["experience_ids"], jb["result"]["experience_ids"]
+        a = (await client.get(f"/v1/experiences/{ea}", headers=auth("va"))).json()
+        b = (await client.get(f"/v1/experiences/{eb}", headers=auth("vb"))).json()
+        # alpha admits commented experience at once; beta (the server's `verified`) quarantines it
+        assert a["status"] == "active" and b["status"] == "quarantined"
+        assert a["metadata"]["provenance"]["fleet"] == "alpha" and a["metadata"]["provenance"][
+            "key"
+        ].startswith("robot:")
+        assert (await client.get(f"/v1/experiences/{ea}", headers=auth("vb"))).status_code == 404
+
+        body = {"instruction": house.INSTRUCTION, "environment_id": "scan1"}
+        in_alpha = (await client.post("/v1/sessions", json=body, headers=auth("ra"))).json()
+        in_beta = (await client.post("/v1/sessions", json=body, headers=auth("rb"))).json()
+        assert ea in [e["id"] for e in in_alpha["experiences"]]
+        assert in_beta["experiences"] == []  # its own is quarantined, and alpha's is not its to see
+        hits = (
+            await client.post("/v1/experiences/search", json={"query": house.INSTRUCTION}, headers=auth("vb"))
+        ).json()
+        assert hits == []
+
+        exported = await client.get("/v1/experiences/export", headers=auth("aa"))
+        lines = [line for line in exported.text.splitlines() if line]
+        assert [json_id(line) for line in lines] == [ea]
+        imported = await client.post(
+            "/v1/experiences/import",
+            content=exported.content,
+            headers={**auth("ab"), "Content-Type": "application/x-ndjson"},
+        )
+        assert imported.json()["created"] == 1
+        again = (await client.post("/v1/sessions", json=body, headers=auth("rb"))).json()
+        assert ea in [e["id"] for e in again["experiences"]]
+        # the copy is beta's: alpha's row is untouched, and each fleet's history is its own
+        history_b = (await client.get(f"/v1/experiences/{ea}/history", headers=auth("vb"))).json()
+        assert [h["action"] for h in history_b] == ["imported"]
+        assert [
+            h["action"]
+            for h in (await client.get(f"/v1/experiences/{ea}/history", headers=auth("va"))).json()
+        ] == ["created"]
+
+
+def json_id(line: str) -> str:
+    import json
+
+    return str(json.loads(line)["id"])

@@ -100,7 +100,12 @@ async def test_an_injected_comment_never_reaches_another_session_until_an_admin_
         await register(client, WORLD, episode.scan)
         poisoned = await _episode(client, {"feedback": {"success": False, "comment": INJECTION}})
         assert poisoned["status"] == "quarantined"
-        assert poisoned["metadata"]["provenance"] == {"outcome": "feedback", "feedback_text": True}
+        assert poisoned["metadata"]["provenance"] == {
+            "outcome": "feedback",
+            "feedback_text": True,
+            "fleet": "default",
+            "key": "admin:open",  # the actor that started the session (open mode: everyone is admin:open)
+        }
         assert INJECTION in poisoned["revised"]["reason"]  # kept in the record, for the admin to read
 
         async def retrieved(instruction: str) -> list[str]:
@@ -116,7 +121,12 @@ async def test_an_injected_comment_never_reaches_another_session_until_an_admin_
         # server-scored, no free text: active at once
         scored = await _episode(client, {"reference_path": episode.path})
         assert scored["status"] == "active"
-        assert scored["metadata"]["provenance"] == {"outcome": "server_scored", "feedback_text": False}
+        assert scored["metadata"]["provenance"] == {
+            "outcome": "server_scored",
+            "feedback_text": False,
+            "fleet": "default",
+            "key": "admin:open",
+        }
         assert scored["id"] in await retrieved(episode.instruction)
 
         # an admin approves it: now retrieved, and quoted between fences in the prompt, never as an instruction

@@ -1,4 +1,4 @@
-"""Experiences (system of record) and their history."""
+"""Experiences (system of record), their history and their outbox, always of one fleet (ids are per fleet)."""
 
 from __future__ import annotations
 
@@ -17,32 +17,36 @@ def landmark_tags(landmarks: Sequence[str]) -> str:
     return "|" + "|".join(lm.strip().lower() for lm in landmarks) + "|" if landmarks else ""
 
 
-async def get(db: AsyncSession, experience_id: str, *, for_update: bool = False) -> ExperienceRow | None:
-    stmt = select(ExperienceRow).where(ExperienceRow.id == experience_id)
+async def get(
+    db: AsyncSession, fleet: str, experience_id: str, *, for_update: bool = False
+) -> ExperienceRow | None:
+    stmt = select(ExperienceRow).where(ExperienceRow.fleet_id == fleet, ExperienceRow.id == experience_id)
     if for_update:
         stmt = stmt.with_for_update()
     return (await db.execute(stmt)).scalar_one_or_none()
 
 
 async def get_many(
-    db: AsyncSession, ids: Sequence[str], *, chunk: int = 500, lock: bool = True
+    db: AsyncSession, fleet: str, ids: Sequence[str], *, chunk: int = 500, lock: bool = True
 ) -> dict[str, ExperienceRow]:
     """Rows for these ids (locked for update where the database supports it, unless `lock` is False), by id."""
     found: dict[str, ExperienceRow] = {}
     for start in range(0, len(ids), chunk):
-        stmt = select(ExperienceRow).where(ExperienceRow.id.in_(ids[start : start + chunk]))
+        stmt = select(ExperienceRow).where(
+            ExperienceRow.fleet_id == fleet, ExperienceRow.id.in_(ids[start : start + chunk])
+        )
         if lock:
             stmt = stmt.with_for_update()
         found.update({row.id: row for row in (await db.execute(stmt)).scalars()})
     return found
 
 
-async def versions(db: AsyncSession, ids: Sequence[str], *, chunk: int = 500) -> dict[str, int]:
+async def versions(db: AsyncSession, fleet: str, ids: Sequence[str], *, chunk: int = 500) -> dict[str, int]:
     """The stored version of each of these ids that exists (a plain read: no lock, no bodies)."""
     found: dict[str, int] = {}
     for start in range(0, len(ids), chunk):
         stmt = select(ExperienceRow.id, ExperienceRow.version).where(
-            ExperienceRow.id.in_(ids[start : start + chunk])
+            ExperienceRow.fleet_id == fleet, ExperienceRow.id.in_(ids[start : start + chunk])
         )
         found.update({row_id: version for row_id, version in (await db.execute(stmt)).all()})
     return found
@@ -62,6 +66,7 @@ async def insert_many(
 async def page(
     db: AsyncSession,
     *,
+    fleet: str,
     landmark: str | None = None,
     status: str | None = None,
     environment_id: str | None = None,
@@ -69,7 +74,7 @@ async def page(
     limit: int,
     cursor: str | None,
 ) -> Sequence[ExperienceRow]:
-    stmt = select(ExperienceRow)
+    stmt = select(ExperienceRow).where(ExperienceRow.fleet_id == fleet)
     if landmark:
         needle = landmark.strip().lower().replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
         stmt = stmt.where(ExperienceRow.landmark_tags.like(f"%|{needle}|%", escape="\\"))
@@ -83,28 +88,35 @@ async def page(
     return (await db.execute(stmt)).scalars().all()
 
 
-async def history(db: AsyncSession, experience_id: str) -> Sequence[ExperienceHistoryRow]:
+async def history(db: AsyncSession, fleet: str, experience_id: str) -> Sequence[ExperienceHistoryRow]:
     stmt = (
         select(ExperienceHistoryRow)
-        .where(ExperienceHistoryRow.experience_id == experience_id)
+        .where(ExperienceHistoryRow.fleet_id == fleet, ExperienceHistoryRow.experience_id == experience_id)
         .order_by(ExperienceHistoryRow.id)
     )
     return (await db.execute(stmt)).scalars().all()
 
 
-async def mark(db: AsyncSession, ids: Sequence[str]) -> None:
-    """Outbox marks for these experiences: their index entries must be brought in line with SQL."""
+async def mark(db: AsyncSession, fleet: str, ids: Sequence[str]) -> None:
+    """Outbox marks for these experiences of `fleet`: their index entries must be brought in line with SQL."""
     if ids:
         now = utcnow()
-        await db.execute(insert(ExperienceOutboxRow), [{"experience_id": i, "at": now} for i in ids])
+        values = [{"fleet_id": fleet, "experience_id": i, "at": now} for i in ids]
+        await db.execute(insert(ExperienceOutboxRow), values)
 
 
-async def marks(db: AsyncSession, ids: Sequence[str] | None, *, limit: int) -> list[tuple[int, str]]:
-    """The oldest outbox marks (mark id, experience id), of these experiences or of any."""
-    stmt = select(ExperienceOutboxRow.id, ExperienceOutboxRow.experience_id).order_by(ExperienceOutboxRow.id)
+async def marks(
+    db: AsyncSession, fleet: str | None, ids: Sequence[str] | None, *, limit: int
+) -> list[tuple[int, str, str]]:
+    """The oldest outbox marks (mark id, fleet, experience id), of these experiences of `fleet`, or of any."""
+    stmt = select(
+        ExperienceOutboxRow.id, ExperienceOutboxRow.fleet_id, ExperienceOutboxRow.experience_id
+    ).order_by(ExperienceOutboxRow.id)
+    if fleet is not None:
+        stmt = stmt.where(ExperienceOutboxRow.fleet_id == fleet)
     if ids is not None:
         stmt = stmt.where(ExperienceOutboxRow.experience_id.in_(list(ids)))
-    return [(int(m), str(e)) for m, e in (await db.execute(stmt.limit(limit))).all()]
+    return [(int(m), str(f), str(e)) for m, f, e in (await db.execute(stmt.limit(limit))).all()]
 
 
 async def unmark(db: AsyncSession, mark_ids: Sequence[int]) -> None:
@@ -117,14 +129,19 @@ async def pending_marks(db: AsyncSession) -> int:
     return int((await db.execute(select(func.count()).select_from(ExperienceOutboxRow))).scalar_one())
 
 
-async def index_state(db: AsyncSession, *, chunk: int = 5000) -> dict[str, tuple[str, int]]:
-    """Every experience's status and version, by id (what the index should mirror)."""
+async def fleets(db: AsyncSession) -> list[str]:
+    """The fleets that have experiences."""
+    return [str(f) for f in (await db.execute(select(ExperienceRow.fleet_id).distinct())).scalars()]
+
+
+async def index_state(db: AsyncSession, fleet: str, *, chunk: int = 5000) -> dict[str, tuple[str, int]]:
+    """Every experience of the fleet's status and version, by id (what its index should mirror)."""
     out: dict[str, tuple[str, int]] = {}
     last = ""
     while True:
         stmt = (
             select(ExperienceRow.id, ExperienceRow.status, ExperienceRow.version)
-            .where(ExperienceRow.id > last)
+            .where(ExperienceRow.fleet_id == fleet, ExperienceRow.id > last)
             .order_by(ExperienceRow.id)
             .limit(chunk)
         )

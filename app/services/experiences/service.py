@@ -1,4 +1,6 @@
-"""Experience curation: SQL is the system of record (with history); the Chroma index follows every change."""
+"""Experience curation: SQL is the system of record (with history); the Chroma index follows every change.
+Everything is of one fleet: the caller's, whose rows (keyed by fleet and id) and indexes (its own collections)
+are the only ones a call reads or writes."""
 
 from __future__ import annotations
 
@@ -18,8 +20,9 @@ from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.core.agent import NavigationAgent
 from app.core.experience import Experience
+from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import ExperienceIndex
-from app.core.retrieval import ExperienceRetriever
+from app.core.retrieval import ExperienceRetriever, FleetRetrievers
 from app.db.engine import Database
 from app.db.models import ExperienceHistoryRow, ExperienceRow, utcnow
 from app.services.errors import (
@@ -70,8 +73,8 @@ def _apply(row: ExperienceRow, exp: Experience) -> None:
     row.updated_at = exp.updated_at
 
 
-def new_row(exp: Experience) -> ExperienceRow:
-    row = ExperienceRow(id=exp.id)
+def new_row(exp: Experience, fleet: str) -> ExperienceRow:
+    row = ExperienceRow(fleet_id=fleet, id=exp.id)
     _apply(row, exp)
     return row
 
@@ -105,10 +108,12 @@ class ExperienceService:
         retriever: ExperienceRetriever,
         index: ExperienceIndex,
         agent: NavigationAgent,
+        retrievers: FleetRetrievers | None = None,
     ) -> None:
         self.db = db
-        self.retriever = retriever
+        self.retriever = retriever  # the default fleet's (and the embedder every fleet shares)
         self.index = index
+        self.retrievers = retrievers or FleetRetrievers(retriever)
         self.agent = agent
         self._sync_lock = asyncio.Lock()
         self._behind = False
@@ -124,7 +129,13 @@ class ExperienceService:
 
         return await asyncio.to_thread(run)
 
-    async def index_upsert(self, experiences: Sequence[Experience], embedded: Embedded | None = None) -> None:
+    async def index_upsert(
+        self,
+        experiences: Sequence[Experience],
+        embedded: Embedded | None = None,
+        *,
+        fleet: str = DEFAULT_FLEET,
+    ) -> None:
         """Upsert experiences (their retrieval view) and their lessons into the vector indexes, embedding first
         unless `embedded` is given (blocking work off the loop), INDEX_PIECE at a time: the index's lock is
         held for one small write at once, so a robot's retrieval never waits for a whole import batch."""
@@ -132,41 +143,44 @@ class ExperienceService:
             return
         exps = list(experiences)
         try:
+            retriever = await self.retrievers.get(fleet)
             batch = embedded.subset([e.id for e in exps]) if embedded is not None else await self.embed(exps)
             for start in range(0, len(exps), INDEX_PIECE):
                 end = start + INDEX_PIECE
                 await asyncio.to_thread(
-                    self.retriever.write, exps[start:end], batch.keys[start:end], batch.lessons[start:end]
+                    retriever.write, exps[start:end], batch.keys[start:end], batch.lessons[start:end]
                 )
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
-    async def index_delete(self, ids: Sequence[str]) -> None:
-        def run() -> None:
-            self.index.delete(list(ids))
-            if self.retriever.lessons is not None:
-                self.retriever.lessons.delete(list(ids))
-            self.retriever.forget_lessons()
+    async def index_delete(self, ids: Sequence[str], *, fleet: str = DEFAULT_FLEET) -> None:
+        def run(retriever: ExperienceRetriever) -> None:
+            retriever.index.delete(list(ids))
+            if retriever.lessons is not None:
+                retriever.lessons.delete(list(ids))
+            retriever.forget_lessons()
 
         try:
-            await asyncio.to_thread(run)
+            await asyncio.to_thread(run, await self.retrievers.get(fleet))
         except Exception as exc:  # noqa: BLE001
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
     # -- record first, index second (docs/service.md) -------------------------------------------------------
-    async def mark(self, db: AsyncSession, ids: Sequence[str]) -> None:
+    async def mark(self, db: AsyncSession, ids: Sequence[str], *, fleet: str = DEFAULT_FLEET) -> None:
         """Note, in the caller's transaction, that these experiences' index entries must follow SQL."""
-        await repo.mark(db, ids)
+        await repo.mark(db, fleet, ids)
 
     async def sync_index(
         self,
         ids: Sequence[str] | None = None,
         *,
+        fleet: str = DEFAULT_FLEET,
         written: Sequence[Experience] = (),
         embedded: Embedded | None = None,
         strict: bool = False,
     ) -> int:
-        """Bring the index in line with SQL for the marked experiences — these ids, or every marked one — and
+        """Bring the index in line with SQL for the marked experiences — these ids of `fleet`, or every marked
+        one of every fleet — and
         drop the marks it handled; returns how many experiences it looked at. `written` (with `embedded`, their
         vectors) are what the caller just committed: used as they are when SQL still holds that version. An
         index failure leaves the marks for the next sync (start-up, or the next one here) and raises only when
@@ -174,8 +188,8 @@ class ExperienceService:
         async with self._sync_lock:
             try:
                 if self._behind and ids is not None:  # an earlier sync failed: catch up on its marks first
-                    await self._sync_marked(None, (), None)
-                return await self._sync_marked(ids, written, embedded)
+                    await self._sync_marked(None, None, (), None)
+                return await self._sync_marked(fleet if ids is not None else None, ids, written, embedded)
             except Unavailable as exc:
                 self._behind = True
                 log.warning("the experience index is behind SQL until the next sync: %s", exc.detail)
@@ -184,45 +198,66 @@ class ExperienceService:
                 return 0
 
     async def _sync_marked(
-        self, ids: Sequence[str] | None, written: Sequence[Experience], embedded: Embedded | None
+        self,
+        fleet: str | None,
+        ids: Sequence[str] | None,
+        written: Sequence[Experience],
+        embedded: Embedded | None,
     ) -> int:
         seen = 0
         while True:
             async with self.db() as db:
-                marks = await repo.marks(db, ids, limit=SYNC_BATCH)
+                marks = await repo.marks(db, fleet, ids, limit=SYNC_BATCH)
             if not marks:
                 if ids is None:
                     self._behind = False
                 return seen
-            targets = {experience_id for _, experience_id in marks}
-            async with self.db() as db:
-                versions = await repo.versions(db, sorted(targets))
-                mine = {e.id: e for e in written if e.id in targets and versions.get(e.id) == e.version}
-                others = [i for i in targets if i in versions and i not in mine]
-                loaded = [to_experience(r) for r in (await repo.get_many(db, others, lock=False)).values()]
-            absent = sorted(i for i in targets if i not in versions)
-            if mine:
-                vectors = embedded.subset(list(mine)) if embedded is not None else None
-                await self.index_upsert(list(mine.values()), vectors)
-            if loaded:
-                await self.index_upsert(loaded)
-            if absent:
-                await self.index_delete(absent)
+            by_fleet: dict[str, set[str]] = {}
+            for _, mark_fleet, experience_id in marks:
+                by_fleet.setdefault(mark_fleet, set()).add(experience_id)
+            for mark_fleet, targets in by_fleet.items():
+                await self._sync_fleet(mark_fleet, targets, written if mark_fleet == fleet else (), embedded)
+                seen += len(targets)
             async with self.db.begin() as db:
-                await repo.unmark(db, [mark_id for mark_id, _ in marks])
-            seen += len(targets)
+                await repo.unmark(db, [mark_id for mark_id, _, _ in marks])
             if ids is not None and len(marks) < SYNC_BATCH:
                 return seen
 
+    async def _sync_fleet(
+        self, fleet: str, targets: set[str], written: Sequence[Experience], embedded: Embedded | None
+    ) -> None:
+        """Make the fleet's index hold what SQL holds for these experiences."""
+        async with self.db() as db:
+            versions = await repo.versions(db, fleet, sorted(targets))
+            mine = {e.id: e for e in written if e.id in targets and versions.get(e.id) == e.version}
+            others = [i for i in targets if i in versions and i not in mine]
+            loaded = [to_experience(r) for r in (await repo.get_many(db, fleet, others, lock=False)).values()]
+        absent = sorted(i for i in targets if i not in versions)
+        if mine:
+            vectors = embedded.subset(list(mine)) if embedded is not None else None
+            await self.index_upsert(list(mine.values()), vectors, fleet=fleet)
+        if loaded:
+            await self.index_upsert(loaded, fleet=fleet)
+        if absent:
+            await self.index_delete(absent, fleet=fleet)
+
     # -- writes inside a caller's transaction -------------------------------------------------------------
     async def insert(
-        self, db: AsyncSession, exp: Experience, *, actor: str, action: str = "created", flush: bool = True
+        self,
+        db: AsyncSession,
+        exp: Experience,
+        *,
+        fleet: str,
+        actor: str,
+        action: str = "created",
+        flush: bool = True,
     ) -> ExperienceRow:
-        """Add a new experience row and its history entry (no index write, no commit)."""
-        row = new_row(exp)
+        """Add a new experience row of the fleet and its history entry (no index write, no commit)."""
+        row = new_row(exp, fleet)
         db.add(row)
         db.add(
             ExperienceHistoryRow(
+                fleet_id=fleet,
                 experience_id=exp.id,
                 version=exp.version,
                 action=action,
@@ -236,11 +271,11 @@ class ExperienceService:
             await db.flush()
         return row
 
-    async def insert_if_absent(self, db: AsyncSession, exp: Experience, *, actor: str) -> bool:
+    async def insert_if_absent(self, db: AsyncSession, exp: Experience, *, fleet: str, actor: str) -> bool:
         """Idempotent store of a reflection result: True when the experience was new."""
-        if await repo.get(db, exp.id) is not None:
+        if await repo.get(db, fleet, exp.id) is not None:
             return False
-        await self.insert(db, exp, actor=actor)
+        await self.insert(db, exp, fleet=fleet, actor=actor)
         return True
 
     # -- endpoints ----------------------------------------------------------------------------------------
@@ -251,25 +286,28 @@ class ExperienceService:
             id=body.id or f"exp_{uuid.uuid4().hex[:24]}", version=1, created_at=now, updated_at=now, **data
         )
         vectors = await self.embed([exp])
+        fleet = principal.fleet
         async with self.db.begin() as db:
-            if await repo.get(db, exp.id) is not None:
+            if await repo.get(db, fleet, exp.id) is not None:
                 raise Conflict(f"An experience with id {exp.id} already exists.")
-            await self.insert(db, exp, actor=principal.actor)
-            await self.mark(db, [exp.id])
-        await self.sync_index([exp.id], written=[exp], embedded=vectors)
+            await self.insert(db, exp, fleet=fleet, actor=principal.actor)
+            await self.mark(db, [exp.id], fleet=fleet)
+        await self.sync_index([exp.id], fleet=fleet, written=[exp], embedded=vectors)
         return exp
 
-    async def get(self, experience_id: str) -> Experience:
+    async def get(self, experience_id: str, principal: Principal) -> Experience:
         async with self.db() as db:
-            row = await repo.get(db, experience_id)
+            row = await repo.get(db, principal.fleet, experience_id)
         if row is None:
             raise NotFound(f"There is no experience {experience_id}.")
         return to_experience(row)
 
-    async def page(self, *, limit: int, cursor: str | None, **filters: str | None) -> Page[Experience]:
+    async def page(
+        self, principal: Principal, *, limit: int, cursor: str | None, **filters: str | None
+    ) -> Page[Experience]:
         try:
             async with self.db() as db:
-                rows = await repo.page(db, limit=limit + 1, cursor=cursor, **filters)
+                rows = await repo.page(db, fleet=principal.fleet, limit=limit + 1, cursor=cursor, **filters)
         except BadCursor as exc:
             raise Invalid("The cursor is not one this server issued.") from exc
         more = len(rows) > limit
@@ -278,8 +316,9 @@ class ExperienceService:
         return Page[Experience](items=[to_experience(r) for r in rows], next_cursor=nxt)
 
     async def patch(self, experience_id: str, body: ExperiencePatch, principal: Principal) -> Experience:
+        fleet = principal.fleet
         async with self.db.begin() as db:
-            row = await repo.get(db, experience_id, for_update=True)
+            row = await repo.get(db, fleet, experience_id, for_update=True)
             if row is None:
                 raise NotFound(f"There is no experience {experience_id}.")
             if body.version is not None and body.version != row.version:
@@ -302,6 +341,7 @@ class ExperienceService:
             action = "status" if set(changes) == {"status"} else "updated"
             db.add(
                 ExperienceHistoryRow(
+                    fleet_id=fleet,
                     experience_id=experience_id,
                     version=updated.version,
                     action=action,
@@ -311,18 +351,20 @@ class ExperienceService:
                     snapshot=_dump(updated),
                 )
             )
-            await self.mark(db, [experience_id])
-        await self.sync_index([experience_id], written=[updated])
+            await self.mark(db, [experience_id], fleet=fleet)
+        await self.sync_index([experience_id], fleet=fleet, written=[updated])
         return updated
 
     async def delete(self, experience_id: str, principal: Principal) -> None:
+        fleet = principal.fleet
         async with self.db.begin() as db:
-            row = await repo.get(db, experience_id, for_update=True)
+            row = await repo.get(db, fleet, experience_id, for_update=True)
             if row is None:
                 raise NotFound(f"There is no experience {experience_id}.")
             snapshot = dict(row.body)
             db.add(
                 ExperienceHistoryRow(
+                    fleet_id=fleet,
                     experience_id=experience_id,
                     version=row.version,
                     action="deleted",
@@ -332,13 +374,17 @@ class ExperienceService:
                     snapshot=snapshot,
                 )
             )
-            await db.execute(sql_delete(ExperienceRow).where(ExperienceRow.id == experience_id))
-            await self.mark(db, [experience_id])
-        await self.sync_index([experience_id])
+            await db.execute(
+                sql_delete(ExperienceRow).where(
+                    ExperienceRow.fleet_id == fleet, ExperienceRow.id == experience_id
+                )
+            )
+            await self.mark(db, [experience_id], fleet=fleet)
+        await self.sync_index([experience_id], fleet=fleet)
 
-    async def history(self, experience_id: str) -> list[HistoryEntry]:
+    async def history(self, experience_id: str, principal: Principal) -> list[HistoryEntry]:
         async with self.db() as db:
-            rows = await repo.history(db, experience_id)
+            rows = await repo.history(db, principal.fleet, experience_id)
         if not rows:
             raise NotFound(f"There is no experience {experience_id} and no history of one.")
         return [
@@ -355,21 +401,28 @@ class ExperienceService:
             for r in rows
         ]
 
-    async def search(self, body: SearchIn) -> list[SearchHit]:
+    async def search(self, body: SearchIn, principal: Principal) -> list[SearchHit]:
         landmarks = body.landmarks if body.landmarks else await self.agent.extract_landmarks(body.query)
+        fleet = principal.fleet
 
-        def run() -> list[tuple[Experience, float]]:
-            return self.index.query(self.retriever.query_vector(landmarks, body.query), body.k)
+        def run(retriever: ExperienceRetriever) -> list[tuple[Experience, float]]:
+            return retriever.index.query(retriever.query_vector(landmarks, body.query), body.k)
 
         try:
-            hits = await asyncio.to_thread(run)
+            hits = await asyncio.to_thread(run, await self.retrievers.get(fleet))
         except Exception as exc:  # noqa: BLE001
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
         if not hits:
             return []
         async with self.db() as db:
             rows = (
-                (await db.execute(select(ExperienceRow).where(ExperienceRow.id.in_([e.id for e, _ in hits]))))
+                (
+                    await db.execute(
+                        select(ExperienceRow).where(
+                            ExperienceRow.fleet_id == fleet, ExperienceRow.id.in_([e.id for e, _ in hits])
+                        )
+                    )
+                )
                 .scalars()
                 .all()
             )
@@ -380,12 +433,14 @@ class ExperienceService:
             if e.id in current and current[e.id].status == "active"
         ]
 
-    async def export(self, **filters: str | None) -> AsyncIterator[bytes]:
-        """JSON Lines of every matching experience, oldest first, read in batches."""
+    async def export(self, principal: Principal, **filters: str | None) -> AsyncIterator[bytes]:
+        """JSON Lines of every matching experience of the caller's fleet, oldest first, read in batches."""
         cursor: str | None = None
         while True:
             async with self.db() as db:
-                rows = await repo.page(db, limit=EXPORT_BATCH, cursor=cursor, **filters)
+                rows = await repo.page(
+                    db, fleet=principal.fleet, limit=EXPORT_BATCH, cursor=cursor, **filters
+                )
             if not rows:
                 return
             yield "".join(json.dumps(r.body, ensure_ascii=False) + "\n" for r in rows).encode()
@@ -443,8 +498,9 @@ class ExperienceService:
         write transaction that re-checks each id (a concurrent edit wins over a stale line)."""
         if not incoming:
             return
+        fleet = principal.fleet
         async with self.db() as db:
-            known = await repo.versions(db, [e.id for e in incoming])
+            known = await repo.versions(db, fleet, [e.id for e in incoming])
         todo = [e for e in incoming if e.id not in known or e.version > known[e.id]]
         result.skipped += len(incoming) - len(todo)
         if not todo:
@@ -453,7 +509,7 @@ class ExperienceService:
         written: list[Experience] = []
         creates: list[Experience] = []
         async with self.db.begin() as db:
-            existing = await repo.get_many(db, [e.id for e in todo])
+            existing = await repo.get_many(db, fleet, [e.id for e in todo])
             for exp in todo:
                 row = existing.get(exp.id)
                 if row is None:
@@ -464,14 +520,18 @@ class ExperienceService:
                     continue
                 written.append(exp)
             await repo.insert_many(
-                db, [_row_values(e) for e in creates], [_history_values(e, principal.actor) for e in creates]
+                db,
+                [_row_values(e, fleet) for e in creates],
+                [_history_values(e, principal.actor, fleet) for e in creates],
             )
-            await self.mark(db, [e.id for e in written])
+            await self.mark(db, [e.id for e in written], fleet=fleet)
         result.created += len(creates)
         result.updated += len(written) - len(creates)
         result.skipped += len(todo) - len(written)
         try:
-            await self.sync_index([e.id for e in written], written=written, embedded=embedded, strict=True)
+            await self.sync_index(
+                [e.id for e in written], fleet=fleet, written=written, embedded=embedded, strict=True
+            )
         except Unavailable as exc:
             raise Unavailable(
                 f"{exc.detail.rstrip('.')}. {_applied(result, stopped=True)} They are saved; the index catches "
@@ -494,6 +554,7 @@ class ExperienceService:
         after = _dump(exp)
         db.add(
             ExperienceHistoryRow(
+                fleet_id=row.fleet_id,
                 experience_id=exp.id,
                 version=exp.version,
                 action="imported",
@@ -506,50 +567,77 @@ class ExperienceService:
             )
         )
 
-    async def reindex(self, *, batch: int = 256) -> int:
-        """Rebuild the vector indexes (experiences and lessons) from SQL (every status; they keep `active`);
-        the outbox marks taken before it started are then handled."""
+    async def _fleets(self) -> list[str]:
+        """The fleets with experiences in SQL or indexes open in this process (the default always)."""
         async with self.db() as db:
-            before = await repo.marks(db, None, limit=2**31 - 1)
-        for index in (self.index, self.retriever.lessons):
-            clear = getattr(index, "clear", None)
-            if clear is not None:
-                await asyncio.to_thread(clear)
+            in_sql = await repo.fleets(db)
+        return sorted({DEFAULT_FLEET, *in_sql, *(f for f, _ in self.retrievers.all())})
+
+    async def reindex(self, *, batch: int = 256) -> int:
+        """Rebuild every fleet's vector indexes (experiences and lessons) from SQL (every status; they keep
+        `active`); the outbox marks taken before it started are then handled."""
+        async with self.db() as db:
+            before = await repo.marks(db, None, None, limit=2**31 - 1)
         total = 0
-        cursor: str | None = None
-        while True:
-            async with self.db() as db:
-                rows = await repo.page(db, limit=batch, cursor=cursor)
-            if not rows:
-                break
-            await self.index_upsert([to_experience(r) for r in rows])
-            total += len(rows)
-            cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
+        for fleet in await self._fleets():
+            retriever = await self.retrievers.get(fleet)
+            for index in (retriever.index, retriever.lessons):
+                clear = getattr(index, "clear", None)
+                if clear is not None:
+                    await asyncio.to_thread(clear)
+            cursor: str | None = None
+            while True:
+                async with self.db() as db:
+                    rows = await repo.page(db, fleet=fleet, limit=batch, cursor=cursor)
+                if not rows:
+                    break
+                await self.index_upsert([to_experience(r) for r in rows], fleet=fleet)
+                total += len(rows)
+                cursor = encode_cursor(rows[-1].created_at, rows[-1].id)
         async with self.db.begin() as db:
-            await repo.unmark(db, [mark_id for mark_id, _ in before])
+            await repo.unmark(db, [mark_id for mark_id, _, _ in before])
         return total
 
     async def divergence(self) -> Divergence:
-        """How the experience index differs from SQL: active experiences it lacks, entries SQL does not hold
-        active (deleted, quarantined, archived), entries at another version; and the outbox marks pending."""
-        versions = getattr(self.index, "versions", None)
-        if versions is None:
-            raise Unavailable("This experience index cannot list its entries.")
+        """How each fleet's experience index differs from SQL: active experiences it lacks, entries SQL does not
+        hold active (deleted, quarantined, archived), entries at another version; and the outbox marks pending.
+        Ids of fleets other than the default are written `fleet/id`."""
+        missing: list[str] = []
+        extra: list[str] = []
+        stale: list[str] = []
+        sql_active = indexed_total = 0
         async with self.db() as db:
-            state = await repo.index_state(db)
             pending = await repo.pending_marks(db)
-        try:
-            indexed: dict[str, int] = await asyncio.to_thread(versions)
-        except Exception as exc:  # noqa: BLE001
-            raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
-        active = {i: v for i, (status, v) in state.items() if status == "active"}
+        for fleet in await self._fleets():
+            retriever = await self.retrievers.get(fleet)
+            versions = getattr(retriever.index, "versions", None)
+            if versions is None:
+                raise Unavailable("This experience index cannot list its entries.")
+            async with self.db() as db:
+                state = await repo.index_state(db, fleet)
+            try:
+                indexed: dict[str, int] = await asyncio.to_thread(versions)
+            except Exception as exc:  # noqa: BLE001
+                raise Unavailable(
+                    f"The experience index is unavailable ({type(exc).__name__}: {exc})."
+                ) from exc
+            active = {i: v for i, (status, v) in state.items() if status == "active"}
+
+            def named(ids: Sequence[str], fleet: str = fleet) -> list[str]:
+                return sorted(ids) if fleet == DEFAULT_FLEET else sorted(f"{fleet}/{i}" for i in ids)
+
+            missing += named([i for i in active if i not in indexed])
+            extra += named([i for i in indexed if i not in active])
+            stale += named([i for i in indexed if i in active and indexed[i] != active[i]])
+            sql_active += len(active)
+            indexed_total += len(indexed)
         return Divergence(
-            missing=sorted(set(active) - set(indexed)),
-            extra=sorted(i for i in indexed if i not in active),
-            stale=sorted(i for i in indexed if i in active and indexed[i] != active[i]),
+            missing=missing,
+            extra=extra,
+            stale=stale,
             pending_marks=pending,
-            sql_active=len(active),
-            indexed=len(indexed),
+            sql_active=sql_active,
+            indexed=indexed_total,
         )
 
 
@@ -663,8 +751,9 @@ def _applied(result: ImportResult, *, stopped: bool = False) -> str:
     )
 
 
-def _row_values(exp: Experience) -> dict[str, Any]:
+def _row_values(exp: Experience, fleet: str) -> dict[str, Any]:
     return {
+        "fleet_id": fleet,
         "id": exp.id,
         "status": exp.status,
         "version": exp.version,
@@ -678,9 +767,10 @@ def _row_values(exp: Experience) -> dict[str, Any]:
     }
 
 
-def _history_values(exp: Experience, actor: str) -> dict[str, Any]:
+def _history_values(exp: Experience, actor: str, fleet: str) -> dict[str, Any]:
     body = _dump(exp)
     return {
+        "fleet_id": fleet,
         "experience_id": exp.id,
         "version": exp.version,
         "action": "imported",

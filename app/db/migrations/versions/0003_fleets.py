@@ -1,7 +1,7 @@
 """fleets and API keys; every row carries its fleet; environment graphs keep their versions
 
-Revision ID: 0002
-Revises: 0001
+Revision ID: 0003
+Revises: 0002
 Create Date: 2026-12-15
 
 Existing rows join the `default` fleet (the fleet of a bootstrap key written without `@fleet`). Environments and
@@ -15,8 +15,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0002"
-down_revision: str | None = "0001"
+revision: str = "0003"
+down_revision: str | None = "0002"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
@@ -70,6 +70,8 @@ def upgrade() -> None:
     with op.batch_alter_table("events", schema=None) as batch_op:
         batch_op.add_column(_fleet())
         batch_op.create_index("ix_events_fleet_id_id", ["fleet_id", "id"], unique=False)
+    with op.batch_alter_table("experience_outbox", schema=None) as batch_op:
+        batch_op.add_column(_fleet())
     with op.batch_alter_table("experience_history", schema=None) as batch_op:
         batch_op.add_column(_fleet())
         batch_op.drop_index(batch_op.f("ix_experience_history_experience_id"))
@@ -120,6 +122,8 @@ def downgrade() -> None:
         batch_op.create_index(
             batch_op.f("ix_experience_history_experience_id"), ["experience_id"], unique=False
         )
+        batch_op.drop_column("fleet_id")
+    with op.batch_alter_table("experience_outbox", schema=None) as batch_op:
         batch_op.drop_column("fleet_id")
     with op.batch_alter_table("events", schema=None) as batch_op:
         batch_op.drop_index("ix_events_fleet_id_id")
