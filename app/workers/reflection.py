@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import TYPE_CHECKING, Any, Literal
 
+from sqlalchemy import func, select
 from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.core.admission import AdmissionPolicy, Provenance, admitted_status
@@ -28,7 +29,7 @@ from app.core.episode import EpisodeState, Feedback, ReflectionInput
 from app.core.experience import Experience
 from app.core.ports import StoreUnavailable
 from app.db.engine import Database
-from app.db.models import JobRow, SessionRow, utcnow
+from app.db.models import EventRow, JobRow, SessionRow, utcnow
 from app.observability import ServiceMetrics
 from app.services.environments.graphs import EnvironmentGraphs
 from app.services.events.service import EventService, Outbox
@@ -315,8 +316,32 @@ class ReflectionJobRunner:
         )
 
     async def _complete(self, lease: Lease, experience: Experience | None) -> None:
+        """Record first, index second, then done: the experience and its outbox mark commit, the index follows
+        (an unreachable one parks the job, whose retry finds the row and the mark), and only then is the job
+        done and its events written."""
         outbox = Outbox()
         vectors = await self.experiences.embed([experience]) if experience is not None else None
+        created = announce = False
+        if experience is not None:
+            experience.status = admitted_status(
+                Provenance.model_validate(experience.metadata.get("provenance") or {"outcome": "none"}),
+                self.admission,
+            )
+            async with self.db.begin() as db:
+                if (
+                    await jobs_repo.get_fenced(
+                        db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
+                    )
+                    is None
+                ):
+                    raise LeaseLost(lease.job_id)
+                created = await self.experiences.insert_if_absent(db, experience, actor=self.actor)
+                if created:  # a re-run finds the row (maybe curated since): SQL's copy stays what is indexed
+                    await self.experiences.mark(db, [experience.id])
+            await self.experiences.sync_index(
+                [experience.id], written=[experience] if created else (), embedded=vectors, strict=True
+            )
+            announce = created or not await self._announced(lease.session_id)
         async with self.db.begin() as db:
             job = await jobs_repo.get_fenced(
                 db, lease.job_id, worker_id=self.worker_id, attempt=lease.attempt
@@ -325,15 +350,6 @@ class ReflectionJobRunner:
                 raise LeaseLost(lease.job_id)
             session = await sessions_repo.get(db, lease.session_id, for_update=True, with_state=False)
             ids = [experience.id] if experience is not None else []
-            created = False
-            if experience is not None:
-                experience.status = admitted_status(
-                    Provenance.model_validate(experience.metadata.get("provenance") or {"outcome": "none"}),
-                    self.admission,
-                )
-                created = await self.experiences.insert_if_absent(db, experience, actor=self.actor)
-                if created:  # a re-run finds the row (maybe curated since): SQL's copy stays what is indexed
-                    await self.experiences.mark(db, [experience.id])
             _finish(job, status="done", result={"experience_ids": ids})
             if session is not None:
                 await self.events.emit(
@@ -343,7 +359,7 @@ class ReflectionJobRunner:
                     "reflection.done",
                     {"job_id": job.id, "attempt": job.attempts, "experience_ids": ids},
                 )
-                if created and experience is not None:
+                if announce and experience is not None:
                     await self.events.emit(
                         db,
                         outbox,
@@ -356,10 +372,16 @@ class ReflectionJobRunner:
                             "status": experience.status,
                         },
                     )
-        if created and experience is not None:  # record first, index second: a crash here leaves the mark
-            await self.experiences.sync_index([experience.id], written=[experience], embedded=vectors)
-        self.events.publish(outbox)  # after the index write: whoever hears "done" retrieves the experience
+        self.events.publish(outbox)
         self.metrics.jobs.labels("reflection", "done").inc()
+
+    async def _announced(self, session_id: str) -> bool:
+        """Whether an earlier attempt already wrote this session's `experience.created` event."""
+        async with self.db() as db:
+            stmt = select(func.count()).where(
+                EventRow.session_id == session_id, EventRow.type == "experience.created"
+            )
+            return bool((await db.execute(stmt)).scalar_one())
 
     async def _fail(self, lease: Lease, exc: BaseException) -> bool:
         """Record the failure; True when it was the last attempt (the job is failed for good).
