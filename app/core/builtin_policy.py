@@ -19,7 +19,7 @@ from app.core.decision import Action, Decision
 from app.core.instruction import SubInstruction, split_instruction
 from app.core.perception import CandidateLine, candidate_lines, scene_description
 from app.core.policy import DecisionContext
-from app.core.ports import Embedder
+from app.core.ports import Embedder, LessonHit
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,13 @@ class BuiltinParams:
     lesson_text_floor: float = 0.5
     lesson_direction: float = 0.5
     lesson_wrong: float = 1.0
+    # > 0: a lesson's text vote is normalised by the lessons that match the candidate (a calibrated "was right"
+    # rate for options like this one) plus this much, instead of by all the lessons retrieved.
+    lesson_matched: float = 0.0
+    # Direction lessons: where the right way lay relative to the agent for sub-goals worded like this one, and
+    # where this policy went wrong instead (its own biases), at the first move or later; building-independent.
+    w_lesson_dir: float = 0.0
+    lesson_dir_prior: float = 1.0
     # Stop lessons: a place that looks like where a like-worded final target was (or was not) reached.
     w_lesson_stop: float = 0.0
     lesson_place_floor: float = 0.6
@@ -404,7 +411,11 @@ class BuiltinPolicy:
         direction of) a lesson's right way, against those like the way it says was wrong. Each lesson counts by
         its trust and how closely its goal reads like this sub-instruction; the vote is their weighted mean."""
         p = self.params
-        if p.w_lesson <= 0.0 or progress.index >= len(ctx.lessons.move) or not scored:
+        if (
+            (p.w_lesson <= 0.0 and p.w_lesson_dir <= 0.0)
+            or progress.index >= len(ctx.lessons.move)
+            or not scored
+        ):
             return
         hits = ctx.lessons.move[progress.index][: p.lesson_shots]
         if not hits:
@@ -412,21 +423,12 @@ class BuiltinPolicy:
         weights = np.array([h.lesson.trust * max(h.similarity, 0.0) ** p.lesson_goal_power for h in hits])
         if weights.sum() <= 0.0:
             return
-        right = self.embedder.embed([h.lesson.right_text or h.lesson.right_direction or "-" for h in hits])
-        wrong = self.embedder.embed([h.lesson.wrong_text or h.lesson.wrong_direction or "-" for h in hits])
-        has_wrong = np.array(
-            [1.0 if (h.lesson.wrong_text or h.lesson.wrong_direction) else 0.0 for h in hits]
-        )
-        cand_vecs = view.cand_vecs  # `scored` is still in the order of view.lines
-        floor = p.lesson_text_floor
-        k_right = np.clip((cand_vecs @ right.T - floor) / (1.0 - floor), 0.0, None)
-        k_wrong = np.clip((cand_vecs @ wrong.T - floor) / (1.0 - floor), 0.0, None) * has_wrong[None, :]
-        dirs = np.array([s.line.direction for s in scored])
-        same_right = dirs[:, None] == np.array([h.lesson.right_direction for h in hits])[None, :]
-        same_wrong = dirs[:, None] == np.array([h.lesson.wrong_direction for h in hits])[None, :]
-        k_right = k_right * (1.0 + p.lesson_direction * same_right)
-        k_wrong = k_wrong * (1.0 + p.lesson_direction * same_wrong)
-        votes = p.w_lesson * ((k_right - p.lesson_wrong * k_wrong) @ weights) / weights.sum()
+        dirs = np.array([s.line.direction for s in scored])  # `scored` is still in the order of view.lines
+        votes = np.zeros(len(scored))
+        if p.w_lesson > 0.0:
+            votes += self._text_votes(view.cand_vecs, hits, weights, dirs)
+        if p.w_lesson_dir > 0.0:
+            votes += self._direction_votes(ctx, hits, weights, dirs)
         for s, vote in zip(scored, votes, strict=True):
             if abs(vote) >= 1e-6:
                 s.parts["lesson"] = float(vote)
@@ -435,6 +437,50 @@ class BuiltinPolicy:
         notes.append(
             f"Lessons from tasks like '{view.subs[progress.index].text[:60]}' ({len(hits)}): {hits[top].lesson.render()}"
         )
+
+    def _text_votes(
+        self, cand_vecs: np.ndarray, hits: list[LessonHit], weights: np.ndarray, dirs: np.ndarray
+    ) -> np.ndarray:
+        """For each candidate: how much it reads like (and lies in the direction of) the lessons' right ways,
+        less how much like the ways they say were wrong, weighted by the lessons' weights."""
+        p = self.params
+        right = self.embedder.embed([h.lesson.right_text or h.lesson.right_direction or "-" for h in hits])
+        wrong = self.embedder.embed([h.lesson.wrong_text or h.lesson.wrong_direction or "-" for h in hits])
+        has_wrong = np.array(
+            [1.0 if (h.lesson.wrong_text or h.lesson.wrong_direction) else 0.0 for h in hits]
+        )
+        floor = p.lesson_text_floor
+        k_right = np.clip((cand_vecs @ right.T - floor) / (1.0 - floor), 0.0, None)
+        k_wrong = np.clip((cand_vecs @ wrong.T - floor) / (1.0 - floor), 0.0, None) * has_wrong[None, :]
+        same_right = dirs[:, None] == np.array([h.lesson.right_direction for h in hits])[None, :]
+        same_wrong = dirs[:, None] == np.array([h.lesson.wrong_direction for h in hits])[None, :]
+        k_right = k_right * (1.0 + p.lesson_direction * same_right)
+        k_wrong = k_wrong * (1.0 + p.lesson_direction * same_wrong)
+        net = (k_right - p.lesson_wrong * k_wrong) @ weights
+        if p.lesson_matched > 0.0:
+            return np.asarray(
+                p.w_lesson * net / ((k_right + k_wrong) @ weights + p.lesson_matched * weights.sum())
+            )
+        return np.asarray(p.w_lesson * net / weights.sum())
+
+    def _direction_votes(
+        self, ctx: DecisionContext, hits: list[LessonHit], weights: np.ndarray, dirs: np.ndarray
+    ) -> np.ndarray:
+        """For each candidate's direction word: how often lessons about like-worded sub-goals, taken at the same
+        phase (the first move, whose heading is the dataset's, or later ones), found the right way there, less
+        how often (times `lesson_dir_prior`) this policy chose it wrongly; a weighted rate in [-1, 1]."""
+        p = self.params
+        first = ctx.step_index == 0
+        phase = np.array([(h.lesson.step_index == 0) == first for h in hits], dtype=float)
+        w = weights * phase
+        total = float(w.sum())
+        if total <= 0.0:
+            return np.zeros(len(dirs))
+        right = np.array([h.lesson.right_direction for h in hits])
+        wrong = np.array([h.lesson.wrong_direction for h in hits])
+        pos = (dirs[:, None] == right[None, :]).astype(float) @ w
+        neg = (dirs[:, None] == wrong[None, :]).astype(float) @ w
+        return np.asarray(p.w_lesson_dir * (pos - p.lesson_dir_prior * neg) / total)
 
     def _lesson_stop(self, ctx: DecisionContext, view: _View, notes: list[str]) -> float:
         """Stop lessons about places like this one under a like-worded final target: positive when they say it
