@@ -158,7 +158,7 @@ class MultiStepDecider:
         generator: PromptGenerator,
         *,
         repair_rounds: int = 1,
-        max_tokens: int = 400,
+        max_tokens: int = 256,
         temperature: float = 0.0,
     ) -> None:
         self.llm = llm

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 from app.core.experience import render_experience
 from app.core.geometry import direction_word, relative_heading
 from app.core.lessons import clip
-from app.core.perception import candidate_lines, scene_description
+from app.core.perception import candidate_lines
 from app.core.policy import DecisionContext
 from app.core.ports import ChatMessage, ImagePart
 from app.core.prompts import DECISION_FIXED, DECISION_STEP, STOP_LETTER, option_letter, s_r
-from app.core.topological_map import description_head
+from app.core.topological_map import view_label
 
 # How the current step's trajectory entry ends (the decision follows).
 PENDING = "(deciding now)"
@@ -47,30 +47,39 @@ class PromptGenerator:
         *,
         include_images: bool = True,
         max_images: int = 12,
-        description_chars: int = 240,
+        description_chars: int = 120,
+        view_chars: int = 26,
+        exit_chars: int = 42,
+        option_chars: int = 48,
         experience_chars: int = 1500,
         lesson_hints: int = 4,
     ) -> None:
         self.include_images = include_images
         self.max_images = max_images
         self.description_chars = description_chars
+        self.view_chars = view_chars
+        self.exit_chars = exit_chars
+        self.option_chars = option_chars
         self.experience_chars = experience_chars
         self.lesson_hints = lesson_hints
 
     # -- options --------------------------------------------------------------------------------------------
     def options(self, ctx: DecisionContext) -> list[Option]:
-        """ "A. stop" then one option per candidate, in the order the robot listed them."""
+        """ "A. stop" then one option per candidate, in the order the robot listed them: the place it leads to,
+        its direction and distance; and a short label of what is there unless the current step's trajectory
+        entry writes it out already (on a first visit it holds every view, with the places they lead to)."""
         opts = [Option(STOP_LETTER, None, "stop")]
+        labelled = not ctx.map.views_in_entry(ctx.observation.viewpoint_id)
         for i, line in enumerate(candidate_lines(ctx.observation), start=1):
             vp = line.viewpoint_id
-            notes: list[str] = []
-            if vp in ctx.map.graph:
-                notes.append(f"Place {ctx.map.number(vp)}")
+            where = line.render().split(": ", 1)[0] if line.text else line.render()
+            notes = [where]
             visits = ctx.map.visits(vp)
             if visits:
                 notes.append("visited before" if visits == 1 else f"visited {visits} times")
-            suffix = f" [{', '.join(notes)}]" if notes else ""
-            opts.append(Option(option_letter(i), vp, f"go {line.render()}{suffix}"))
+            place = f"Place {ctx.map.number(vp)}" if vp in ctx.map.graph else "go"
+            label = f": {view_label(line.text, self.option_chars)}" if line.text and labelled else ""
+            opts.append(Option(option_letter(i), vp, f"{place} ({', '.join(notes)}){label}"))
         return opts
 
     def option_letters(self, ctx: DecisionContext) -> dict[str, str | None]:
@@ -95,36 +104,22 @@ class PromptGenerator:
             instruction=ctx.instruction.strip(), experience=self._experience(ctx)
         )
         # The current step's entry comes last, up to "then:", so the next step's prompt repeats it as a prefix.
-        trajectory = ctx.map.encode_trajectory(description_chars=self.description_chars, pending=PENDING)
-        here = ctx.observation.viewpoint_id
+        trajectory = ctx.map.encode_trajectory(
+            description_chars=self.description_chars,
+            view_chars=self.view_chars,
+            exit_chars=self.exit_chars,
+            pending=PENDING,
+        )
         step = DECISION_STEP.substitute(
             step=ctx.step_index + 1,
             max_steps=ctx.max_steps,
             budget=self._budget(ctx),
             frontier=ctx.map.encode_frontier(exclude={o.viewpoint_id for o in opts if o.viewpoint_id}),
             planning=ctx.map.last_planning() or "none yet: this is the first step.",
-            place=ctx.map.number(here) if here in ctx.map.graph else "?",
-            current_place=self._current_place(ctx),
             images=image_note,
             options="\n".join(f"{o.letter}. {o.text}" for o in opts),
-            letters=", ".join(o.letter for o in opts),
         )
         return fixed, trajectory, step
-
-    def _current_place(self, ctx: DecisionContext) -> str:
-        """D_t of the current place (as stored in the map), less what is shown elsewhere in this prompt: the
-        first lines its trajectory entry already holds, and a view whose caption an option repeats."""
-        here = ctx.observation.viewpoint_id
-        stored = ctx.map.description(here)
-        description = stored if stored else scene_description(ctx.observation)
-        lines = [ln for ln in description.split("\n") if ln.strip()]
-        first_visit = not any(d.viewpoint_id == here for d in ctx.map.decisions)
-        if first_visit:  # the step's trajectory entry shows the description's head
-            _head, shown = description_head(description, self.description_chars)
-            lines = lines[shown:]
-        repeated = [line.text.rstrip(" .") for line in candidate_lines(ctx.observation) if line.text]
-        kept = [ln for ln in lines if not _repeated_view(ln, repeated)]
-        return "\n".join(kept) if kept else "(all of it is in this step's trajectory entry and the options)"
 
     def _experience(self, ctx: DecisionContext) -> str:
         """The experience slot E: one block per retrieved experience, each capped at ``experience_chars``, then
@@ -172,7 +167,7 @@ class PromptGenerator:
         left = max(ctx.max_steps - ctx.step_index - 1, 0)
         if left == 0:
             return "this is the last one; the episode ends after it whatever you choose."
-        return f"{left} more step{'s' if left != 1 else ''} after this one."
+        return f"{left} more after this one."
 
     def _images(self, ctx: DecisionContext, opts: Sequence[Option]) -> tuple[list[ImagePart], str]:
         obs = ctx.observation
@@ -191,13 +186,6 @@ class PromptGenerator:
         if not parts:
             return [], ""
         return parts, "Images attached: " + "; ".join(labels) + ".\n"
-
-
-def _repeated_view(line: str, option_texts: Sequence[str]) -> bool:
-    """Whether a "direction: caption" line of a description is repeated by an option's text."""
-    _direction, sep, caption = line.partition(": ")
-    caption = caption.strip().rstrip(" .")
-    return bool(sep and caption) and any(text.startswith(caption) for text in option_texts)
 
 
 def option_letters(ctx: DecisionContext) -> dict[str, str | None]:

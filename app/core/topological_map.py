@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Collection
+import re
+from collections.abc import Collection, Iterable
 from typing import Any
 
 import networkx as nx
@@ -22,6 +23,78 @@ def _places(numbers: list[int]) -> str:
     if len(numbers) == 1:
         return f"Place {numbers[0]}"
     return "Places " + ", ".join(str(n) for n in numbers)
+
+
+# A caption's stock opening ("The scene depicts ..."), which says nothing about the place.
+_STOCK_OPENING = re.compile(
+    r"^(?:in )?(?:the|this) (?:scene|image|picture|photo|view)(?: from [a-z ]+?)?"
+    r" (?:depicts|features|shows|consists of|includes|contains|displays|captures|presents|is of)\s+",
+    re.I,
+)
+# Words a clipped label should not end on ("wall with a picture of the" -> "wall with a picture").
+_DANGLING = frozenset(
+    [
+        "a",
+        "an",
+        "the",
+        "of",
+        "with",
+        "and",
+        "or",
+        "to",
+        "in",
+        "on",
+        "at",
+        "by",
+        "for",
+        "from",
+        "into",
+        "onto",
+        "is",
+        "are",
+        "its",
+        "their",
+        "that",
+        "which",
+        "while",
+        "as",
+    ]
+)
+_ARTICLE = re.compile(r"^(?:a|an|the) ", re.I)
+_CLAUSE = re.compile(r"(?<=[,;.])\s+")
+# The words app.core.geometry.direction_word gives (the start of a description's view lines).
+DIRECTIONS = frozenset(
+    ("front", "front-right", "right", "back-right", "behind", "back-left", "left", "front-left")
+)
+
+
+def view_label(text: str, limit: int) -> str:
+    """A caption's short label: its stock opening and article dropped, then its whole clauses while they fit in
+    ``limit`` characters, else the first one cut at a word ("The scene depicts a lobby with couches, a table and
+    a lamp." -> "lobby with couches, a table and a lamp" or, shorter, "lobby with couches"). No ellipsis: a label
+    is a label, and the mark would cost a token on most lines."""
+    text = _ARTICLE.sub("", _STOCK_OPENING.sub("", " ".join(text.split()))).rstrip(" .")
+    taken = ""
+    for clause in _CLAUSE.split(text):
+        joined = f"{taken} {clause}" if taken else clause
+        if len(joined.rstrip(",;:.")) > limit:
+            break
+        taken = joined
+    if taken:
+        return taken.rstrip(",;:. ")
+    words = text[:limit].split(" ")[:-1] or [text[: limit - 1]]  # whole words only, the last one cut off
+    while len(words) > 1 and words[-1].lower().strip(",;:.") in _DANGLING:
+        words.pop()
+    return " ".join(words).rstrip(" ,;:.")
+
+
+def _view_line(line: str) -> tuple[str, str] | None:
+    """("front-left", caption) for a "front-left: caption" line of a description, else None."""
+    direction, sep, caption = line.partition(": ")
+    word = direction.strip()
+    if not sep or not caption.strip() or word.split(",")[0] not in DIRECTIONS:
+        return None
+    return word, caption.strip()
 
 
 def description_head(description: str, limit: int) -> tuple[str, int]:
@@ -64,6 +137,21 @@ class VerbalTopologicalMap:
     def observe(self, observation: Observation, description: str) -> None:
         """Enter a viewpoint: mark it visited, store D_t, add its candidates to the frontier."""
         here = self._ensure(observation.viewpoint_id)
+        if not here["visited"]:
+            # What was seen on arriving, kept as it was: the trajectory entry of this visit is rendered from it,
+            # so the entry stays the same text in every later prompt (a later visit from another heading
+            # rewrites "description", not this).
+            here["arrival"] = {
+                "description": description,
+                "exits": [
+                    [
+                        line.viewpoint_id,
+                        line.direction + (f", {line.vertical}" if line.vertical else ""),
+                        line.text,
+                    ]
+                    for line in candidate_lines(observation)
+                ],
+            }
         here["visited"] = True
         here["description"] = description
         if observation.position is not None:
@@ -97,6 +185,15 @@ class VerbalTopologicalMap:
     def frontier(self) -> list[str]:
         return [n for n, d in self.graph.nodes(data=True) if not d["visited"]]
 
+    def views_in_entry(self, node: str) -> bool:
+        """Whether the current step's trajectory entry writes out what is seen at ``node`` (its views and exits):
+        on its first visit, when what was seen on arriving is kept."""
+        return (
+            node in self.graph
+            and bool(self.graph.nodes[node].get("arrival"))
+            and all(d.viewpoint_id != node for d in self.decisions)
+        )
+
     def description(self, node: str) -> str | None:
         return self.graph.nodes[node]["description"] if node in self.graph else None
 
@@ -129,13 +226,22 @@ class VerbalTopologicalMap:
         return "\n".join(lines)
 
     # -- Ψ(M_t) for a prefix cache: an append-only trajectory and a per-step part ----------------------------
-    def encode_trajectory(self, *, description_chars: int = 240, pending: str | None = None) -> str:
-        """One entry per decided step, oldest first: the place, what was seen there (its first visit only; the
-        first lines of its description that fit in ``description_chars``), its exits and the move taken. An
-        entry depends only on what was known when its step was decided (place numbers, the place's description,
-        its neighbours, the recorded action), so the text only ever grows: consecutive prompts share it as a
-        prefix. With ``pending``, the current (undecided) step gets its entry too, ending in "then: <pending>":
-        the next step's prompt repeats that entry up to "then:"."""
+    def encode_trajectory(
+        self,
+        *,
+        description_chars: int = 120,
+        view_chars: int = 26,
+        exit_chars: int = 42,
+        pending: str | None = None,
+    ) -> str:
+        """One entry per decided step, oldest first: the place, what was seen there on its first visit (the
+        description's first line, clipped to ``description_chars``, then one line per view: its direction, a
+        label of at most ``exit_chars`` characters with the places reachable that way, or ``view_chars`` for a
+        view no exit lies in) and the move taken. An
+        entry depends only on what was known when its step was decided (place numbers, what was seen on
+        arriving, the recorded action), so the text only ever grows: consecutive prompts share it as a prefix.
+        With ``pending``, the current (undecided) step gets its entry too, ending in "then: <pending>": the next
+        step's prompt repeats that entry up to "then:"."""
         name = {n: f"Place {d['number']}" for n, d in self.graph.nodes(data=True)}
         entries: list[str] = []
         first_step: dict[str, int] = {}
@@ -145,12 +251,7 @@ class VerbalTopologicalMap:
             if node in first_step:
                 return text + f" (visited before, at step {first_step[node] + 1})"
             first_step[node] = step_index
-            desc = self.graph.nodes[node]["description"] or "no description"
-            text += f": {description_head(desc, description_chars)[0]}"
-            exits = sorted(self.number(n) for n in self.graph.neighbors(node))
-            if exits:
-                text += f"\n  exits: {_places(exits)}"
-            return text
+            return text + self._seen(node, description_chars, view_chars, exit_chars)
 
         for d in self.decisions:
             node = d.viewpoint_id
@@ -168,6 +269,44 @@ class VerbalTopologicalMap:
             step_index = self.decisions[-1].step_index + 1 if self.decisions else 0
             entries.append(f"{head(step_index, self.trajectory[-1])}\n  then: {pending}")
         return "\n".join(entries)
+
+    def _seen(self, node: str, description_chars: int, view_chars: int, exit_chars: int) -> str:
+        """ ": <description head>" and the entry's view lines, from what was seen on the node's first visit."""
+        attrs = self.graph.nodes[node]
+        arrival = attrs.get("arrival")
+        if not arrival:  # a map stored before arrivals were kept: the description and the exits
+            desc = attrs["description"] or "no description"
+            text = f": {description_head(desc, description_chars)[0]}"
+            exits = sorted(self.number(n) for n in self.graph.neighbors(node))
+            return text + (f"\n  exits: {_places(exits)}" if exits else "")
+        lines = [ln.strip() for ln in (arrival["description"] or "").split("\n") if ln.strip()]
+        text = ""
+        if lines and _view_line(lines[0]) is None:
+            text = f": {_clip(lines.pop(0), description_chars)}"
+        unplaced = [(vp, direction, caption or "") for vp, direction, caption in arrival["exits"]]
+        body: list[str] = []
+        for line in lines:
+            view = _view_line(line)
+            if view is None:  # "nearby objects: ...", or any other line of the description
+                body.append(view_label(line, exit_chars + 40))
+                continue
+            direction, caption = view
+            key = caption.rstrip(" .")
+            # an exit whose text repeats this view's caption lies in it (the R2R world writes them so)
+            here = [e for e in unplaced if key and e[2].startswith(key)]
+            unplaced = [e for e in unplaced if e not in here]
+            limit = exit_chars if here else view_chars
+            body.append(f"{direction}: {view_label(caption, limit)}" + self._to(e[0] for e in here))
+        for vp, direction, caption in unplaced:
+            seen = f"{direction}: {view_label(caption, exit_chars)}" if caption else direction
+            body.append(seen + self._to([vp]))
+        if not text and not body:
+            text = ": no description"
+        return text + "".join(f"\n  {line}" for line in body)
+
+    def _to(self, nodes: Iterable[str]) -> str:
+        numbers = sorted(self.number(n) for n in nodes if n in self.graph)
+        return f" (to {_places(numbers)})" if numbers else ""
 
     def encode_frontier(self, exclude: Collection[str] = ()) -> str:
         """The places seen but not visited (less ``exclude``, e.g. the current options), grouped by the visited

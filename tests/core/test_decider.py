@@ -87,24 +87,29 @@ def test_prompt_holds_map_experience_options_and_budget() -> None:
     assert '"thinking"' in system and '"planning"' in system
     assert "Instruction: Walk into the kitchen and stop next to the refrigerator." in user
     assert ctx.map.encode_trajectory() in user
-    assert "Step 1 at Place 0: a narrow landing\n  exits: Place 1\n  then: moved to Place 1" in user
-    assert "Step 2 at Place 1: a hallway with an arched door" in user and "then: (deciding now)" in user
+    assert "Step 1 at Place 0: a narrow landing\n  behind (to Place 1)\n  then: moved to Place 1" in user
+    # the current place's observation is written once, in its entry: each view with the places it leads to
+    assert (
+        "Step 2 at Place 1: a hallway with an arched door\n"
+        "  front-right: bathroom with a tub\n"
+        "  front: doorway to the kitchen (to Place 2)\n"
+        "  left, up: staircase going up (to Place 0)\n"
+        "  behind: sofa in a living room (to Place 3)\n"
+        "  then: (deciding now)"
+    ) in user
     assert "Seen but not visited, besides the options: none" in user  # vp1 and vp3 are options
     assert "Previous planning: Find the kitchen door." in user
-    # a short description fits in the step's trajectory entry, so "Current place" does not repeat it
-    assert "Step 2 at Place 1: a hallway with an arched door front-right: a bathroom with a tub\n" in user
-    assert "Current place (Place 1):\n(all of it is in this step's trajectory entry and the options)" in user
+    assert "Current place" not in user
     assert "Go to the kitchen and stop by the fridge." in user
     assert (
         "it stopped at the kitchen door" in user
         and "Similarity to the current task: experience 1 0.83." in user
     )
-    assert "A. stop" in user
-    assert "B. go front 2°, 3.2 m: a doorway to the kitchen [Place 2]" in user
-    assert "C. go left 92°, up, 0.8 m: a staircase going up [Place 0, visited before]" in user
-    assert "D. go behind 172°, 1.5 m: a sofa in a living room [Place 3]" in user
-    assert "Step 2 of at most 15: 13 more steps after this one." in user
-    assert '"action" must be one of: A, B, C, D.' in user
+    # the options name the place, its direction and distance; what is there is in the entry right above
+    assert "Action options (step 2):\nA. stop\nB. Place 2 (front 2°, 3.2 m)\n" in user
+    assert "C. Place 0 (left 92°, up, 0.8 m, visited before)\nD. Place 3 (behind 172°, 1.5 m)\n" in user
+    assert "Step 2 of at most 15: 13 more after this one." in user
+    assert user.endswith("Answer with the JSON object only.")
     # the order the prefix cache rewards: fixed for the session, then the trajectory, then this step's part
     order = [
         user.index(x) for x in ("Past experience:", "\nInstruction:", "Trajectory", "Step 2 of", "A. stop")
@@ -232,30 +237,50 @@ def test_consecutive_prompts_share_everything_but_the_step_part() -> None:
     assert "Previous planning: plan 4" in user
 
 
-def test_current_place_leaves_out_what_the_entry_and_the_options_show() -> None:
+def test_a_place_is_written_once_in_its_entry_and_options_refer_to_it() -> None:
+    """R2R-style perception (a candidate's text is the caption of the view it lies in): the entry lists every
+    view once, as a label with the places it leads to; the options then carry no caption. Back at the place
+    later, facing elsewhere, the old entry is unchanged and the options carry their labels."""
     long = "a long hallway with " + ", ".join(f"painting {i}" for i in range(30))
-    obs = make.observation(
-        "vp0",
-        description=long,
-        views=[make.view(0.03, "a doorway to the kitchen"), make.view(1.6, "a window to the garden")],
-        candidates=[make.candidate("vp1", 0.03, distance=3.2, text="a doorway to the kitchen")],
-    )
+    kitchen = "The scene depicts a doorway to the kitchen, a fridge, a table and four chairs by a window."
+    views = [make.view(0.03, kitchen), make.view(1.6, "A window to the garden with roses.")]
+    cands = [make.candidate("vp1", 0.03, distance=3.2, text=f"{kitchen.rstrip('.')}; objects: fridge")]
+    first = make.observation("vp0", description=long, views=views, candidates=cands)
     vmap = VerbalTopologicalMap()
-    vmap.observe(obs, scene_description(obs))
-    ctx = DecisionContext(
-        step_index=0,
-        instruction="Go to the kitchen.",
-        landmarks=[],
-        observation=obs,
-        map=vmap,
-        experiences=[],
-    )
-    user = PromptGenerator().build(ctx)[1].text
-    place = user.split("Current place")[1].split("Action options")[0]
-    assert long in place  # too long for the entry (clipped there), so shown in full here
-    assert "right: a window to the garden" in place and "a doorway to the kitchen" not in place
-    assert "B. go front 2°, 3.2 m: a doorway to the kitchen [Place 1]" in user
-    assert "Step 1 at Place 0: a long hallway with painting 0" in user and "…" in user
+    vmap.observe(first, scene_description(first))
+
+    def prompt(obs: Any, step: int) -> str:
+        ctx = DecisionContext(
+            step_index=step,
+            instruction="Go to the kitchen.",
+            landmarks=[],
+            observation=obs,
+            map=vmap,
+            experiences=[],
+        )
+        return PromptGenerator().build(ctx)[1].text
+
+    user = prompt(first, 0)
+    entry = user[user.index("Step 1 at Place 0: ") : user.index("  then: (deciding now)")]
+    assert entry.startswith("Step 1 at Place 0: a long hallway with painting 0, painting 1,")
+    head = entry.split("\n")[0]
+    assert head.endswith("…") and len(head) <= len("Step 1 at Place 0: ") + 120
+    # labels: the stock opening and the article dropped, whole clauses while they fit, else cut at a word
+    assert "\n  front: doorway to the kitchen, a fridge (to Place 1)\n" in entry
+    assert "\n  right: window to the garden\n" in entry
+    assert user.count("doorway to the kitchen") == 1  # the option refers to the entry
+    assert "B. Place 1 (front 2°, 3.2 m)\n" in user
+
+    vmap.record(make.decision(0, "vp0", "vp1"))
+    hall = make.observation("vp1", description="a kitchen", candidates=[make.candidate("vp0", 3.1)])
+    vmap.observe(hall, scene_description(hall))
+    vmap.record(make.decision(1, "vp1", "vp0"))
+    back = first.model_copy(update={"heading": 3.14})  # the same place, facing the other way
+    vmap.observe(back, scene_description(back))
+    again = prompt(back, 2)
+    assert entry in again  # written once, never rewritten
+    assert "Step 3 at Place 0 (visited before, at step 1)\n  then: (deciding now)" in again
+    assert "B. Place 1 (behind 178°, 3.2 m, visited before): doorway to the kitchen, a fridge\n" in again
 
 
 def test_prompt_attaches_images_with_labels() -> None:
@@ -284,7 +309,7 @@ async def test_clean_json_decision() -> None:
     assert decision.step_index == 0 and decision.viewpoint_id == "vp0"
     schema = llm.calls[0]["schema"]
     assert schema["properties"]["action"]["enum"] == ["A", "B", "C", "D"]
-    assert llm.calls[0]["max_tokens"] == 400
+    assert llm.calls[0]["max_tokens"] == 256
 
 
 async def test_decision_carries_the_usage_of_every_round() -> None:

@@ -62,7 +62,7 @@ def test_decision_schema_accepts_listed_letters_only() -> None:
         jsonschema.validate({"thinking": "t", "planning": "p", "action": "D"}, schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(
-            {"thinking": "x" * (prompts.THINKING_MAX + 1), "planning": "p", "action": "A"}, schema
+            {"thinking": "x" * (prompts.DECISION_THINKING_MAX + 1), "planning": "p", "action": "A"}, schema
         )
     no_cot = decision_schema(["A", "B"], cot=False)
     assert list(no_cot["properties"]) == ["action"]
@@ -101,7 +101,6 @@ def test_system_prompts_state_inputs_outputs_and_format() -> None:
             "'Trajectory'",
             "'Seen but not visited'",
             "'Previous planning'",
-            "'Current place'",
             "'Past experience'",
             "'Action options'",
             "Option A is always stop",
