@@ -8,6 +8,9 @@ It only uses the decider's public pieces, so the same file measures an older tre
 
     PYTHONPATH=<tree> python bench/llm_walk.py --llm-base-url http://127.0.0.1:8080/v1 --llm-model smollm2 \
         --dataset r2r:val_unseen --episodes 3 --out walk.json
+
+`--interleave` walks the episodes round-robin instead, one step of each in turn, as a server sees concurrent
+sessions: whether it keeps several prefixes (llama-cpp-python's `--cache true`) then decides what it reuses.
 """
 
 from __future__ import annotations
@@ -42,52 +45,82 @@ def shots(path: Path | None, episode_index: int, n: int = 2) -> list[tuple[Exper
     return [(Experience.model_validate_json(line), 0.8) for line in lines]
 
 
+class _Walk:
+    """One episode's walk along its reference path: the session's map, heading and retrieved experience."""
+
+    def __init__(self, world: Any, episode: Any, retrieved: list[tuple[Experience, float]], max_steps: int):
+        self.world, self.episode, self.retrieved = world, episode, retrieved
+        self.vmap = VerbalTopologicalMap()
+        self.heading = episode.heading
+        self.path = episode.path[:max_steps]
+
+    async def step(self, decider: MultiStepDecider, step: int) -> dict[str, Any]:
+        """Ask the decider at the step-th place of the path, then move on along the path whatever it said."""
+        vp, episode = self.path[step], self.episode
+        obs = self.world.observe(episode.scan, vp, self.heading)
+        self.vmap.observe(obs, scene_description(obs))
+        ctx = DecisionContext(
+            step_index=step,
+            instruction=episode.instruction,
+            landmarks=[],
+            observation=obs,
+            map=self.vmap,
+            experiences=self.retrieved,
+            max_steps=15,
+        )
+        chars, _tokens = prompt_size(PromptGenerator().build(ctx, images=False))
+        t0 = time.perf_counter()
+        decision = await decider.decide(ctx)
+        wall = time.perf_counter() - t0
+        row: dict[str, Any] = {"episode": episode.id, "step": step + 1, "wall_s": round(wall, 3)}
+        row["prompt_chars"] = chars
+        usage = getattr(decision, "usage", None)
+        if usage is not None:
+            row["usage"] = usage.model_dump()
+        nxt = self.path[step + 1] if step + 1 < len(self.path) else None
+        chosen = next((c for c in obs.candidates if c.viewpoint_id == nxt), None)
+        action = Action.move(nxt) if nxt is not None else Action.stop()
+        self.vmap.record(decision.model_copy(update={"action": action}))
+        if chosen is not None:
+            self.heading = (self.heading + chosen.heading) % (2 * math.pi)
+        return row
+
+
 async def walk(
-    base_url: str, model: str, dataset: str, episodes: int, max_steps: int, experiences: Path | None = None
+    base_url: str,
+    model: str,
+    dataset: str,
+    episodes: int,
+    max_steps: int,
+    experiences: Path | None = None,
+    interleave: bool = False,
 ) -> dict[str, Any]:
-    """Per call: episode, step, wall seconds, prompt characters; the decider's own usage where it has one."""
+    """Per call: episode, step, wall seconds, prompt characters; the decider's own usage where it has one.
+    With ``interleave`` the episodes are walked round-robin, one step of each in turn: the calls a server sees
+    from as many concurrent sessions, where every call follows another session's."""
     world = open_world(dataset)
     calls: list[dict[str, Any]] = []
     async with OpenAIChatModel(base_url, model, timeout=300.0, max_retries=1) as llm:
         decider = MultiStepDecider(llm, PromptGenerator(), repair_rounds=0)
-        for index, episode in enumerate(world.episodes(dataset)[:episodes]):
-            retrieved = shots(experiences, index)
-            vmap = VerbalTopologicalMap()
-            heading = episode.heading
-            path = episode.path[:max_steps]
-            for step, vp in enumerate(path):
-                obs = world.observe(episode.scan, vp, heading)
-                vmap.observe(obs, scene_description(obs))
-                ctx = DecisionContext(
-                    step_index=step,
-                    instruction=episode.instruction,
-                    landmarks=[],
-                    observation=obs,
-                    map=vmap,
-                    experiences=retrieved,
-                    max_steps=15,
-                )
-                chars, _tokens = prompt_size(PromptGenerator().build(ctx, images=False))
-                t0 = time.perf_counter()
-                decision = await decider.decide(ctx)
-                wall = time.perf_counter() - t0
-                row: dict[str, Any] = {"episode": episode.id, "step": step + 1, "wall_s": round(wall, 3)}
-                row["prompt_chars"] = chars
-                usage = getattr(decision, "usage", None)
-                if usage is not None:
-                    row["usage"] = usage.model_dump()
-                calls.append(row)
-                nxt = path[step + 1] if step + 1 < len(path) else None
-                chosen = next((c for c in obs.candidates if c.viewpoint_id == nxt), None)
-                action = Action.move(nxt) if nxt is not None else Action.stop()
-                vmap.record(decision.model_copy(update={"action": action}))
-                if chosen is not None:
-                    heading = (heading + chosen.heading) % (2 * math.pi)
+        walks = [
+            _Walk(world, episode, shots(experiences, index), max_steps)
+            for index, episode in enumerate(world.episodes(dataset)[:episodes])
+        ]
+        if interleave:
+            for step in range(max(len(w.path) for w in walks)):
+                for w in walks:
+                    if step < len(w.path):
+                        calls.append(await w.step(decider, step))
+        else:
+            for w in walks:
+                for step in range(len(w.path)):
+                    calls.append(await w.step(decider, step))
     later = [c["wall_s"] for c in calls if c["step"] >= 2]
     return {
         "dataset": dataset,
         "episodes": episodes,
         "experiences": str(experiences) if experiences else None,
+        "interleave": interleave,
         "calls": calls,
         "wall_s_p50": statistics.median(c["wall_s"] for c in calls) if calls else None,
         "wall_s_p50_from_step_2": statistics.median(later) if later else None,
@@ -104,10 +137,21 @@ def main() -> None:
     parser.add_argument(
         "--experiences", type=Path, help="a fill run's experiences.jsonl: 2 shots per episode"
     )
+    parser.add_argument(
+        "--interleave", action="store_true", help="one step of each episode in turn (concurrent sessions)"
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     result = asyncio.run(
-        walk(args.llm_base_url, args.llm_model, args.dataset, args.episodes, args.max_steps, args.experiences)
+        walk(
+            args.llm_base_url,
+            args.llm_model,
+            args.dataset,
+            args.episodes,
+            args.max_steps,
+            args.experiences,
+            args.interleave,
+        )
     )
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}: {len(result['calls'])} calls, p50 {result['wall_s_p50']} s")
