@@ -66,14 +66,16 @@ class PromptGenerator:
     # -- options --------------------------------------------------------------------------------------------
     def options(self, ctx: DecisionContext) -> list[Option]:
         """ "A. stop" then one option per candidate, in the order the robot listed them: the place it leads to,
-        its direction and distance; and a short label of what is there unless the current step's trajectory
+        its direction word and distance; and a short label of what is there unless the current step's trajectory
         entry writes it out already (on a first visit it holds every view, with the places they lead to)."""
         opts = [Option(STOP_LETTER, None, "stop")]
         labelled = not ctx.map.views_in_entry(ctx.observation.viewpoint_id)
         for i, line in enumerate(candidate_lines(ctx.observation), start=1):
             vp = line.viewpoint_id
-            where = line.render().split(": ", 1)[0] if line.text else line.render()
-            notes = [where]
+            # the direction word, not the degrees: four tokens an option saves in the part no call reuses
+            notes = [line.direction, *([line.vertical] if line.vertical else [])]
+            if line.distance is not None:
+                notes.append(f"{line.distance:.1f} m")
             visits = ctx.map.visits(vp)
             if visits:
                 notes.append("visited before" if visits == 1 else f"visited {visits} times")

@@ -106,8 +106,8 @@ def test_prompt_holds_map_experience_options_and_budget() -> None:
         and "Similarity to the current task: experience 1 0.83." in user
     )
     # the options name the place, its direction and distance; what is there is in the entry right above
-    assert "Action options (step 2):\nA. stop\nB. Place 2 (front 2°, 3.2 m)\n" in user
-    assert "C. Place 0 (left 92°, up, 0.8 m, visited before)\nD. Place 3 (behind 172°, 1.5 m)\n" in user
+    assert "Action options (step 2):\nA. stop\nB. Place 2 (front, 3.2 m)\n" in user
+    assert "C. Place 0 (left, up, 0.8 m, visited before)\nD. Place 3 (behind, 1.5 m)\n" in user
     assert "Step 2 of at most 15: 13 more after this one." in user
     assert user.endswith("Answer with the JSON object only.")
     # the order the prefix cache rewards: fixed for the session, then the trajectory, then this step's part
@@ -269,7 +269,7 @@ def test_a_place_is_written_once_in_its_entry_and_options_refer_to_it() -> None:
     assert "\n  front: doorway to the kitchen, a fridge (to Place 1)\n" in entry
     assert "\n  right: window to the garden\n" in entry
     assert user.count("doorway to the kitchen") == 1  # the option refers to the entry
-    assert "B. Place 1 (front 2°, 3.2 m)\n" in user
+    assert "B. Place 1 (front, 3.2 m)\n" in user
 
     vmap.record(make.decision(0, "vp0", "vp1"))
     hall = make.observation("vp1", description="a kitchen", candidates=[make.candidate("vp0", 3.1)])
@@ -280,7 +280,7 @@ def test_a_place_is_written_once_in_its_entry_and_options_refer_to_it() -> None:
     again = prompt(back, 2)
     assert entry in again  # written once, never rewritten
     assert "Step 3 at Place 0 (visited before, at step 1)\n  then: (deciding now)" in again
-    assert "B. Place 1 (behind 178°, 3.2 m, visited before): doorway to the kitchen, a fridge\n" in again
+    assert "B. Place 1 (behind, 3.2 m, visited before): doorway to the kitchen, a fridge\n" in again
 
 
 def test_prompt_attaches_images_with_labels() -> None:
