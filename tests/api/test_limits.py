@@ -101,15 +101,15 @@ async def test_a_chunked_body_under_the_limit_goes_through(app_factory: AppFacto
 
 
 async def test_the_import_endpoint_refuses_a_chunked_body_over_the_limit(app_factory: AppFactory) -> None:
-    """The JSON Lines import reads its body as a stream: the count holds there too, whatever the handler
-    makes of the refused read."""
-    line = json.dumps({"landmarks": ["sofa"], "instruction": "walk to the sofa " + "x" * 900}) + "\n"
+    """The JSON Lines import reads its body as a stream and counts it against its own limit
+    (SEVLN_MAX_IMPORT_BYTES, not the generic body limit): a chunked body over it is a 413 too."""
 
     async def body() -> AsyncIterator[bytes]:
-        for _ in range(4 * LIMIT // len(line)):
-            yield line.encode()
+        for i in range(4 * LIMIT // 900):  # ~4 times the limit
+            line = {"id": f"exp_{i}", "landmarks": ["sofa"], "instruction": "walk to the sofa " + "x" * 900}
+            yield (json.dumps(line) + "\n").encode()
 
-    async with running(app_factory(max_body_bytes=LIMIT)) as client:
+    async with running(app_factory(max_import_bytes=LIMIT, import_batch=4)) as client:
         resp = await client.post(
             "/v1/experiences/import", content=body(), headers={"content-type": "application/x-ndjson"}
         )

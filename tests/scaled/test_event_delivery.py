@@ -94,6 +94,10 @@ def stack(tmp_path: Path) -> Iterator[Stack]:
         SEVLN_JOB_RETRY_BACKOFF_S="0.5",
         SEVLN_EMBEDDER_PROCESSES="0",
         SEVLN_WS_QUEUE_SIZE="2048",
+        # One test client on loopback is ten robots and a dashboard per session (hundreds of streams) polling
+        # their jobs: in open mode they are all one client address, which the per-caller limits would throttle.
+        SEVLN_RATE_LIMIT="off",
+        SEVLN_WS_MAX_PER_KEY="10000",
         HF_HUB_OFFLINE="1",
         TOKENIZERS_PARALLELISM="false",
         OMP_NUM_THREADS="1",
