@@ -9,7 +9,7 @@ from fastapi.responses import StreamingResponse
 
 from app.api.auth import AdminCaller, ViewerCaller
 from app.core.experience import Experience, ExperienceStatus
-from app.services.errors import PayloadTooLarge
+from app.services.errors import Invalid, PayloadTooLarge
 from app.services.experiences.schemas import (
     ExperienceCreate,
     ExperiencePatch,
@@ -78,6 +78,9 @@ async def export_experiences(
     environment_id: str | None = None,
 ) -> StreamingResponse:
     """Every matching experience as JSON Lines (one contract experience object per line)."""
+    for name, value in (("landmark", landmark), ("environment_id", environment_id)):
+        if value is not None and "\x00" in value:  # PostgreSQL stores no NUL; refuse before the stream starts
+            raise Invalid(f"{name} holds a NUL character (\\u0000), which no stored value can.")
     stream = service.export(caller, landmark=landmark, status=status_, environment_id=environment_id)
     return StreamingResponse(stream, media_type=JSONL)
 

@@ -197,3 +197,12 @@ async def test_an_import_larger_than_the_request_body_limit_is_counted_by_its_ow
         assert resp.status_code == 200 and resp.json()["created"] == 30
         other = await client.post("/v1/experiences/search", content=b'{"query": "' + b"x" * 2000 + b'"}')
         assert other.status_code == 413 and error_of(other) == "PayloadTooLarge"
+
+
+async def test_an_export_filter_holding_a_nul_is_a_422_before_the_stream_starts(
+    app_factory: AppFactory,
+) -> None:
+    async with running(app_factory()) as client:
+        resp = await client.get("/v1/experiences/export", params={"environment_id": "scan\x00"})
+        assert resp.status_code == 422 and error_of(resp) == "ValidationError"
+        assert "NUL" in resp.json()["detail"]

@@ -35,9 +35,8 @@ _json = st.recursive(
 )
 _experience = st.fixed_dictionaries(
     {
-        # not empty: an empty id reaches Chroma and answers 503 (import validates with the core model, not the
-        # public schema; its owner is rewriting import, issue 12 item 7). Widen to min_size=0 once it is fixed.
-        "id": st.text(min_size=1, max_size=80) | st.integers(),
+        # empty ids included: the import validates each line with the public schema (a 422 naming the line)
+        "id": st.text(min_size=0, max_size=80) | st.integers(),
         "landmarks": st.lists(st.text(max_size=30), max_size=4) | _json,
         "instruction": st.text(max_size=60) | _json,
     },
