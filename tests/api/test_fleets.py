@@ -261,3 +261,22 @@ def json_id(line: str) -> str:
     import json
 
     return str(json.loads(line)["id"])
+
+
+async def test_processes_starting_together_create_the_bootstrap_fleets_once(app_factory: AppFactory) -> None:
+    """Several API processes start at once on one database: each makes sure the bootstrap fleets exist, and a
+    race on the same fleet is no start-up failure (on PostgreSQL the four transactions below really race)."""
+    import asyncio
+
+    from sqlalchemy import delete
+
+    from app.db.models import FleetRow
+
+    async with running(app_factory(api_keys=BOOTSTRAP)) as client:
+        resources = resources_of(client)
+        async with resources.db.begin() as db:
+            await db.execute(delete(FleetRow).where(FleetRow.id.in_(["alpha", "beta"])))
+        await asyncio.gather(*(resources.fleets.ensure_bootstrap_fleets() for _ in range(4)))
+        async with resources.db() as db:
+            ids = sorted((await db.execute(select(FleetRow.id))).scalars())
+        assert ids == ["alpha", "beta", "default"]

@@ -89,10 +89,13 @@ class FleetService:
     async def ensure_bootstrap_fleets(self) -> None:
         """Every fleet a bootstrap key names exists in SQL (so its admin can create keys in it)."""
         wanted = {DEFAULT_FLEET} | {fleet for _, fleet in self.bootstrap.values()}
-        async with self.db.begin() as db:
-            for fleet_id in sorted(wanted):
-                if await repo.get_fleet(db, fleet_id) is None:
-                    db.add(FleetRow(id=fleet_id, name=fleet_id, created_by="bootstrap"))
+        for fleet_id in sorted(wanted):  # one transaction each: processes starting together may race on one
+            try:
+                async with self.db.begin() as db:
+                    if await repo.get_fleet(db, fleet_id) is None:
+                        db.add(FleetRow(id=fleet_id, name=fleet_id, created_by="bootstrap"))
+            except IntegrityError:
+                continue  # another process created it between our read and our insert
 
     # -- fleets ---------------------------------------------------------------------------------------------
     @staticmethod
