@@ -163,9 +163,7 @@ async def open_resources(
     graphs = EnvironmentGraphs()
     fleets = FleetService(db=db, bootstrap=settings.keys, cache_s=settings.key_cache_s)
     await fleets.ensure_bootstrap_fleets()
-    experiences = ExperienceService(
-        db=db, retriever=retriever, index=index, agent=agent, retrievers=retrievers
-    )
+    experiences = ExperienceService(db=db, retrievers=retrievers, agent=agent)
     if sync_index:  # what a crash left between an SQL commit and its index write (docs/service.md)
         await experiences.sync_index()
     return Resources(

@@ -26,14 +26,20 @@ async def authenticate(settings: Settings, fleets: FleetService, token: str | No
     return principal
 
 
+def admitted(roles: frozenset[Role]) -> frozenset[Role]:
+    """The roles `require(*roles)` lets through: a fleet's admin wherever any fleet role is (never on what only
+    an operator may do)."""
+    return roles | {"admin"} if roles - {"operator"} else roles
+
+
 def authorize(principal: Principal, roles: frozenset[Role]) -> Principal:
     """A fleet's admin may do what any role of its fleet may; an operator only what names the operator role."""
-    if principal.operator and "operator" in roles:
+    allowed = admitted(roles)
+    if principal.role in allowed or (principal.operator and "operator" in allowed):
         return principal
-    if principal.role in roles or (principal.role == "admin" and roles - {"operator"}):
-        return principal
-    allowed = " or ".join(sorted(roles | ({"admin"} if roles - {"operator"} else set())))
-    raise Forbidden(f"This needs the {allowed} role; the key has the {principal.role} role.")
+    raise Forbidden(
+        f"This needs the {' or '.join(sorted(allowed))} role; the key has the {principal.role} role."
+    )
 
 
 def bearer_token(header: str | None) -> str | None:
@@ -53,17 +59,16 @@ def require(*roles: Role) -> Callable[[Request], Awaitable[Principal]]:
         principal = await authenticate(resources.settings, resources.fleets, token)
         return authorize(principal, wanted)
 
-    dependency.roles = wanted  # type: ignore[attr-defined]  # read by document_roles
+    dependency.roles = admitted(wanted)  # type: ignore[attr-defined]  # read by document_roles
     return dependency
 
 
 def route_roles(route: APIRoute) -> list[str] | None:
-    """The roles a route's `require(...)` admits (admin added where any fleet role is), or None if public."""
+    """The roles a route's `require(...)` admits (`admitted`), or None if it is public."""
     for dep in route.dependant.dependencies:
         roles: frozenset[str] | None = getattr(dep.call, "roles", None)
         if roles is not None:
-            admitted = set(roles) | ({"admin"} if set(roles) - {"operator"} else set())
-            return sorted(admitted)
+            return sorted(roles)
     return None
 
 

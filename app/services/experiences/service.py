@@ -21,7 +21,6 @@ from sqlalchemy.ext.asyncio import AsyncSession
 from app.core.agent import NavigationAgent
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
-from app.core.ports import ExperienceIndex
 from app.core.retrieval import ExperienceRetriever, FleetRetrievers
 from app.db.engine import Database
 from app.db.models import ExperienceHistoryRow, ExperienceRow, utcnow
@@ -105,15 +104,12 @@ class ExperienceService:
         self,
         *,
         db: Database,
-        retriever: ExperienceRetriever,
-        index: ExperienceIndex,
+        retrievers: FleetRetrievers,
         agent: NavigationAgent,
-        retrievers: FleetRetrievers | None = None,
     ) -> None:
         self.db = db
-        self.retriever = retriever  # the default fleet's (and the embedder every fleet shares)
-        self.index = index
-        self.retrievers = retrievers or FleetRetrievers(retriever)
+        self.retrievers = retrievers
+        self.retriever = retrievers.default  # its embedder is the one every fleet shares
         self.agent = agent
         self._sync_lock = asyncio.Lock()
         self._behind = False
