@@ -509,6 +509,10 @@ def overhead_cmd(
     typer.echo(text, nl=False)
 
 
+# import-load's robots: seconds between an answer and the next step (what moving to the next viewpoint takes).
+ROBOT_PACE_S = 0.0
+
+
 @bench_app.command("import-load")
 def import_load_cmd(
     ctx: typer.Context,
@@ -525,6 +529,14 @@ def import_load_cmd(
     batch: Annotated[int, typer.Option(min=1, max=5000, help="SEVLN_IMPORT_BATCH of the server")] = 256,
     pause: Annotated[float, typer.Option(min=0, max=10, help="SEVLN_IMPORT_PAUSE_S of the server")] = 0.0,
     embedder_processes: Annotated[int | None, typer.Option(help="SEVLN_EMBEDDER_PROCESSES")] = None,
+    robot_pace: Annotated[
+        float,
+        typer.Option(
+            min=0,
+            max=60,
+            help="seconds each robot spends moving between an answer and its next step; 0: as fast as answered",
+        ),
+    ] = ROBOT_PACE_S,
     seed: int = 0,
 ) -> None:
     """A large import into the embedded default while robots keep stepping over HTTP.
@@ -543,6 +555,7 @@ def import_load_cmd(
         batch=batch,
         pause_s=pause,
         embedder_processes=embedder_processes,
+        robot_pace_s=robot_pace,
         seed=seed,
     )
     out.mkdir(parents=True, exist_ok=True)

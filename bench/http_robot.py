@@ -231,14 +231,23 @@ class HttpRobot:
         return step
 
     async def drive(
-        self, session_id: str, episode: Episode, *, max_steps: int, walk: Walk | None = None
+        self,
+        session_id: str,
+        episode: Episode,
+        *,
+        max_steps: int,
+        walk: Walk | None = None,
+        pace_s: float = 0.0,
     ) -> Walk:
         """Step the session from the episode's start until `done`, moving as told (at most max_steps + 1
-        steps: the last one stops); fills `walk` as it goes and returns it."""
+        steps: the last one stops); fills `walk` as it goes and returns it. `pace_s`: seconds between an
+        answer and the next step (the robot moving), 0 for as fast as the server answers."""
         walk = Walk() if walk is None else walk
         here, heading = episode.start, episode.heading
         walk.trajectory.append(here)
         for index in range(max_steps + 1):
+            if index and pace_s > 0:
+                await asyncio.sleep(pace_s)
             observation = self.observations.encode(episode.scan, here, heading)
             t0 = time.perf_counter()
             step = await self.post_step(session_id, index, observation)

@@ -46,6 +46,7 @@ class ImportLoadOptions:
     batch: int = 256
     pause_s: float = 0.0
     embedder_processes: int | None = None
+    robot_pace_s: float = 0.0
     seed: int = 0
 
 
@@ -80,7 +81,9 @@ async def _chunks(data: bytes) -> AsyncIterator[bytes]:
 class _Robots:
     """N robots looping over the synthetic episodes until told to stop; every step's send time and latency."""
 
-    def __init__(self, client: httpx.AsyncClient, world: SyntheticWorld, robots: int) -> None:
+    def __init__(
+        self, client: httpx.AsyncClient, world: SyntheticWorld, robots: int, pace_s: float = 0.0
+    ) -> None:
         self.steps: list[tuple[float, float]] = []  # (sent at, perf_counter; ms)
         self.errors: list[str] = []
         self.failed = 0
@@ -89,6 +92,7 @@ class _Robots:
         self.episodes = world.episodes("synthetic:test")
         self.robot = HttpRobot(client, world, on_exchange=self._record)
         self.count = robots
+        self.pace_s = pace_s
 
     def _record(self, exchange: Exchange) -> None:
         if exchange.kind == "step":
@@ -106,7 +110,9 @@ class _Robots:
                 session = await self.robot.create_session(
                     {"instruction": episode.instruction, "environment_id": episode.scan}
                 )
-                await self.robot.drive(str(session["id"]), episode, max_steps=CONTRACT_MAX_STEPS)
+                await self.robot.drive(
+                    str(session["id"]), episode, max_steps=CONTRACT_MAX_STEPS, pace_s=self.pace_s
+                )
                 await self.robot.finish(str(session["id"]), {"reference_path": list(episode.path)})
             except (RobotError, httpx.HTTPError) as exc:
                 self.errors.append(f"robot {index}: {type(exc).__name__}: {exc}"[:300])
@@ -139,7 +145,7 @@ async def run_import_load(
             seeded = expect(
                 await uploader.post("/v1/experiences/import", content=seed_file, headers=_JSONL), 200
             )
-            robots = _Robots(client, world, opts.robots)
+            robots = _Robots(client, world, opts.robots, opts.robot_pace_s)
             tasks = robots.start()
             await asyncio.sleep(10.0)  # warm-up: environments registered, caches filled; not counted
             marks["baseline"] = time.perf_counter()

@@ -74,9 +74,7 @@ class ChromaLessonIndex:
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
         collection = self._collections[kind]
-        with self._lock, reachable():
-            if collection.count() == 0:
-                return [[] for _ in range(len(queries))]
+        with self._lock, reachable():  # an empty collection answers empty lists (no count() round trip)
             result = collection.query(
                 query_embeddings=queries, n_results=k, include=["documents", "metadatas", "distances"]
             )

@@ -3,6 +3,7 @@ calling process, or in a pool of worker processes so model inference never compe
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -19,6 +20,8 @@ from typing import Any
 import numpy as np
 
 DEFAULT_MODEL = "all-MiniLM-L6-v2"
+# The bulk lane's niceness: the kernel gives such a process ~1.5 % of a core a normal one also wants.
+BULK_NICE = 19
 log = logging.getLogger(__name__)
 
 
@@ -93,6 +96,29 @@ class CachedEmbedder:
                 out[i] = vec
         return out
 
+    def _encode_bulk(self, texts: list[str]) -> np.ndarray:
+        """How bulk texts are encoded; the same model in the same place unless a subclass has a bulk lane."""
+        return self._encode(texts)
+
+    def embed_bulk(self, texts: Sequence[str]) -> np.ndarray:
+        """Vectors for an import or a re-index: texts the cache holds are taken from it, the rest are encoded
+        by `_encode_bulk` and not cached, so a 100,000-line import cannot evict the captions robots reuse."""
+        out = np.empty((len(texts), self.dimension), dtype=np.float32)
+        missing: dict[str, list[int]] = {}
+        with self._lock:
+            for i, text in enumerate(texts):
+                hit = self._cache.get(text)
+                if hit is not None:
+                    out[i] = hit
+                else:
+                    missing.setdefault(text, []).append(i)
+        if missing:
+            keys = list(missing)
+            vectors = self._encode_bulk(keys).astype(np.float32)
+            for key, vec in zip(keys, vectors, strict=True):
+                out[missing[key]] = vec
+        return out
+
     def close(self) -> None:
         """Release what the embedder holds (worker processes); a no-op in-process."""
 
@@ -155,6 +181,15 @@ def _worker_start(model_path: str | None, torch_threads: int, parent: int) -> No
     _worker_model, _, _ = _load_model(model_path)
 
 
+def _bulk_worker_start(model_path: str | None, torch_threads: int, parent: int) -> None:
+    """Initializer of the bulk lane's process: as `_worker_start`, at the lowest CPU priority (nice 19), so the
+    kernel runs robots' embeddings first whenever both want a core."""
+    # Not permitted or not supported: the lane still keeps bulk work out of the robots' queue.
+    with contextlib.suppress(OSError):
+        os.nice(BULK_NICE)
+    _worker_start(model_path, torch_threads, parent)
+
+
 def _worker_describe() -> tuple[str, int, int]:
     dim = (
         getattr(_worker_model, "get_embedding_dimension", None)
@@ -173,7 +208,9 @@ class ProcessPoolEmbedder(CachedEmbedder):
     Inside one process, torch's forward pass holds the GIL for much of its Python-level work, and the event
     loop then waits its turn on every wake-up: under 8 concurrent robots a step spent ~125 ms waiting in the
     service. In worker processes the inference runs on all cores and the loop keeps the GIL to itself.
-    A pool whose worker died is rebuilt once, and the call retried."""
+    A pool whose worker died is rebuilt once, and the call retried. Bulk work (`embed_bulk`: imports,
+    re-indexing) runs in its own process at nice 19, started on first use, so robots' embeddings never queue
+    behind an import's and win the CPU from it."""
 
     def __init__(
         self,
@@ -192,19 +229,39 @@ class ProcessPoolEmbedder(CachedEmbedder):
         self.model_name = DEFAULT_MODEL if model_path is None else Path(model_path).name
         self._pool_lock = threading.Lock()
         self._pool = self._start_pool()
+        self._bulk: ProcessPoolExecutor | None = None
+        self._bulk_lock = threading.Lock()
         self.dimension = self._probe_dimension()
 
-    def _start_pool(self) -> ProcessPoolExecutor:
+    def _start_pool(self, *, bulk: bool = False) -> ProcessPoolExecutor:
+        processes = 1 if bulk else self.processes
         pool = ProcessPoolExecutor(
-            self.processes,
+            processes,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=_worker_start,
+            initializer=_bulk_worker_start if bulk else _worker_start,
             initargs=(self._model_path, self._torch_threads, os.getpid()),
         )
         # Start every process now (each loads the model), not lazily on the first requests.
-        for fut in [pool.submit(_worker_describe) for _ in range(self.processes)]:
+        for fut in [pool.submit(_worker_describe) for _ in range(processes)]:
             fut.result()
         return pool
+
+    def _bulk_pool(self) -> ProcessPoolExecutor:
+        with self._bulk_lock:
+            if self._bulk is None:
+                self._bulk = self._start_pool(bulk=True)
+            return self._bulk
+
+    def _encode_bulk(self, texts: list[str]) -> np.ndarray:
+        pool = self._bulk_pool()
+        try:
+            return pool.submit(_worker_encode, texts).result()
+        except BrokenProcessPool:
+            with self._bulk_lock:
+                if self._bulk is pool:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    self._bulk = None
+            return self._bulk_pool().submit(_worker_encode, texts).result()
 
     def _probe_dimension(self) -> int:
         return int(self._pool.submit(_worker_describe).result()[1])
@@ -212,6 +269,12 @@ class ProcessPoolEmbedder(CachedEmbedder):
     def worker_pids(self) -> list[int]:
         """The pool's process ids (for operators and the crash test)."""
         return sorted(p.pid for p in getattr(self._pool, "_processes", {}).values() if p.pid is not None)
+
+    def bulk_worker_pids(self) -> list[int]:
+        """The bulk lane's process id, once it has started."""
+        pool = self._bulk
+        procs = getattr(pool, "_processes", {}) if pool is not None else {}
+        return sorted(p.pid for p in procs.values() if p.pid is not None)
 
     def _encode(self, texts: list[str]) -> np.ndarray:
         pool = self._pool
@@ -226,6 +289,8 @@ class ProcessPoolEmbedder(CachedEmbedder):
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._bulk is not None:
+            self._bulk.shutdown(wait=True, cancel_futures=True)
 
 
 def open_embedder(model_path: str | Path | None, processes: int) -> CachedEmbedder:

@@ -168,9 +168,11 @@ class NavigationAgent:
         step_index: int | None = None,
         *,
         retriever: ExperienceRetriever | None = None,
+        lessons: LessonContext | None = None,
     ) -> StepResult:
-        """Decide one step (lessons from `retriever`, a fleet's; default the agent's own); the state passed in
-        is not modified (a new one is returned)."""
+        """Decide one step (lessons from `retriever`, a fleet's; default the agent's own, unless the caller
+        fetched the session's `lessons` at its start); the state passed in is not modified (a new one is
+        returned)."""
         t0 = time.perf_counter()
         if state.status != "active":
             raise EpisodeStopped("the episode has stopped; no further steps are accepted")
@@ -182,7 +184,8 @@ class NavigationAgent:
         description, describe_usage = await self.describer.describe_counted(observation)
         self._report_usage("describe", describe_usage)
         vmap.observe(observation, description)
-        lessons = await self.lessons_for(state, retriever)
+        if lessons is None:
+            lessons = await self.lessons_for(state, retriever)
         ctx = DecisionContext(
             step_index=expected,
             instruction=state.instruction,

@@ -22,6 +22,11 @@ class Embedder(Protocol):
 
     def embed(self, texts: Sequence[str]) -> np.ndarray: ...
 
+    def embed_bulk(self, texts: Sequence[str]) -> np.ndarray:
+        """The same vectors for bulk work (imports, re-indexing): never ahead of `embed`'s callers, and never
+        filling the cache that robots' steps rely on."""
+        ...
+
 
 @runtime_checkable
 class ExperienceIndex(Protocol):

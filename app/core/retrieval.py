@@ -8,6 +8,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,10 +25,25 @@ MAX_SHOTS = 10
 TIE_DECIMALS = 5
 # Lesson queries are remembered per goal texts: an episode asks for the same ones at every step, and many
 # episodes share sub-instructions ("turn left", "go up the stairs"). A change to the index through this
-# retriever forgets them at once; changes made by another process are seen within LESSON_CACHE_TTL_S.
+# retriever forgets them at once: all of them when lessons may have been removed or changed, only those a new
+# lesson would enter when experiences are new (a reflection's, an import's); changes made by another process are
+# seen within LESSON_CACHE_TTL_S.
 LESSON_CACHE_SIZE = 4096
 LESSON_CACHE_TTL_S = 30.0
 OVERFETCH = 8
+BEATEN_CHECK_MAX = 512
+
+
+@dataclass(frozen=True)
+class _Remembered:
+    """A remembered lesson query: when it was asked, its answer, and what a new lesson must beat to change it
+    (per goal: the similarity of the last lesson the index returned, or -inf when it returned fewer than asked)."""
+
+    at: float
+    result: list[list[LessonHit]]
+    kind: LessonKind
+    vectors: np.ndarray
+    floors: np.ndarray
 
 
 class ExperienceRetriever:
@@ -39,9 +55,7 @@ class ExperienceRetriever:
         self.embedder = embedder
         self.index = index
         self.lessons = lessons
-        self._lesson_cache: OrderedDict[tuple[object, ...], tuple[float, list[list[LessonHit]]]] = (
-            OrderedDict()
-        )
+        self._lesson_cache: OrderedDict[tuple[object, ...], _Remembered] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._generation = 0
 
@@ -80,14 +94,16 @@ class ExperienceRetriever:
         """Same as retrieve_sync, off the event loop (embedding and index search are blocking)."""
         return await asyncio.to_thread(self.retrieve_sync, landmarks, instruction, k, exclude)
 
-    def vectors(self, experiences: Sequence[Experience]) -> np.ndarray:
-        """Key embeddings of experiences (their landmark text)."""
-        return self.embedder.embed([e.key_text() for e in experiences])
+    def vectors(self, experiences: Sequence[Experience], *, bulk: bool = False) -> np.ndarray:
+        """Key embeddings of experiences (their landmark text); `bulk` for imports and re-indexing."""
+        embed = self.embedder.embed_bulk if bulk else self.embedder.embed
+        return embed([e.key_text() for e in experiences])
 
-    def lesson_vectors(self, experiences: Sequence[Experience]) -> list[np.ndarray]:
+    def lesson_vectors(self, experiences: Sequence[Experience], *, bulk: bool = False) -> list[np.ndarray]:
         """Goal embeddings of each experience's lessons (one array per experience), in one embedding call."""
         texts = [lesson.key_text() for e in experiences for lesson in e.lessons]
-        flat = self.embedder.embed(texts) if texts else np.zeros((0, 0), dtype=np.float32)
+        embed = self.embedder.embed_bulk if bulk else self.embedder.embed
+        flat = embed(texts) if texts else np.zeros((0, 0), dtype=np.float32)
         out, start = [], 0
         for e in experiences:
             out.append(flat[start : start + len(e.lessons)])
@@ -101,14 +117,25 @@ class ExperienceRetriever:
         self.write(experiences, self.vectors(experiences), self.lesson_vectors(experiences))
 
     def write(
-        self, experiences: Sequence[Experience], keys: np.ndarray, lesson_vectors: Sequence[np.ndarray]
+        self,
+        experiences: Sequence[Experience],
+        keys: np.ndarray,
+        lesson_vectors: Sequence[np.ndarray],
+        *,
+        forget: bool = True,
+        new: bool = False,
     ) -> None:
         """Upsert experiences (their retrieval view) and their lessons with vectors computed already, and forget
-        the remembered lesson queries. Blocking."""
+        the remembered lesson queries they may change: with `new` (experiences never indexed in another form,
+        so no lesson is removed) only those their lessons would enter, else all. A caller writing many pieces
+        passes `forget=False` and forgets once, after the last. Blocking."""
         self.index.upsert([e.retrieval_view() for e in experiences], keys)
         if self.lessons is not None:
             self.lessons.upsert(list(experiences), lesson_vectors)
-        self.forget_lessons()
+        if forget and new:
+            self.forget_lessons_beaten(experiences, lesson_vectors)
+        elif forget:
+            self.forget_lessons()
 
     # -- lessons ------------------------------------------------------------------------------------------
     def forget_lessons(self) -> None:
@@ -116,6 +143,33 @@ class ExperienceRetriever:
         with self._cache_lock:
             self._generation += 1
             self._lesson_cache.clear()
+
+    def forget_lessons_beaten(
+        self, experiences: Sequence[Experience], lesson_vectors: Sequence[np.ndarray]
+    ) -> None:
+        """Lessons were added (none removed): drop only the remembered queries one of them would enter, those
+        where it reads at least as much like a goal as the last lesson remembered for it. Past
+        BEATEN_CHECK_MAX new lessons (a large import) checking costs more than asking again: forget all."""
+        added: dict[str, list[np.ndarray]] = {}
+        for exp, vecs in zip(experiences, lesson_vectors, strict=True):
+            for lesson, vec in zip(exp.lessons, vecs, strict=True):
+                added.setdefault(lesson.kind, []).append(vec)
+        if sum(len(v) for v in added.values()) > BEATEN_CHECK_MAX:
+            self.forget_lessons()
+            return
+        with self._cache_lock:
+            self._generation += 1
+            for kind, new_vecs in added.items():
+                keys = [key for key, memo in self._lesson_cache.items() if memo.kind == kind]
+                if not keys:
+                    continue
+                memos = [self._lesson_cache[key] for key in keys]
+                goals = np.concatenate([m.vectors for m in memos])
+                floors = np.concatenate([m.floors for m in memos])
+                owner = np.repeat(np.arange(len(memos)), [len(m.floors) for m in memos])
+                beaten = (np.stack(new_vecs) @ goals.T).max(axis=0) >= floors
+                for i in np.unique(owner[beaten]):
+                    del self._lesson_cache[keys[int(i)]]
 
     def lessons_for(
         self, goals: Sequence[str], kind: LessonKind, k: int, exclude: Exclusion | None = None
@@ -128,9 +182,9 @@ class ExperienceRetriever:
         now = time.monotonic()
         with self._cache_lock:
             cached = self._lesson_cache.get(key)
-            if cached is not None and now - cached[0] < LESSON_CACHE_TTL_S:
+            if cached is not None and now - cached.at < LESSON_CACHE_TTL_S:
                 self._lesson_cache.move_to_end(key)
-                return cached[1]
+                return cached.result
             generation = self._generation
         vectors = self.embedder.embed(list(goals))
         want = k if exclude is None else k + OVERFETCH
@@ -145,9 +199,10 @@ class ExperienceRetriever:
                 break
             want *= 4
         result = [hits[:k] for hits in kept]
+        floors = np.array([f[-1].similarity if len(f) >= want else -np.inf for f in found], dtype=np.float32)
         with self._cache_lock:
             if generation == self._generation:
-                self._lesson_cache[key] = (now, result)
+                self._lesson_cache[key] = _Remembered(now, result, kind, np.asarray(vectors), floors)
                 while len(self._lesson_cache) > LESSON_CACHE_SIZE:
                     self._lesson_cache.popitem(last=False)
         return result

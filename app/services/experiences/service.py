@@ -5,6 +5,7 @@ are the only ones a call reads or writes."""
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import uuid
@@ -24,6 +25,7 @@ from app.core.fleet import DEFAULT_FLEET
 from app.core.retrieval import ExperienceRetriever, FleetRetrievers
 from app.db.engine import Database
 from app.db.models import ExperienceHistoryRow, ExperienceRow, utcnow
+from app.services.bulk_lane import BulkLane
 from app.services.errors import (
     Conflict,
     Invalid,
@@ -48,6 +50,9 @@ from app.services.principal import Principal
 
 EXPORT_BATCH = 500
 INDEX_PIECE = 64  # experiences per index write (far under Chroma's max batch; a short hold of its lock)
+# An import's index write: Chroma's upsert holds the GIL throughout (~17 ms for 8 experiences), so keep it short.
+BULK_INDEX_PIECE = 8
+VALIDATE_PIECE = 32  # import lines validated per call (pydantic holds the GIL too)
 SYNC_BATCH = 500  # outbox marks handled per round of a sync
 log = logging.getLogger(__name__)
 
@@ -113,17 +118,22 @@ class ExperienceService:
         self.agent = agent
         self._sync_lock = asyncio.Lock()
         self._behind = False
+        self._lane = BulkLane()  # an import's blocking work, paced so robots keep the interpreter
 
     # -- index ------------------------------------------------------------------------------------------
-    async def embed(self, experiences: Sequence[Experience]) -> Embedded:
+    async def embed(self, experiences: Sequence[Experience], *, bulk: bool = False) -> Embedded:
         """The vectors that index experiences (keys, and their lessons' goals), computed off the loop: do it
-        before taking the write lock."""
+        before taking the write lock. `bulk` (an import): in the embedder's bulk lane, from the bulk lane."""
         exps = list(experiences)
 
         def run() -> Embedded:
-            return Embedded(exps, self.retriever.vectors(exps), self.retriever.lesson_vectors(exps))
+            return Embedded(
+                exps,
+                self.retriever.vectors(exps, bulk=bulk),
+                self.retriever.lesson_vectors(exps, bulk=bulk),
+            )
 
-        return await asyncio.to_thread(run)
+        return await (self._lane.wait(run) if bulk else asyncio.to_thread(run))
 
     async def index_upsert(
         self,
@@ -131,21 +141,37 @@ class ExperienceService:
         embedded: Embedded | None = None,
         *,
         fleet: str = DEFAULT_FLEET,
+        bulk: bool = False,
     ) -> None:
         """Upsert experiences (their retrieval view) and their lessons into the vector indexes, embedding first
         unless `embedded` is given (blocking work off the loop), INDEX_PIECE at a time: the index's lock is
-        held for one small write at once, so a robot's retrieval never waits for a whole import batch."""
+        held for one small write at once, so a robot's retrieval never waits for a whole import batch.
+        `bulk` (an import) writes BULK_INDEX_PIECE at a time from the paced bulk lane."""
         if not experiences:
             return
         exps = list(experiences)
         try:
             retriever = await self.retrievers.get(fleet)
-            batch = embedded.subset([e.id for e in exps]) if embedded is not None else await self.embed(exps)
-            for start in range(0, len(exps), INDEX_PIECE):
-                end = start + INDEX_PIECE
-                await asyncio.to_thread(
-                    retriever.write, exps[start:end], batch.keys[start:end], batch.lessons[start:end]
-                )
+            batch = (
+                embedded.subset([e.id for e in exps])
+                if embedded is not None
+                else await self.embed(exps, bulk=bulk)
+            )
+            # Version 1 was never indexed in another form: its lessons are only added, none removed, so robots'
+            # remembered lesson queries are forgotten only where a new lesson would enter them.
+            new = all(e.version == 1 for e in exps)
+            piece_size = BULK_INDEX_PIECE if bulk else INDEX_PIECE
+            for start in range(0, len(exps), piece_size):
+                end = start + piece_size
+                piece = (exps[start:end], batch.keys[start:end], batch.lessons[start:end])
+                if bulk:  # forgotten once, after the last piece
+                    await self._lane.run(functools.partial(retriever.write, forget=False), *piece)
+                else:
+                    await asyncio.to_thread(functools.partial(retriever.write, new=new), *piece)
+            if bulk and new:
+                await self._lane.wait(retriever.forget_lessons_beaten, exps, batch.lessons)
+            elif bulk:
+                retriever.forget_lessons()
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
@@ -174,18 +200,21 @@ class ExperienceService:
         written: Sequence[Experience] = (),
         embedded: Embedded | None = None,
         strict: bool = False,
+        bulk: bool = False,
     ) -> int:
         """Bring the index in line with SQL for the marked experiences — these ids of `fleet`, or every marked
         one of every fleet — and
         drop the marks it handled; returns how many experiences it looked at. `written` (with `embedded`, their
         vectors) are what the caller just committed: used as they are when SQL still holds that version. An
         index failure leaves the marks for the next sync (start-up, or the next one here) and raises only when
-        `strict`."""
+        `strict`. `bulk` (an import) writes from the paced bulk lane."""
         async with self._sync_lock:
             try:
                 if self._behind and ids is not None:  # an earlier sync failed: catch up on its marks first
-                    await self._sync_marked(None, None, (), None)
-                return await self._sync_marked(fleet if ids is not None else None, ids, written, embedded)
+                    await self._sync_marked(None, None, (), None, bulk)
+                return await self._sync_marked(
+                    fleet if ids is not None else None, ids, written, embedded, bulk
+                )
             except Unavailable as exc:
                 self._behind = True
                 log.warning("the experience index is behind SQL until the next sync: %s", exc.detail)
@@ -199,6 +228,7 @@ class ExperienceService:
         ids: Sequence[str] | None,
         written: Sequence[Experience],
         embedded: Embedded | None,
+        bulk: bool = False,
     ) -> int:
         seen = 0
         while True:
@@ -212,7 +242,9 @@ class ExperienceService:
             for _, mark_fleet, experience_id in marks:
                 by_fleet.setdefault(mark_fleet, set()).add(experience_id)
             for mark_fleet, targets in by_fleet.items():
-                await self._sync_fleet(mark_fleet, targets, written if mark_fleet == fleet else (), embedded)
+                await self._sync_fleet(
+                    mark_fleet, targets, written if mark_fleet == fleet else (), embedded, bulk
+                )
                 seen += len(targets)
             async with self.db.begin() as db:
                 await repo.unmark(db, [mark_id for mark_id, _, _ in marks])
@@ -220,7 +252,12 @@ class ExperienceService:
                 return seen
 
     async def _sync_fleet(
-        self, fleet: str, targets: set[str], written: Sequence[Experience], embedded: Embedded | None
+        self,
+        fleet: str,
+        targets: set[str],
+        written: Sequence[Experience],
+        embedded: Embedded | None,
+        bulk: bool = False,
     ) -> None:
         """Make the fleet's index hold what SQL holds for these experiences."""
         async with self.db() as db:
@@ -231,9 +268,9 @@ class ExperienceService:
         absent = sorted(i for i in targets if i not in versions)
         if mine:
             vectors = embedded.subset(list(mine)) if embedded is not None else None
-            await self.index_upsert(list(mine.values()), vectors, fleet=fleet)
+            await self.index_upsert(list(mine.values()), vectors, fleet=fleet, bulk=bulk)
         if loaded:
-            await self.index_upsert(loaded, fleet=fleet)
+            await self.index_upsert(loaded, fleet=fleet, bulk=bulk)
         if absent:
             await self.index_delete(absent, fleet=fleet)
 
@@ -457,7 +494,7 @@ class ExperienceService:
         received = 0
 
         async def apply(batch: list[tuple[int, bytes]]) -> None:
-            exps, error = await asyncio.to_thread(_validate_lines, batch, seen)
+            exps, error = await self._validate(batch, seen)
             await self._import_batch(exps, principal, limits, result)
             if error is not None:
                 raise Invalid(f"{error} {_applied(result)} Fix that line and send the file again.")
@@ -486,6 +523,18 @@ class ExperienceService:
             batch, pending = pending[: limits.batch], pending[limits.batch :]
             await apply(batch)
         return result
+
+    async def _validate(
+        self, lines: Sequence[tuple[int, bytes]], seen: set[str]
+    ) -> tuple[list[Experience], str | None]:
+        """`_validate_lines` in pieces of VALIDATE_PIECE from the bulk lane, stopping at the first bad line."""
+        exps: list[Experience] = []
+        for start in range(0, len(lines), VALIDATE_PIECE):
+            piece, error = await self._lane.run(_validate_lines, lines[start : start + VALIDATE_PIECE], seen)
+            exps.extend(piece)
+            if error is not None:
+                return exps, error
+        return exps, None
 
     async def _import_batch(
         self, incoming: Sequence[Experience], principal: Principal, limits: ImportLimits, result: ImportResult
@@ -526,7 +575,12 @@ class ExperienceService:
         result.skipped += len(todo) - len(written)
         try:
             await self.sync_index(
-                [e.id for e in written], fleet=fleet, written=written, embedded=embedded, strict=True
+                [e.id for e in written],
+                fleet=fleet,
+                written=written,
+                embedded=embedded,
+                strict=True,
+                bulk=True,
             )
         except Unavailable as exc:
             raise Unavailable(
@@ -537,7 +591,7 @@ class ExperienceService:
     async def _embed_in_chunks(self, exps: Sequence[Experience], chunk: int) -> Embedded:
         """Vectors for these experiences, `chunk` at a time, each its own thread call: a robot's embedding waits
         behind at most one small piece of an import, never a whole batch."""
-        pieces = [await self.embed(exps[i : i + chunk]) for i in range(0, len(exps), chunk)]
+        pieces = [await self.embed(exps[i : i + chunk], bulk=True) for i in range(0, len(exps), chunk)]
         return Embedded(
             list(exps),
             np.concatenate([p.keys for p in pieces]),

@@ -56,7 +56,7 @@ from app.services.sessions.schemas import (
     TokenUsageOut,
     wire_action,
 )
-from app.services.sessions.state_cache import StateCache
+from app.services.sessions.state_cache import SessionLessons, StateCache
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -123,6 +123,7 @@ class SessionService:
         self.handoff = handoff
         self._locks: weakref.WeakValueDictionary[str, asyncio.Lock] = weakref.WeakValueDictionary()
         self._states = StateCache(STATE_CACHE_SIZE)
+        self._lessons = SessionLessons(STATE_CACHE_SIZE)
         # Each session's fleet and who started it (Principal.actor), so a step checks both without reading SQL.
         self._owners: OrderedDict[str, tuple[str, str | None]] = OrderedDict()
         agent.usage_listeners.append(metrics.count_llm_usage)  # sevln_llm_tokens_total at /metrics
@@ -186,12 +187,12 @@ class SessionService:
                 f"The '{body.config.policy}' policy is not available: no LLM is configured on this server "
                 "(set SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL)."
             )
+        retriever = await self.retrievers.get(principal.fleet)
         try:
-            state = await self.agent.start(
-                body.instruction, body.config, retriever=await self.retrievers.get(principal.fleet)
-            )
+            state = await self.agent.start(body.instruction, body.config, retriever=retriever)
         except ValueError as exc:
             raise Invalid(sentence(str(exc))) from exc
+        lessons = await self.agent.lessons_for(state, retriever)
         retrieved = [
             {"id": r.experience.id, "landmarks": list(r.experience.landmarks), "similarity": r.similarity}
             for r in state.experiences
@@ -236,6 +237,7 @@ class SessionService:
                 },
             )
         self.events.publish(outbox)
+        self._lessons.put(row.id, lessons)
         self.metrics.sessions.inc()
         return session_out(row)
 
@@ -310,6 +312,7 @@ class SessionService:
                     body.observation,
                     body.step_index,
                     retriever=await self.retrievers.get(principal.fleet),
+                    lessons=self._lessons.get(session_id),
                 )
             except InvalidDecision as exc:
                 raise Invalid(sentence(str(exc))) from exc
@@ -423,6 +426,7 @@ class SessionService:
         async with self._lock(session_id):
             cached = self._states.latest(session_id)
             self._states.drop(session_id)
+            self._lessons.drop(session_id)
             outbox = Outbox()
             handoff: JobHandoff | None = None  # the idle in-process worker the job is leased to, if any
             try:
