@@ -16,7 +16,7 @@ from app.core.decision import TokenUsage
 from app.core.episode import AgentConfig, EpisodeState, ReflectionInput
 from app.core.experience import Experience
 from app.core.observation import Observation
-from app.core.policy import Policy
+from app.core.policy import LessonContext, Policy
 from app.core.ports import ChatModel, Embedder, ExperienceIndex, LessonIndex
 from app.core.retrieval import ExperienceRetriever
 from app.sim.runner import EpisodeRunner
@@ -97,9 +97,10 @@ class BenchAgent(NavigationAgent):
         step_index: int | None = None,
         *,
         retriever: ExperienceRetriever | None = None,
+        lessons: LessonContext | None = None,
     ) -> StepResult:
         t0 = time.perf_counter()
-        result = await super().step(state, observation, step_index, retriever=retriever)
+        result = await super().step(state, observation, step_index, retriever=retriever, lessons=lessons)
         wall = (time.perf_counter() - t0) * 1000.0
         probe = _PROBE.get()
         if probe is not None:
