@@ -16,7 +16,12 @@ from app.api import dashboard, environments, events, experiences, fleets, jobs, 
 from app.api.auth import document_roles
 from app.api.errors import error_response, install_error_handlers
 from app.api.middleware import BodyLimitMiddleware, LoopbackOnlyMiddleware, RequestMetricsMiddleware
-from app.api.rate_limits import RateLimitMiddleware, RequestRateLimit, parse_limits
+from app.api.rate_limits import (
+    AuthFailureLimitMiddleware,
+    RateLimitMiddleware,
+    RequestRateLimit,
+    parse_limits,
+)
 from app.bootstrap import close_resources, freeze_startup_objects, open_resources
 from app.core.ports import ChatModel, Embedder
 from app.observability import ServiceMetrics, redact_tokens_in_server_logs
@@ -83,10 +88,12 @@ def create_app(
         max_body_bytes=settings.max_body_bytes,
         own_limit=frozenset({"/v1/experiences/import"}),  # SEVLN_MAX_IMPORT_BYTES, counted as it streams
     )
+    shared = settings.events_url or settings.queue_url
     if limits := parse_limits(settings.rate_limit):
-        shared = settings.events_url or settings.queue_url
         rate = RequestRateLimit(limits, redis_url=shared)
         app.add_middleware(RateLimitMiddleware, limit=rate, open_mode=settings.open_mode)
+    if not settings.open_mode and (failures := parse_limits(settings.auth_failure_limit)):
+        app.add_middleware(AuthFailureLimitMiddleware, limit=RequestRateLimit(failures, redis_url=shared))
     if settings.open_mode:
         app.add_middleware(LoopbackOnlyMiddleware)
     app.add_middleware(RequestMetricsMiddleware, metrics=metrics)

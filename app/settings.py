@@ -7,7 +7,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.core.fleet import DEFAULT_FLEET, valid_fleet_id
@@ -120,14 +120,17 @@ class Settings(BaseSettings):
     # Requests per API key (per client address in open mode) in the `limits` notation: "1200/minute",
     # "20/second;1000/hour", or "off". Counted in Redis when SEVLN_EVENTS_URL or SEVLN_QUEUE_URL is set.
     rate_limit: str = "1200/minute"
+    # Requests answered 401 (unknown, revoked or missing key) per client address, then 429 for that address
+    # until the window ends: the per-key limit cannot stop guessing with a new key each time. "off" to disable.
+    auth_failure_limit: str = "60/minute"
     # Open event streams (WebSockets) per API key (per client address in open mode).
     ws_max_per_key: int = Field(default=100, ge=1)
     # `sevln serve` on SIGTERM: how long in-flight requests may take to finish before they are cut off.
     shutdown_grace_s: float = Field(default=15.0, gt=0)
 
-    @field_validator("rate_limit")
+    @field_validator("rate_limit", "auth_failure_limit")
     @classmethod
-    def _check_rate_limit(cls, value: str) -> str:
+    def _check_rate_limit(cls, value: str, info: ValidationInfo) -> str:
         from limits import parse_many
 
         if value.strip().lower() not in ("", "off", "none", "0"):
@@ -135,7 +138,8 @@ class Settings(BaseSettings):
                 parse_many(value)
             except ValueError as exc:
                 raise ValueError(
-                    "SEVLN_RATE_LIMIT must look like '1200/minute' or '20/second;1000/hour', or be off"
+                    f"SEVLN_{str(info.field_name).upper()} must look like '1200/minute' or "
+                    "'20/second;1000/hour', or be off"
                 ) from exc
         return value
 

@@ -19,7 +19,14 @@ SqlUrlFor = Callable[[Path], "str | None"]
 
 def make_settings(var_dir: Path, **overrides: Any) -> Settings:
     """Settings isolated from the environment and any .env file."""
-    values: dict[str, Any] = {"var_dir": var_dir, "worker_poll_s": 0.05, "job_lease_s": 30.0}
+    # Tests send many requests without a key on purpose (the access matrix): the limit on them per address is
+    # off unless a test sets it (tests/api/test_limits.py).
+    values: dict[str, Any] = {
+        "var_dir": var_dir,
+        "worker_poll_s": 0.05,
+        "job_lease_s": 30.0,
+        "auth_failure_limit": "off",
+    }
     values.update(overrides)
     return Settings(_env_file=None, **values)  # type: ignore[call-arg]
 

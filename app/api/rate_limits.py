@@ -1,6 +1,7 @@
-"""Per-key request rate limits (SEVLN_RATE_LIMIT): 429 `TooManyRequests` with `Retry-After`, counted with the
-`limits` library in fixed windows, in process memory, or in Redis when the deployment has one (so every API
-process counts against the same limit)."""
+"""Per-key request rate limits (SEVLN_RATE_LIMIT) and a limit on requests with unknown keys per client address
+(SEVLN_AUTH_FAILURE_LIMIT): 429 `TooManyRequests` with `Retry-After`, counted with the `limits` library in
+fixed windows, in process memory, or in Redis when the deployment has one (so every API process counts
+against the same limit)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from limits import RateLimitItem, parse_many
 from limits.aio.storage import MemoryStorage, Storage
 from limits.aio.strategies import FixedWindowRateLimiter
 from limits.storage import storage_from_string
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.auth import bearer_token
 from app.api.errors import error_response
@@ -64,6 +65,26 @@ class RequestRateLimit:
             log.warning("rate limit store failed (%s); counting in memory for %.0f s", exc, REDIS_RETRY_S)
             self._local_until = time.monotonic() + REDIS_RETRY_S
             return await self._hit(self.local, bucket)
+
+    async def exhausted(self, bucket: str) -> int | None:
+        """Without counting: None while `bucket` is under every limit, else the seconds until it is."""
+        limiter = self._limiter()
+        try:
+            return await self._test(limiter, bucket)
+        except Exception as exc:  # noqa: BLE001 - as in retry_after
+            if limiter is self.local:
+                raise
+            log.warning("rate limit store failed (%s); counting in memory for %.0f s", exc, REDIS_RETRY_S)
+            self._local_until = time.monotonic() + REDIS_RETRY_S
+            return await self._test(self.local, bucket)
+
+    async def _test(self, limiter: FixedWindowRateLimiter, bucket: str) -> int | None:
+        wait = 0.0
+        for item in self.items:
+            if not await limiter.test(item, bucket):
+                stats = await limiter.get_window_stats(item, bucket)
+                wait = max(wait, stats.reset_time - time.time())
+        return max(1, math.ceil(wait)) if wait > 0 else None
 
     def _limiter(self) -> FixedWindowRateLimiter:
         if self.shared is not None and time.monotonic() >= self._local_until:
@@ -117,3 +138,40 @@ class RateLimitMiddleware:
 
 def _describe(items: list[RateLimitItem]) -> str:
     return ", ".join(str(item) for item in items)  # "1200 per 1 minute"
+
+
+class AuthFailureLimitMiddleware:
+    """Answer 429 to every HTTP request from a client address that sent more than SEVLN_AUTH_FAILURE_LIMIT
+    requests answered 401 (an unknown, revoked or missing key): the per-key limit cannot stop someone trying
+    a different key each time. Counted like SEVLN_RATE_LIMIT (memory, or Redis when the deployment has one)."""
+
+    def __init__(self, app: ASGIApp, *, limit: RequestRateLimit) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") in UNLIMITED:
+            await self.app(scope, receive, send)
+            return
+        client = scope.get("client")
+        bucket = f"authfail:{client[0] if client else 'unknown'}"
+        wait = await self.limit.exhausted(bucket)
+        if wait is not None:
+            detail = (
+                "Too many requests with an unknown key from this address (the limit is "
+                f"{_describe(self.limit.items)}); retry in {wait} s."
+            )
+            response = error_response(429, "TooManyRequests", detail, {"Retry-After": str(wait)})
+            await response(scope, receive, send)
+            return
+        status = 0
+
+        async def watch(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        await self.app(scope, receive, watch)
+        if status == 401:
+            await self.limit.retry_after(bucket)

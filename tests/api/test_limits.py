@@ -140,6 +140,31 @@ async def test_each_key_has_its_own_rate_limit_with_retry_after(app_factory: App
             assert (await client.get("/healthz")).status_code == 200
 
 
+async def test_an_address_guessing_keys_is_refused_whatever_key_it_tries(app_factory: AppFactory) -> None:
+    app = app_factory(api_keys=KEYS, auth_failure_limit="3/minute")
+    async with running(app) as guesser:
+        other = httpx.AsyncClient(
+            transport=httpx.ASGITransport(app=app, client=("10.0.0.9", 4000)), base_url="http://test"
+        )
+        async with other:
+            for i in range(3):  # a new key each time: the per-key limit never sees the same one twice
+                resp = await guesser.get("/v1/sessions", headers=_auth(f"guess-{i}"))
+                assert resp.status_code == 401
+            refused = await guesser.get("/v1/sessions", headers=_auth("guess-3"))
+            assert refused.status_code == 429 and error_of(refused) == "TooManyRequests"
+            assert 1 <= int(refused.headers["retry-after"]) <= 60
+            assert "unknown key from this address" in refused.json()["detail"]
+            # the address is refused even with a good key until the window ends; probes still answer
+            assert (await guesser.get("/v1/sessions", headers=_auth("robot-key"))).status_code == 429
+            assert (await guesser.get("/healthz")).status_code == 200
+            # another address with good keys is not affected, and its successes count for nothing
+            for _ in range(5):
+                assert (await other.get("/v1/sessions", headers=_auth("robot-key"))).status_code == 200
+    with pytest.raises(ValidationError, match="SEVLN_AUTH_FAILURE_LIMIT must look like"):
+        Settings(_env_file=None, auth_failure_limit="many")  # type: ignore[call-arg]
+    assert Settings(_env_file=None).auth_failure_limit == "60/minute"  # type: ignore[call-arg]
+
+
 async def test_open_mode_limits_per_client_address(app_factory: AppFactory) -> None:
     app = app_factory(rate_limit="2/minute")
     async with running(app) as first:
