@@ -119,14 +119,16 @@ def reindex(
         bool, typer.Option("--check", help="only compare SQL with the index; exit 1 when they differ")
     ] = False,
 ) -> None:
-    """Rebuild the Chroma experience index from SQL (the system of record), or with --check report where the
-    index differs from it (active ids it lacks, entries SQL lacks or holds inactive, other versions)."""
+    """Rebuild the Chroma experience and lesson indexes from SQL (the system of record), or with --check report
+    where they differ from it (active ids the index lacks, entries SQL lacks or holds inactive, other versions,
+    experiences whose lessons the lesson index holds otherwise)."""
     if check:
         found = asyncio.run(_check_index(Settings()))
         for kind, ids in (
             ("missing from the index", found.missing),
             ("in the index, not active in SQL", found.extra),
             ("at another version in the index", found.stale),
+            ("with other lessons in the lesson index", found.lessons_differ),
         ):
             if ids:
                 shown = ", ".join(ids[:20]) + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")

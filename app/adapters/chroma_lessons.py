@@ -17,7 +17,7 @@ import numpy as np
 
 from app.adapters.chroma_index import fleet_collection, reachable
 from app.adapters.embedder import collection_safe
-from app.adapters.lesson_records import KINDS, hit_of, lesson_records
+from app.adapters.lesson_records import KINDS, hit_of, lesson_entries, lesson_records
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
@@ -104,6 +104,14 @@ class ChromaLessonIndex:
     def count(self) -> int:
         with self._lock, reachable():
             return sum(int(c.count()) for c in self._collections.values())
+
+    def entries(self) -> dict[str, tuple[int, int]]:
+        """(lessons, experience version) by experience id, over both kinds (for `sevln reindex --check`)."""
+        metas: list[dict[str, Any] | None] = []
+        with self._lock, reachable():
+            for collection in self._collections.values():
+                metas += list(collection.get(include=["metadatas"])["metadatas"] or [])
+        return lesson_entries(metas)
 
     def clear(self) -> None:
         """Drop and recreate the collections (for a full reindex)."""

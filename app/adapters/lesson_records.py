@@ -27,7 +27,7 @@ def lesson_records(
             continue
         if len(vecs) != len(exp.lessons):
             raise ValueError(f"experience {exp.id} has {len(exp.lessons)} lessons but {len(vecs)} vectors")
-        meta: dict[str, str | float] = {"experience_id": exp.id}
+        meta: dict[str, str | float] = {"experience_id": exp.id, "version": exp.version}
         if exp.environment_id:
             meta["environment_id"] = exp.environment_id
         path = exp.metadata.get("path_id")
@@ -36,6 +36,18 @@ def lesson_records(
         for i, (lesson, vec) in enumerate(zip(exp.lessons, vecs, strict=True)):
             records[lesson.kind].append((f"{exp.id}:{i}", lesson, vec, {**meta, "trust": lesson.trust}))
     return records
+
+
+def lesson_entries(metadatas: Sequence[dict[str, Any] | None]) -> dict[str, tuple[int, int]]:
+    """(lessons, experience version) by experience id, from the metadata of indexed lesson records (version 0
+    for records written before they carried one): what `sevln reindex --check` compares with SQL."""
+    out: dict[str, tuple[int, int]] = {}
+    for meta in metadatas:
+        m = meta or {}
+        eid = str(m.get("experience_id", ""))
+        count, _ = out.get(eid, (0, 0))
+        out[eid] = (count + 1, int(m.get("version", 0) or 0))
+    return out
 
 
 def hit_of(document: str, metadata: dict[str, Any], similarity: float) -> LessonHit:

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from app.adapters.lesson_records import KINDS, hit_of, lesson_records
+from app.adapters.lesson_records import KINDS, hit_of, lesson_entries, lesson_records
 from app.core.experience import Experience
 from app.core.lessons import LessonKind
 from app.core.ports import LessonHit
@@ -62,3 +62,7 @@ class InMemoryLessonIndex:
 
     def count(self) -> int:
         return sum(len(rows) for rows in self._rows.values())
+
+    def entries(self) -> dict[str, tuple[int, int]]:
+        """(lessons, experience version) by experience id (for `sevln reindex --check`)."""
+        return lesson_entries([row[2] for rows in self._rows.values() for row in rows.values()])

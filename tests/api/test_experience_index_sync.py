@@ -9,6 +9,7 @@ from typing import Any
 import httpx
 import pytest
 
+from app.core.experience import Experience
 from app.core.ports import StoreUnavailable
 from tests.service import AppFactory, error_of, resources_of, running
 
@@ -72,3 +73,25 @@ async def test_an_import_whose_index_write_fails_stops_with_503_and_a_resend_fin
         assert again.json() == {"created": 2, "updated": 0, "skipped": 4}
         done = await experiences.divergence()
         assert done.consistent and done.indexed == 6 and done.pending_marks == 0
+
+
+async def test_reindex_check_compares_the_lesson_index_too(client: httpx.AsyncClient) -> None:
+    lesson = {"kind": "move", "goal": "Walk past the sofa", "step_index": 0, "right_text": "a sofa"}
+    body = {**BODY, "id": "exp_taught", "lessons": [lesson, {**lesson, "goal": "Stop at the lamp"}]}
+    assert (await client.post("/v1/experiences", json=body)).status_code == 201
+    experiences = resources_of(client).experiences
+    lessons = resources_of(client).retriever.lessons
+    assert (await experiences.divergence()).consistent
+    lessons.delete(["exp_taught"])  # the lesson index lost them: SQL still holds two
+    found = await experiences.divergence()
+    assert found.lessons_differ == ["exp_taught"] and not found.consistent and found.missing == []
+    await experiences.reindex()
+    assert (await experiences.divergence()).consistent
+    patched = await client.patch("/v1/experiences/exp_taught", json={"status": "quarantined", "version": 1})
+    assert patched.status_code == 200, patched.text
+    exp = (await client.get("/v1/experiences/exp_taught")).json()
+    assert exp["status"] == "quarantined"
+    active_copy = Experience.model_validate({**exp, "status": "active"})
+    lessons.upsert([active_copy], resources_of(client).retriever.lesson_vectors([active_copy]))
+    found = await experiences.divergence()  # lessons of a quarantined experience left in the index
+    assert found.lessons_differ == ["exp_taught"] and found.extra == []

@@ -134,6 +134,25 @@ async def fleets(db: AsyncSession) -> list[str]:
     return [str(f) for f in (await db.execute(select(ExperienceRow.fleet_id).distinct())).scalars()]
 
 
+async def lesson_counts(db: AsyncSession, fleet: str, *, chunk: int = 1000) -> dict[str, int]:
+    """How many lessons each active experience of the fleet holds, by id (what its lesson index should hold);
+    reads the bodies in pages, for `sevln reindex --check`."""
+    out: dict[str, int] = {}
+    last = ""
+    while True:
+        stmt = (
+            select(ExperienceRow.id, ExperienceRow.body)
+            .where(ExperienceRow.fleet_id == fleet, ExperienceRow.status == "active", ExperienceRow.id > last)
+            .order_by(ExperienceRow.id)
+            .limit(chunk)
+        )
+        rows = (await db.execute(stmt)).all()
+        out.update({str(i): len((body or {}).get("lessons") or []) for i, body in rows})
+        if len(rows) < chunk:
+            return out
+        last = str(rows[-1][0])
+
+
 async def index_state(db: AsyncSession, fleet: str, *, chunk: int = 5000) -> dict[str, tuple[str, int]]:
     """Every experience of the fleet's status and version, by id (what its index should mirror)."""
     out: dict[str, tuple[str, int]] = {}

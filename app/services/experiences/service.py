@@ -10,7 +10,7 @@ import json
 import logging
 import uuid
 from collections.abc import AsyncIterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -123,7 +123,8 @@ class ExperienceService:
     # -- index ------------------------------------------------------------------------------------------
     async def embed(self, experiences: Sequence[Experience], *, bulk: bool = False) -> Embedded:
         """The vectors that index experiences (keys, and their lessons' goals), computed off the loop: do it
-        before taking the write lock. `bulk` (an import): in the embedder's bulk lane, from the bulk lane."""
+        before taking the write lock. `bulk` (an import): through the embedder's bulk process, from the bulk-lane
+        thread."""
         exps = list(experiences)
 
         def run() -> Embedded:
@@ -161,17 +162,19 @@ class ExperienceService:
             # remembered lesson queries are forgotten only where a new lesson would enter them.
             new = all(e.version == 1 for e in exps)
             piece_size = BULK_INDEX_PIECE if bulk else INDEX_PIECE
-            for start in range(0, len(exps), piece_size):
-                end = start + piece_size
-                piece = (exps[start:end], batch.keys[start:end], batch.lessons[start:end])
-                if bulk:  # forgotten once, after the last piece
-                    await self._lane.run(functools.partial(retriever.write, forget=False), *piece)
-                else:
-                    await asyncio.to_thread(functools.partial(retriever.write, new=new), *piece)
-            if bulk and new:
-                await self._lane.wait(retriever.forget_lessons_beaten, exps, batch.lessons)
-            elif bulk:
-                retriever.forget_lessons()
+            try:
+                for start in range(0, len(exps), piece_size):
+                    end = start + piece_size
+                    piece = (exps[start:end], batch.keys[start:end], batch.lessons[start:end])
+                    if bulk:  # forgotten once, after the last piece (or the one that failed)
+                        await self._lane.run(functools.partial(retriever.write, forget=False), *piece)
+                    else:
+                        await asyncio.to_thread(functools.partial(retriever.write, new=new), *piece)
+            finally:
+                if bulk and new:
+                    await self._lane.wait(retriever.forget_lessons_beaten, exps, batch.lessons)
+                elif bulk:
+                    retriever.forget_lessons()
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
 
@@ -648,6 +651,28 @@ class ExperienceService:
             await repo.unmark(db, [mark_id for mark_id, _, _ in before])
         return total
 
+    async def _lesson_divergence(
+        self, fleet: str, retriever: ExperienceRetriever, active: dict[str, int]
+    ) -> list[str]:
+        """Experiences of the fleet whose indexed lessons differ from SQL's: another number of lessons, another
+        version (records written before they carried one are compared by number only), or lessons left for an
+        experience SQL does not hold active."""
+        entries = getattr(retriever.lessons, "entries", None)
+        if entries is None:
+            return []  # no lesson index, or one that cannot list its entries
+        async with self.db() as db:
+            counts = await repo.lesson_counts(db, fleet)
+        try:
+            indexed: dict[str, tuple[int, int]] = await asyncio.to_thread(entries)
+        except Exception as exc:  # noqa: BLE001
+            raise Unavailable(f"The lesson index is unavailable ({type(exc).__name__}: {exc}).") from exc
+        differ = [i for i in indexed if i not in active]
+        for i, want in counts.items():
+            have, version = indexed.get(i, (0, 0))
+            if have != want or (have and version and version != active.get(i)):
+                differ.append(i)
+        return differ
+
     async def divergence(self) -> Divergence:
         """How each fleet's experience index differs from SQL: active experiences it lacks, entries SQL does not
         hold active (deleted, quarantined, archived), entries at another version; and the outbox marks pending.
@@ -655,6 +680,7 @@ class ExperienceService:
         missing: list[str] = []
         extra: list[str] = []
         stale: list[str] = []
+        lessons_differ: list[str] = []
         sql_active = indexed_total = 0
         async with self.db() as db:
             pending = await repo.pending_marks(db)
@@ -681,10 +707,12 @@ class ExperienceService:
             stale += named([i for i in indexed if i in active and indexed[i] != active[i]])
             sql_active += len(active)
             indexed_total += len(indexed)
+            lessons_differ += named(await self._lesson_divergence(fleet, retriever, active))
         return Divergence(
             missing=missing,
             extra=extra,
             stale=stale,
+            lessons_differ=lessons_differ,
             pending_marks=pending,
             sql_active=sql_active,
             indexed=indexed_total,
@@ -693,7 +721,9 @@ class ExperienceService:
 
 @dataclass(frozen=True)
 class Divergence:
-    """`sevln reindex --check`: ids by kind of difference between SQL and the experience index."""
+    """`sevln reindex --check`: ids by kind of difference between SQL and the experience index, and the
+    experiences whose lessons the lesson index holds otherwise than SQL (another count, another version, or
+    lessons of an experience SQL does not hold active)."""
 
     missing: list[str]
     extra: list[str]
@@ -701,10 +731,11 @@ class Divergence:
     pending_marks: int
     sql_active: int
     indexed: int
+    lessons_differ: list[str] = field(default_factory=list)
 
     @property
     def consistent(self) -> bool:
-        return not (self.missing or self.extra or self.stale)
+        return not (self.missing or self.extra or self.stale or self.lessons_differ)
 
 
 @dataclass(frozen=True)
