@@ -32,6 +32,9 @@ LESSON_CACHE_SIZE = 4096
 LESSON_CACHE_TTL_S = 30.0
 OVERFETCH = 8
 BEATEN_CHECK_MAX = 512
+# The index's similarities and ours differ by float noise (Chroma computes 1 - distance in float32): a new lesson
+# this close to a remembered query's last lesson counts as entering it.
+BEATEN_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -167,7 +170,7 @@ class ExperienceRetriever:
                 goals = np.concatenate([m.vectors for m in memos])
                 floors = np.concatenate([m.floors for m in memos])
                 owner = np.repeat(np.arange(len(memos)), [len(m.floors) for m in memos])
-                beaten = (np.stack(new_vecs) @ goals.T).max(axis=0) >= floors
+                beaten = (np.stack(new_vecs) @ goals.T).max(axis=0) >= floors - BEATEN_TOLERANCE
                 for i in np.unique(owner[beaten]):
                     del self._lesson_cache[keys[int(i)]]
 

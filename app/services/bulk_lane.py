@@ -3,8 +3,9 @@ rests for a multiple of the time it took, so robots' requests keep most of the i
 
 Why a rest and not a thread priority: the import's heavy calls (Chroma's upsert in its Rust bindings, pydantic's
 validation) hold the GIL for their whole duration (measured: an upsert of 64 experiences blocks every other thread
-of the process for ~65 ms; of 8, ~17 ms). A niced thread would only make that worse, by being descheduled while
-it holds the GIL. docs/service.md ("Importing") has the measurements."""
+of the process for ~65 ms; of 8, ~17 ms), whatever the thread's priority: a niced thread that is descheduled
+while holding the GIL blocks everyone longer (tried: step p99 during an import 632 → 610 ms, no real help).
+docs/service.md ("Importing") has the measurements."""
 
 from __future__ import annotations
 

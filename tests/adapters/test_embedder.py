@@ -168,3 +168,26 @@ def test_open_embedder_falls_back_in_process_when_workers_cannot_spawn():
     assert done.returncode == 0, done.stderr[-2000:]
     assert "RESULT SentenceTransformerEmbedder (1, 384)" in done.stdout
     assert "embedding in this process" in done.stderr
+
+
+def test_bulk_texts_are_served_from_the_cache_but_never_fill_it():
+    emb = _SlowCountingEmbedder()
+    emb.embed(["a caption robots reuse"])
+    got = emb.embed_bulk(["a caption robots reuse", "an imported text", "an imported text"])
+    assert emb.encoded == ["a caption robots reuse", "an imported text"]  # each new text encoded once
+    assert got[0, 0] == len("a caption robots reuse") and got[1, 0] == got[2, 0] == len("an imported text")
+    emb.embed(["an imported text"])
+    assert emb.encoded.count("an imported text") == 2  # the bulk call left nothing in the cache
+
+
+def test_the_pool_embeds_bulk_work_in_its_own_process_at_the_lowest_priority(pool, embedder):
+    assert pool.bulk_worker_pids() == []  # started on first use only
+    got = pool.embed_bulk(TEXTS[:2] + ["a text only an import has"])
+    assert np.allclose(got, embedder.embed(TEXTS[:2] + ["a text only an import has"]), atol=1e-5)
+    (bulk,) = pool.bulk_worker_pids()
+    assert bulk not in pool.worker_pids()
+    assert os.getpriority(os.PRIO_PROCESS, bulk) == 19
+    assert all(
+        os.getpriority(os.PRIO_PROCESS, pid) == os.getpriority(os.PRIO_PROCESS, 0)
+        for pid in pool.worker_pids()
+    )

@@ -291,3 +291,25 @@ def openapi_max_image() -> int:
     spec = _json.loads((Path(__file__).resolve().parents[2] / "openapi" / "openapi.json").read_text())
     image = spec["components"]["schemas"]["Candidate"]["properties"]["image"]
     return max(int(alt.get("maxLength", 0)) for alt in image.get("anyOf", [image]))
+
+
+async def test_a_sessions_lessons_are_fetched_when_it_starts_and_not_at_each_step(
+    client: httpx.AsyncClient,
+) -> None:
+    resources = resources_of(client)
+    asked: list[tuple[str, ...]] = []
+    real = resources.retriever.lessons_for
+
+    def counting(goals, kind, k, exclude=None):  # type: ignore[no-untyped-def]
+        asked.append(tuple(goals))
+        return real(goals, kind, k, exclude)
+
+    resources.retriever.lessons_for = counting
+    sid = await _start(client)
+    assert len(asked) == 2  # move lessons for the sub-instructions, stop lessons for the final target
+    for index in range(3):
+        resp = await client.post(f"/v1/sessions/{sid}/steps", json=_step(index))
+        assert resp.status_code == 200, resp.text
+        if resp.json()["done"]:
+            break
+    assert len(asked) == 2

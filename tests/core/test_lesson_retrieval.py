@@ -126,3 +126,44 @@ def test_the_index_keeps_a_compact_view_and_no_lessons_in_the_experience_record(
     assert view.scenes[0].description == "a hallway" and view.decisions[0].thinking == ""
     assert view.lessons == [] and view.decisions[0].action == exp.decisions[0].action
     assert len(view.model_dump_json()) < len(exp.model_dump_json()) / 2
+
+
+def test_new_lessons_forget_only_the_remembered_queries_they_would_enter(
+    retriever: ExperienceRetriever, embedder: Any
+) -> None:
+    bath, stairs = _experiences()
+    retriever.add([bath, stairs])
+    calls: list[str] = []
+    assert retriever.lessons is not None
+    real_query = retriever.lessons.query
+
+    def counting(vectors: Any, k: int, kind: Any) -> Any:
+        calls.append(kind)
+        return real_query(vectors, k, kind)
+
+    retriever.lessons.query = counting  # type: ignore[method-assign]
+    retriever.lessons_for(["Exit the bathroom"], "move", 1)  # full: its floor is the best lesson's
+    retriever.lessons_for(["the bedroom door"], "stop", 5)  # fewer than asked: any stop lesson enters it
+    assert calls == ["move", "stop"]
+    far = make.experience(
+        "exp_far", ["garage"], lessons=[_move("Open the garage gate", "a driveway with a car")]
+    )
+    retriever.write([far], retriever.vectors([far]), retriever.lesson_vectors([far]), new=True)
+    retriever.lessons_for(["Exit the bathroom"], "move", 1)
+    retriever.lessons_for(["the bedroom door"], "stop", 5)
+    assert calls == ["move", "stop"]  # a move lesson far from both goals: both answers still stand
+    near = make.experience(
+        "exp_near",
+        ["bathroom"],
+        lessons=[_move("Exit the bathroom", "a landing"), _stop("the garage", "a garage")],
+    )
+    retriever.write([near], retriever.vectors([near]), retriever.lesson_vectors([near]), new=True)
+    hits = retriever.lessons_for(["Exit the bathroom"], "move", 1)[0]
+    stops = retriever.lessons_for(["the bedroom door"], "stop", 5)[0]
+    assert calls == [
+        "move",
+        "stop",
+        "move",
+        "stop",
+    ]  # both asked again, and the answers include the new lessons
+    assert hits[0].experience_id in {"exp_bath", "exp_near"} and len(stops) == 2
