@@ -22,6 +22,7 @@ import numpy as np
 DEFAULT_MODEL = "all-MiniLM-L6-v2"
 # The bulk lane's niceness: the kernel gives such a process ~1.5 % of a core a normal one also wants.
 BULK_NICE = 19
+ROBOTS, BULK = "robots", "bulk"  # the pool's lanes: every caller's embeddings, and imports' (embed_bulk)
 log = logging.getLogger(__name__)
 
 
@@ -227,10 +228,9 @@ class ProcessPoolEmbedder(CachedEmbedder):
         self.processes = processes
         self._torch_threads = torch_threads
         self.model_name = DEFAULT_MODEL if model_path is None else Path(model_path).name
-        self._pool_lock = threading.Lock()
-        self._pool = self._start_pool()
-        self._bulk: ProcessPoolExecutor | None = None
-        self._bulk_lock = threading.Lock()
+        # Two lanes, each with its own lock (starting the bulk lane takes seconds; robots must not wait on it).
+        self._pools: dict[str, ProcessPoolExecutor | None] = {ROBOTS: self._start_pool(), BULK: None}
+        self._locks = {ROBOTS: threading.Lock(), BULK: threading.Lock()}
         self.dimension = self._probe_dimension()
 
     def _start_pool(self, *, bulk: bool = False) -> ProcessPoolExecutor:
@@ -246,51 +246,51 @@ class ProcessPoolEmbedder(CachedEmbedder):
             fut.result()
         return pool
 
-    def _bulk_pool(self) -> ProcessPoolExecutor:
-        with self._bulk_lock:
-            if self._bulk is None:
-                self._bulk = self._start_pool(bulk=True)
-            return self._bulk
+    def _lane(self, lane: str) -> ProcessPoolExecutor:
+        """The lane's pool, started now when it has none (the bulk lane on first use)."""
+        with self._locks[lane]:
+            pool = self._pools[lane]
+            if pool is None:
+                pool = self._pools[lane] = self._start_pool(bulk=lane == BULK)
+            return pool
 
-    def _encode_bulk(self, texts: list[str]) -> np.ndarray:
-        pool = self._bulk_pool()
+    def _encode_on(self, lane: str, texts: list[str]) -> np.ndarray:
+        """Encode in the lane's pool; a pool whose worker died is rebuilt once and the call retried."""
+        pool = self._lane(lane)
         try:
             return pool.submit(_worker_encode, texts).result()
         except BrokenProcessPool:
-            with self._bulk_lock:
-                if self._bulk is pool:
+            with self._locks[lane]:
+                if self._pools[lane] is pool:
                     pool.shutdown(wait=False, cancel_futures=True)
-                    self._bulk = None
-            return self._bulk_pool().submit(_worker_encode, texts).result()
+                    self._pools[lane] = None
+            return self._lane(lane).submit(_worker_encode, texts).result()
+
+    def _encode(self, texts: list[str]) -> np.ndarray:
+        return self._encode_on(ROBOTS, texts)
+
+    def _encode_bulk(self, texts: list[str]) -> np.ndarray:
+        return self._encode_on(BULK, texts)
 
     def _probe_dimension(self) -> int:
-        return int(self._pool.submit(_worker_describe).result()[1])
+        return int(self._lane(ROBOTS).submit(_worker_describe).result()[1])
 
     def worker_pids(self) -> list[int]:
         """The pool's process ids (for operators and the crash test)."""
-        return sorted(p.pid for p in getattr(self._pool, "_processes", {}).values() if p.pid is not None)
+        return self._pids(ROBOTS)
 
     def bulk_worker_pids(self) -> list[int]:
         """The bulk lane's process id, once it has started."""
-        pool = self._bulk
-        procs = getattr(pool, "_processes", {}) if pool is not None else {}
+        return self._pids(BULK)
+
+    def _pids(self, lane: str) -> list[int]:
+        procs = getattr(self._pools[lane], "_processes", None) or {}
         return sorted(p.pid for p in procs.values() if p.pid is not None)
 
-    def _encode(self, texts: list[str]) -> np.ndarray:
-        pool = self._pool
-        try:
-            return pool.submit(_worker_encode, texts).result()
-        except BrokenProcessPool:
-            with self._pool_lock:
-                if self._pool is pool:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    self._pool = self._start_pool()
-            return self._pool.submit(_worker_encode, texts).result()
-
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
-        if self._bulk is not None:
-            self._bulk.shutdown(wait=True, cancel_futures=True)
+        for pool in self._pools.values():
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
 
 
 def open_embedder(model_path: str | Path | None, processes: int) -> CachedEmbedder:

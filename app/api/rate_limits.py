@@ -56,45 +56,33 @@ class RequestRateLimit:
 
     async def retry_after(self, bucket: str) -> int | None:
         """Count one request of `bucket`: None when it may go ahead, else the seconds until it may."""
+        return await self._ask(bucket, count=True)
+
+    async def exhausted(self, bucket: str) -> int | None:
+        """Without counting: None while `bucket` is under every limit, else the seconds until it is."""
+        return await self._ask(bucket, count=False)
+
+    async def _ask(self, bucket: str, *, count: bool) -> int | None:
         limiter = self._limiter()
         try:
-            return await self._hit(limiter, bucket)
+            return await self._wait(limiter, bucket, count)
         except Exception as exc:  # noqa: BLE001 - a rate limit store outage must not fail requests
             if limiter is self.local:
                 raise
             log.warning("rate limit store failed (%s); counting in memory for %.0f s", exc, REDIS_RETRY_S)
             self._local_until = time.monotonic() + REDIS_RETRY_S
-            return await self._hit(self.local, bucket)
-
-    async def exhausted(self, bucket: str) -> int | None:
-        """Without counting: None while `bucket` is under every limit, else the seconds until it is."""
-        limiter = self._limiter()
-        try:
-            return await self._test(limiter, bucket)
-        except Exception as exc:  # noqa: BLE001 - as in retry_after
-            if limiter is self.local:
-                raise
-            log.warning("rate limit store failed (%s); counting in memory for %.0f s", exc, REDIS_RETRY_S)
-            self._local_until = time.monotonic() + REDIS_RETRY_S
-            return await self._test(self.local, bucket)
-
-    async def _test(self, limiter: FixedWindowRateLimiter, bucket: str) -> int | None:
-        wait = 0.0
-        for item in self.items:
-            if not await limiter.test(item, bucket):
-                stats = await limiter.get_window_stats(item, bucket)
-                wait = max(wait, stats.reset_time - time.time())
-        return max(1, math.ceil(wait)) if wait > 0 else None
+            return await self._wait(self.local, bucket, count)
 
     def _limiter(self) -> FixedWindowRateLimiter:
         if self.shared is not None and time.monotonic() >= self._local_until:
             return self.shared
         return self.local
 
-    async def _hit(self, limiter: FixedWindowRateLimiter, bucket: str) -> int | None:
+    async def _wait(self, limiter: FixedWindowRateLimiter, bucket: str, count: bool) -> int | None:
         wait = 0.0
         for item in self.items:
-            if not await limiter.hit(item, bucket):
+            allowed = await (limiter.hit(item, bucket) if count else limiter.test(item, bucket))
+            if not allowed:
                 stats = await limiter.get_window_stats(item, bucket)
                 wait = max(wait, stats.reset_time - time.time())
         return max(1, math.ceil(wait)) if wait > 0 else None

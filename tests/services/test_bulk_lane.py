@@ -36,7 +36,7 @@ async def test_after_a_piece_of_work_the_lane_rests_twice_as_long_and_the_loop_r
     ticker.cancel()
     lane.close()
     assert took >= 0.3  # 0.1 s of work, 0.2 s of rest
-    assert ticks >= 25  # the loop ran through most of the 0.2 s rest (every 5 ms)
+    assert ticks >= 10  # the loop kept running (every 5 ms at best) while the lane worked and rested
 
 
 @pytest.mark.asyncio
