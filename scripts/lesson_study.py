@@ -18,14 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
-from app.core.decision import Action, Decision
 from app.core.instruction import split_instruction
-from app.core.perception import scene_description
-from app.core.policy import DecisionContext, LessonContext
+from app.core.policy import LessonContext
 from app.core.ports import LessonHit
-from app.core.topological_map import VerbalTopologicalMap
 from app.sim.worlds import open_world
 from bench.harness import load_embedder, read_experiences
+from bench.teacher_forced import reference_walk
 
 fill, split, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 variants = [("base", {})]
@@ -104,38 +102,16 @@ for e_i, ep in enumerate(eps):
     )
     for name, pol in policies.items():
         st = stats[name]
-        vmap = VerbalTopologicalMap()
-        ps: dict = {}
-        heading = ep.heading
-        for i, vp in enumerate(ep.path):
-            obs = world.observe(ep.scan, vp, heading)
-            vmap.observe(obs, scene_description(obs))
-            ctx = DecisionContext(
-                step_index=i,
-                instruction=ep.instruction,
-                landmarks=[],
-                observation=obs,
-                map=vmap,
-                experiences=[],
-                policy_state=ps,
-                lessons=lessons,
-            )
-            d = pol.decide_sync(ctx)
-            ps = ctx.policy_state
-            if i == len(ep.path) - 1:
+        for i, d, nxt in reference_walk(world, ep, pol, lessons):
+            if nxt is None:
                 st["nstop"] += 1
                 st["stop"] += d.action.type == "stop"
                 break
-            nxt = ep.path[i + 1]
             ok = d.action.type == "move" and d.action.viewpoint_id == nxt
             key = "0" if i == 0 else "1"
             st["n" + key] += 1
             st["m" + key] += ok
             st["early"] += d.action.type == "stop"
-            vmap.record(
-                Decision(step_index=i, viewpoint_id=vp, thinking="", planning="", action=Action.move(nxt))
-            )
-            heading = world.heading_after_move(ep.scan, vp, nxt)
 print(f"{len(eps)} episodes of {split} in {time.time() - t0:.0f}s")
 report()
 print(dict(variants))

@@ -1,0 +1,139 @@
+"""Teacher-forced study of (sub-goal, option) lessons (issue 11): do judgments of options under like-worded
+sub-goals, from buildings never seen, pick the right way better than the built-in policy alone?
+
+usage: PYTHONPATH=. python scripts/option_study.py N_TRAIN N_VAL [name=param:value,param:value ...]
+The first N_TRAIN episodes of a seeded shuffle (seed 0) of r2r:train are walked along their reference paths; at
+each place every listed option is judged against the goal (+1 the one nearest it when it brings the agent
+closer, -1 the others), under the sub-instruction due by the route's progress — what reflection's judge writes
+for an agent on course. Then the first N_VAL episodes of a seeded shuffle of r2r:val_seen are walked along their
+reference paths and each variant adds, to every candidate, the similarity-weighted mean label of its k nearest
+judgments by (goal, option) similarity: params w (weight), k, beta (softmax sharpness), gw (goal vs option
+weight), pos (vote +1/base instead of ±1), base. Prints move accuracy (choice == next reference viewpoint) at
+the first move, later and overall, and how often it stops at the last reference viewpoint. Minutes of CPU (the
+train options are embedded once).
+"""
+
+from __future__ import annotations
+
+import random
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
+from app.core.instruction import split_instruction
+from app.core.lessons import Lesson
+from app.core.perception import candidate_lines
+from app.core.policy import LessonContext
+from app.core.ports import LessonHit
+from app.sim.worlds import open_world
+from bench.harness import load_embedder
+from bench.teacher_forced import reference_walk
+
+n_train, n_val = int(sys.argv[1]), int(sys.argv[2])
+variants: list[tuple[str, dict[str, float] | None]] = [("base", None)]
+for arg in sys.argv[3:]:
+    name, _, kv = arg.partition("=")
+    variants.append((name, {k: float(v) for k, v in (x.split(":") for x in kv.split(",") if x)}))
+
+
+def judgments(split: str, n: int) -> list[dict[str, Any]]:
+    world = open_world(split)
+    eps = world.episodes(split)
+    random.Random(0).shuffle(eps)
+    rows = []
+    for ep in eps[:n]:
+        g = world.graph(ep.scan)
+        goal = ep.path[-1]
+        length = max(g.path_length(list(ep.path)), 1e-6)
+        subs = split_instruction(ep.instruction)
+        heading = ep.heading
+        for i, vp in enumerate(ep.path[:-1]):
+            obs = world.observe(ep.scan, vp, heading)
+            here = g.distance(vp, goal)
+            sub = subs[min(int((1.0 - min(here / length, 1.0)) * len(subs)), len(subs) - 1)].text
+            ds = [(g.distance(ln.viewpoint_id, goal), ln) for ln in candidate_lines(obs)]
+            best = min(ds, key=lambda x: x[0])
+            for d, ln in ds:
+                right = ln is best[1] and d < here - 1e-6
+                label = 1 if right else (-1 if d > here + 1e-6 or ln is not best[1] else 0)
+                rows.append({"goal": sub, "text": ln.text or ln.direction, "y": label})
+            heading = world.heading_after_move(ep.scan, vp, ep.path[i + 1])
+    return rows
+
+
+emb = load_embedder()
+t0 = time.time()
+rows = judgments("r2r:train", n_train)
+goals = sorted({r["goal"] for r in rows})
+texts = sorted({r["text"] for r in rows})
+gi = {g: i for i, g in enumerate(goals)}
+ti = {t: i for i, t in enumerate(texts)}
+gv, tv = emb.embed(goals), emb.embed(texts)
+G = gv[[gi[r["goal"]] for r in rows]]
+T = tv[[ti[r["text"]] for r in rows]]
+Y = np.array([r["y"] for r in rows], dtype=float)
+print(
+    f"{len(rows)} option judgments from {n_train} train episodes, embedded in {time.time() - t0:.0f}s",
+    flush=True,
+)
+
+
+class OptionVotes(BuiltinPolicy):
+    """The built-in policy with the (goal, option) kNN vote in place of its lesson vote."""
+
+    def __init__(self, cfg: dict[str, float] | None) -> None:
+        super().__init__(emb, BuiltinParams())
+        self.cfg = cfg
+
+    def _lesson_votes(self, ctx, view, progress, scored, notes):  # type: ignore[no-untyped-def]
+        c = self.cfg
+        if not c or not scored:
+            return
+        g = self.embedder.embed([view.subs[progress.index].text])[0]
+        gs = G @ g
+        k = int(c.get("k", 32))
+        pre = np.argpartition(-gs, min(4000, len(gs) - 1))[:4000]  # the judgments under the closest goals
+        gw = c.get("gw", 1.0)
+        joint = (gs[pre][None, :] * gw + view.cand_vecs @ T[pre].T) / (1 + gw)
+        for j, s in enumerate(scored):
+            row = joint[j]
+            top = np.argpartition(-row, k)[:k]
+            w = np.exp(c.get("beta", 20.0) * (row[top] - row[top].max()))
+            y = Y[pre][top]
+            if c.get("pos", 0):
+                y = (y > 0).astype(float) - c.get("base", 0.22)
+            vote = c.get("w", 1.0) * float(w @ y / w.sum())
+            s.parts["lesson"] = vote
+            s.score += vote
+
+
+world = open_world("r2r:val_seen")
+eps = world.episodes("r2r:val_seen")
+random.Random(0).shuffle(eps)
+eps = eps[:n_val]
+policies = {name: OptionVotes(cfg) for name, cfg in variants}
+# The vote runs where lessons do: give every step a (never voting) stop lesson so `_lesson_votes` is called.
+dummy = LessonContext(stop=[LessonHit(Lesson(kind="stop", goal="-", step_index=0), 0.0, "-", "-")])
+stats = {name: {"m0": 0, "n0": 0, "m1": 0, "n1": 0, "stop": 0, "nstop": 0} for name in policies}
+for ep in eps:
+    for name, pol in policies.items():
+        st = stats[name]
+        for i, d, nxt in reference_walk(world, ep, pol, dummy):
+            if nxt is None:
+                st["nstop"] += 1
+                st["stop"] += d.action.type == "stop"
+                break
+            key = "0" if i == 0 else "1"
+            st["n" + key] += 1
+            st["m" + key] += d.action.type == "move" and d.action.viewpoint_id == nxt
+print(f"{len(eps)} val_seen episodes in {time.time() - t0:.0f}s")
+for name, st in stats.items():
+    print(
+        f"{name:>10}: first move {100 * st['m0'] / st['n0']:.1f}  later {100 * st['m1'] / max(st['n1'], 1):.1f}  "
+        f"all {100 * (st['m0'] + st['m1']) / (st['n0'] + st['n1']):.1f}  "
+        f"stops at the goal {100 * st['stop'] / st['nstop']:.1f}  n={st['n0'] + st['n1']}"
+    )
+print(dict(variants))
