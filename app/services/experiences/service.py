@@ -592,8 +592,8 @@ class ExperienceService:
             ) from exc
 
     async def _embed_in_chunks(self, exps: Sequence[Experience], chunk: int) -> Embedded:
-        """Vectors for these experiences, `chunk` at a time, each its own thread call: a robot's embedding waits
-        behind at most one small piece of an import, never a whole batch."""
+        """Vectors for these experiences, `chunk` at a time, in the embedder's bulk process (nice 19): the kernel
+        serves the robots' embedding processes first, and each call is small."""
         pieces = [await self.embed(exps[i : i + chunk], bulk=True) for i in range(0, len(exps), chunk)]
         return Embedded(
             list(exps),
