@@ -96,8 +96,13 @@ def bucket_of(scope: Scope, *, open_mode: bool) -> str:
         token = bearer_token(headers.get(b"authorization", b"").decode("latin-1") or None)
         if token:
             return f"key:{fingerprint(token)}"
+    return f"addr:{address_of(scope)}"
+
+
+def address_of(scope: Scope) -> str:
+    """The client address a request came from (uvicorn puts a trusted proxy's forwarded client there)."""
     client = scope.get("client")
-    return f"addr:{client[0] if client else 'unknown'}"
+    return str(client[0]) if client else "unknown"
 
 
 class RateLimitMiddleware:
@@ -141,8 +146,7 @@ class AuthFailureLimitMiddleware:
         if scope["type"] != "http" or scope.get("path") in UNLIMITED:
             await self.app(scope, receive, send)
             return
-        client = scope.get("client")
-        bucket = f"authfail:{client[0] if client else 'unknown'}"
+        bucket = f"authfail:{address_of(scope)}"
         wait = await self.limit.exhausted(bucket)
         if wait is not None:
             detail = (

@@ -126,18 +126,14 @@ class ExperienceRetriever:
         lesson_vectors: Sequence[np.ndarray],
         *,
         forget: bool = True,
-        new: bool = False,
     ) -> None:
         """Upsert experiences (their retrieval view) and their lessons with vectors computed already, and forget
-        the remembered lesson queries they may change: with `new` (experiences never indexed in another form,
-        so no lesson is removed) only those their lessons would enter, else all. A caller writing many pieces
-        passes `forget=False` and forgets once, after the last. Blocking."""
+        the remembered lesson queries. A caller that knows the experiences are new (so no lesson is removed)
+        passes `forget=False` and then forgets only what they change (`forget_lessons_beaten`). Blocking."""
         self.index.upsert([e.retrieval_view() for e in experiences], keys)
         if self.lessons is not None:
             self.lessons.upsert(list(experiences), lesson_vectors)
-        if forget and new:
-            self.forget_lessons_beaten(experiences, lesson_vectors)
-        elif forget:
+        if forget:
             self.forget_lessons()
 
     # -- lessons ------------------------------------------------------------------------------------------

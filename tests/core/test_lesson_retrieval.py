@@ -148,7 +148,9 @@ def test_new_lessons_forget_only_the_remembered_queries_they_would_enter(
     far = make.experience(
         "exp_far", ["garage"], lessons=[_move("Open the garage gate", "a driveway with a car")]
     )
-    retriever.write([far], retriever.vectors([far]), retriever.lesson_vectors([far]), new=True)
+    vectors = retriever.lesson_vectors([far])
+    retriever.write([far], retriever.vectors([far]), vectors, forget=False)
+    retriever.forget_lessons_beaten([far], vectors)
     retriever.lessons_for(["Exit the bathroom"], "move", 1)
     retriever.lessons_for(["the bedroom door"], "stop", 5)
     assert calls == ["move", "stop"]  # a move lesson far from both goals: both answers still stand
@@ -157,7 +159,9 @@ def test_new_lessons_forget_only_the_remembered_queries_they_would_enter(
         ["bathroom"],
         lessons=[_move("Exit the bathroom", "a landing"), _stop("the garage", "a garage")],
     )
-    retriever.write([near], retriever.vectors([near]), retriever.lesson_vectors([near]), new=True)
+    vectors = retriever.lesson_vectors([near])
+    retriever.write([near], retriever.vectors([near]), vectors, forget=False)
+    retriever.forget_lessons_beaten([near], vectors)
     hits = retriever.lessons_for(["Exit the bathroom"], "move", 1)[0]
     stops = retriever.lessons_for(["the bedroom door"], "stop", 5)[0]
     assert calls == [

@@ -158,22 +158,19 @@ class ExperienceService:
                 if embedded is not None
                 else await self.embed(exps, bulk=bulk)
             )
-            # Version 1 was never indexed in another form: its lessons are only added, none removed, so robots'
-            # remembered lesson queries are forgotten only where a new lesson would enter them.
-            new = all(e.version == 1 for e in exps)
             piece_size = BULK_INDEX_PIECE if bulk else INDEX_PIECE
+            write = functools.partial(retriever.write, forget=False)  # forgotten once, after the last piece
             try:
                 for start in range(0, len(exps), piece_size):
                     end = start + piece_size
                     piece = (exps[start:end], batch.keys[start:end], batch.lessons[start:end])
-                    if bulk:  # forgotten once, after the last piece (or the one that failed)
-                        await self._lane.run(functools.partial(retriever.write, forget=False), *piece)
-                    else:
-                        await asyncio.to_thread(functools.partial(retriever.write, new=new), *piece)
+                    await (self._lane.run(write, *piece) if bulk else asyncio.to_thread(write, *piece))
             finally:
-                if bulk and new:
-                    await self._lane.wait(retriever.forget_lessons_beaten, exps, batch.lessons)
-                elif bulk:
+                # Version 1 was never indexed in another form: its lessons are only added, none removed, so
+                # robots' remembered lesson queries are forgotten only where a new lesson would enter them.
+                if all(e.version == 1 for e in exps):
+                    await asyncio.to_thread(retriever.forget_lessons_beaten, exps, batch.lessons)
+                else:
                     retriever.forget_lessons()
         except Exception as exc:  # noqa: BLE001 - any index failure is reported as one 503
             raise Unavailable(f"The experience index is unavailable ({type(exc).__name__}: {exc}).") from exc
