@@ -315,15 +315,25 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
 
 
 def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesson:
-    """A lesson of realistic length (goal ~40 chars, captions ~60) for store-size measurements."""
+    """A lesson of realistic length (goal ~40 chars, captions ~60) for store-size measurements, in the mix a
+    reflection writes (of the first 20 seeded r2r:train episodes: 60 % option judgments, 30 % move, 10 % stop)."""
     a, b, c = rng.sample(list(terms), 3)
-    if i % 5 == 4:
+    if i % 10 == 9:
         return Lesson(
             kind="stop",
             goal=f"the {a} by the {b}",
             step_index=5,
             place=f"a {a} with a {c} beside it",
             verdict="stop_here" if i % 2 else "go_on",
+        )
+    if i % 10 < 6:
+        return Lesson(
+            kind="option",
+            goal=f"walk past the {a} toward the {b}",
+            step_index=i % 6,
+            option_text=f"a doorway to a {b} with a {c}",
+            option_direction="left",
+            verdict="the_way" if i % 4 == 0 else "not_the_way",
         )
     return Lesson(
         kind="move",
@@ -337,11 +347,23 @@ def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesso
     )
 
 
+def _unit_keys(lessons: Sequence[Lesson], dimension: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Random unit key vectors, as wide as each lesson's kind is keyed (an option judgment's twice)."""
+    from app.core.lessons import KEY_PARTS
+
+    out = []
+    for lesson in lessons:
+        v = rng.standard_normal(dimension * KEY_PARTS[lesson.kind]).astype(np.float32)
+        out.append(v / np.linalg.norm(v))
+    return out
+
+
 def _reflection_experience(i: int, rng: random.Random, terms: Sequence[str]) -> Experience:
-    """What one reflection job writes: an experience with the 8 lessons a 6-step episode gives."""
+    """What one reflection job writes: an experience with the 18 lessons a 6-step episode gives (of the first 20
+    seeded r2r:train episodes: 11 option judgments, 5 move and 2 stop lessons each on average)."""
     from app.core.experience import Experience
 
-    lessons = [_synthetic_lesson(j, rng, terms) for j in range(8)]
+    lessons = [_synthetic_lesson(j, rng, terms) for j in range(20) if j not in (6, 16)]
     return Experience(
         id=f"exp_write_{i}",
         landmarks=rng.sample(list(terms), 3),
@@ -368,11 +390,12 @@ class LessonTimer:
         from app.core.agent import LESSON_SHOTS
         from app.core.instruction import split_instruction
         from app.core.policy import LessonContext
+        from app.core.retrieval import SessionOptionJudgments
 
         subs = split_instruction(ctx.instruction)
         move = self.retriever.lessons_for([s.text for s in subs], "move", LESSON_SHOTS)
         stop = self.retriever.lessons_for([subs[-1].target_text], "stop", LESSON_SHOTS)[0]
-        lessons = LessonContext(move=move, stop=stop)
+        lessons = LessonContext(move=move, stop=stop, options=SessionOptionJudgments(self.retriever))
         self.hits_mean.append(sum(len(h) for h in move) + len(stop))
         state = dict(ctx.policy_state)
         # Both orders in turn: the second run finds the policy's caption embeddings cached.
@@ -399,15 +422,18 @@ async def lessons_cost(
     opts: PerfOptions, world: NavigationWorld, embedder: Embedder, log: Log
 ) -> dict[str, Any]:
     """What lessons cost at 1k/10k/100k lessons in a real Chroma store: the lesson query of one session (its
-    sub-instructions at once, k=48, with and without the embedding), a reflection job's Chroma write (an
-    experience and its 8 lessons) and the built-in policy's per-step time with those lessons against none."""
+    sub-instructions at once, k=48, with and without the embedding), a step's option-judgment query (5 options,
+    k as the policy asks), a reflection job's Chroma write (an experience and its 18 lessons) and the built-in
+    policy's per-step time with those lessons and judgments against none."""
     from app.adapters.chroma_index import ChromaExperienceIndex, make_client
     from app.adapters.chroma_lessons import ChromaLessonIndex
     from app.core.agent import LESSON_SHOTS
+    from app.core.builtin_policy import BuiltinParams
     from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
     from app.core.retrieval import ExperienceRetriever
     from bench.inprocess import InProcessBackend, build_agent
 
+    option_k = BuiltinParams().option_shots
     terms = sorted({t for t in (*ROOMS, *OBJECTS, *STRUCTURES) if t})
     rng = random.Random(0)
     nprng = np.random.default_rng(0)
@@ -426,7 +452,7 @@ async def lessons_cost(
         have = 0
         for size in sorted(set(opts.lesson_sizes)):
             t0 = time.perf_counter()
-            while have < size:  # bulk load: experiences of 10 lessons, random unit goal vectors
+            while have < size:  # bulk load: experiences of 10 lessons, random unit keys
                 n = min(500, (size - have + 9) // 10)
                 batch = [
                     Experience(
@@ -438,15 +464,12 @@ async def lessons_cost(
                     )
                     for j in range(n)
                 ]
-                vecs = []
-                for _e in batch:
-                    v = nprng.standard_normal((10, embedder.dimension)).astype(np.float32)
-                    vecs.append(v / np.linalg.norm(v, axis=1, keepdims=True))
+                vecs = [_unit_keys(e.lessons, embedder.dimension, nprng) for e in batch]
                 lessons.upsert(batch, vecs)
                 have += 10 * n
             load_s = time.perf_counter() - t0
             count = lessons.count()
-            query_ms, fresh_ms, write_ms, write_index_ms = [], [], [], []
+            query_ms, fresh_ms, write_ms, write_index_ms, option_ms = [], [], [], [], []
             for j in range(50):
                 q = nprng.standard_normal((4, embedder.dimension)).astype(np.float32)
                 q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -458,6 +481,14 @@ async def lessons_cost(
                 t1 = time.perf_counter()
                 retriever.lessons_for(goals, "move", LESSON_SHOTS)
                 fresh_ms.append((time.perf_counter() - t1) * 1000.0)
+                options = nprng.standard_normal((5, embedder.dimension)).astype(
+                    np.float32
+                )  # a step's options
+                options /= np.linalg.norm(options, axis=1, keepdims=True)
+                t1 = time.perf_counter()
+                judged = retriever.option_judgments(q[0], options, option_k)
+                option_ms.append((time.perf_counter() - t1) * 1000.0)
+                assert len(judged) == 5
             for j in range(30):
                 exp = _reflection_experience(size * 100 + j, rng, terms)
                 vectors = retriever.lesson_vectors([exp])
@@ -482,6 +513,7 @@ async def lessons_cost(
                 "load_s": round(load_s, 1),
                 "query_ms": distribution(query_ms),
                 "lessons_for_uncached_ms": distribution(fresh_ms),
+                "option_judgments_per_step_ms": distribution(option_ms),
                 "reflection_lesson_write_ms": distribution(write_ms),
                 "reflection_experience_write_ms": distribution(write_index_ms),
                 "policy_step_with_lessons_ms": distribution(timer.with_ms),
@@ -498,6 +530,7 @@ async def lessons_cost(
     return {
         "store": "Chroma PersistentClient (hnsw, cosine) via app.adapters.chroma_lessons, one collection per kind",
         "k": LESSON_SHOTS,
+        "option_k": option_k,
         "episodes": len(episodes),
         "sizes": rows,
     }

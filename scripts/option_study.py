@@ -8,7 +8,9 @@ closer, -1 the others), under the sub-instruction due by the route's progress �
 for an agent on course. Then the first N_VAL episodes of a seeded shuffle of r2r:val_seen are walked along their
 reference paths and each variant adds, to every candidate, the similarity-weighted mean label of its k nearest
 judgments by (goal, option) similarity: params w (weight), k, beta (softmax sharpness), gw (goal vs option
-weight), pos (vote +1/base instead of ±1), base. Prints move accuracy (choice == next reference viewpoint) at
+weight), pos (vote +1/base instead of ±1), base, pre (judgments kept by goal similarity before the joint
+kNN, default 4000; 0 keeps all, as the product's (goal, option) index does), floor (judgments less alike do
+not vote). Prints move accuracy (choice == next reference viewpoint) at
 the first move, later and overall, and how often it stops at the last reference viewpoint. Minutes of CPU (the
 train options are embedded once).
 """
@@ -87,6 +89,7 @@ class OptionVotes(BuiltinPolicy):
     def __init__(self, cfg: dict[str, float] | None) -> None:
         super().__init__(emb, BuiltinParams())
         self.cfg = cfg
+        self.sims: list[float] = []
 
     def _lesson_votes(self, ctx, view, progress, scored, notes):  # type: ignore[no-untyped-def]
         c = self.cfg
@@ -95,13 +98,17 @@ class OptionVotes(BuiltinPolicy):
         g = self.embedder.embed([view.subs[progress.index].text])[0]
         gs = G @ g
         k = int(c.get("k", 32))
-        pre = np.argpartition(-gs, min(4000, len(gs) - 1))[:4000]  # the judgments under the closest goals
+        n_pre = int(c.get("pre", 4000))  # the judgments under the closest goals; 0: all (what the index does)
+        pre = np.arange(len(gs)) if n_pre <= 0 else np.argpartition(-gs, min(n_pre, len(gs) - 1))[:n_pre]
         gw = c.get("gw", 1.0)
         joint = (gs[pre][None, :] * gw + view.cand_vecs @ T[pre].T) / (1 + gw)
         for j, s in enumerate(scored):
             row = joint[j]
             top = np.argpartition(-row, k)[:k]
-            w = np.exp(c.get("beta", 20.0) * (row[top] - row[top].max()))
+            self.sims.append(float(row[top].mean()))
+            w = np.exp(c.get("beta", 20.0) * (row[top] - row[top].max())) * (row[top] >= c.get("floor", -1.0))
+            if w.sum() <= 0:
+                continue
             y = Y[pre][top]
             if c.get("pos", 0):
                 y = (y > 0).astype(float) - c.get("base", 0.22)
@@ -136,4 +143,10 @@ for name, st in stats.items():
         f"all {100 * (st['m0'] + st['m1']) / (st['n0'] + st['n1']):.1f}  "
         f"stops at the goal {100 * st['stop'] / st['nstop']:.1f}  n={st['n0'] + st['n1']}"
     )
+for name, pol in policies.items():
+    if pol.sims:
+        q = np.percentile(pol.sims, [10, 50, 90])
+        print(
+            f"{name:>10}: mean joint similarity of the k nearest judgments p10/p50/p90 {q.round(3).tolist()}"
+        )
 print(dict(variants))

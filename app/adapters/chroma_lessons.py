@@ -1,8 +1,9 @@
-"""Chroma-backed LessonIndex: one collection per lesson kind, keyed by each lesson's goal embedding.
+"""Chroma-backed LessonIndex: one collection per lesson kind, keyed by each lesson's key embedding (its goal's;
+for an option judgment, its goal's and its option's side by side, twice as wide).
 
-Kinds get their own collections (`sevln-lessons-move-<model>`, `sevln-lessons-stop-<model>`) because a metadata
-filter turns Chroma's HNSW search into a scan; the store holds ~10 lessons per experience, so these collections
-are the large ones. A record's document is the lesson's JSON (a few hundred bytes: a vector store's write cost
+Kinds get their own collections (`sevln-lessons-move-<model>`, `sevln-lessons-stop-<model>`,
+`sevln-lessons-option-<model>`) because a metadata filter turns Chroma's HNSW search into a scan, and their keys
+differ in width; the store holds tens of lessons per experience, so these collections are the large ones. A record's document is the lesson's JSON (a few hundred bytes: a vector store's write cost
 grows with what it holds), its metadata says which experience it belongs to, so an experience's lessons are
 replaced or removed together. Only lessons of `active` experiences are indexed.
 """
@@ -20,7 +21,7 @@ from app.adapters.embedder import collection_safe
 from app.adapters.lesson_records import KINDS, hit_of, lesson_entries, lesson_records
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
-from app.core.lessons import LessonKind
+from app.core.lessons import KEY_PARTS, LessonKind
 from app.core.ports import LessonHit
 
 COLLECTION_PREFIX = "sevln-lessons-"
@@ -32,7 +33,7 @@ def lesson_collection_name(kind: LessonKind, model_name: str, fleet: str = DEFAU
 
 
 class ChromaLessonIndex:
-    """LessonIndex over two Chroma collections. Methods are blocking: call them from a worker thread."""
+    """LessonIndex over one Chroma collection per kind. Methods are blocking: call them from a worker thread."""
 
     def __init__(self, client: Any, *, model_name: str, dimension: int, fleet: str = DEFAULT_FLEET) -> None:
         self.client = client
@@ -48,10 +49,14 @@ class ChromaLessonIndex:
             lesson_collection_name(kind, self.model_name, self.fleet),
             embedding_function=None,
             configuration={"hnsw": {"space": "cosine"}},
-            metadata={"embedding_model": self.model_name, "dimension": self.dimension, "kind": kind},
+            metadata={
+                "embedding_model": self.model_name,
+                "dimension": self.dimension * KEY_PARTS[kind],
+                "kind": kind,
+            },
         )
 
-    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[np.ndarray]) -> None:
+    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
         if not experiences:
             return
         records = lesson_records(experiences, vectors)
@@ -70,7 +75,7 @@ class ChromaLessonIndex:
                     )
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
-        queries = np.asarray(vectors, dtype=np.float32).reshape(-1, self.dimension)
+        queries = np.asarray(vectors, dtype=np.float32).reshape(-1, self.dimension * KEY_PARTS[kind])
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
         collection = self._collections[kind]
@@ -106,7 +111,7 @@ class ChromaLessonIndex:
             return sum(int(c.count()) for c in self._collections.values())
 
     def entries(self) -> dict[str, tuple[int, int]]:
-        """(lessons, experience version) by experience id, over both kinds (for `sevln reindex --check`)."""
+        """(lessons, experience version) by experience id, over all kinds (for `sevln reindex --check`)."""
         metas: list[dict[str, Any] | None] = []
         with self._lock, reachable():
             for collection in self._collections.values():
@@ -117,5 +122,5 @@ class ChromaLessonIndex:
         """Drop and recreate the collections (for a full reindex)."""
         with self._lock, reachable():
             for kind in KINDS:
-                self.client.delete_collection(lesson_collection_name(kind, self.model_name))
+                self.client.delete_collection(lesson_collection_name(kind, self.model_name, self.fleet))
             self._collections = {kind: self._open(kind) for kind in KINDS}

@@ -12,13 +12,13 @@ from app.core.experience import Experience
 from app.core.lessons import Lesson, LessonKind
 from app.core.ports import LessonHit
 
-KINDS: tuple[LessonKind, ...] = ("move", "stop")
+KINDS: tuple[LessonKind, ...] = ("move", "stop", "option")
 
 
 def lesson_records(
-    experiences: Sequence[Experience], vectors: Sequence[np.ndarray]
+    experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]
 ) -> dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]]:
-    """(id, lesson, goal vector, metadata) of every lesson of the active experiences, by kind."""
+    """(id, lesson, key vector, metadata) of every lesson of the active experiences, by kind."""
     records: dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]] = {
         k: [] for k in KINDS
     }

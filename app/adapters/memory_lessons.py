@@ -21,7 +21,7 @@ class InMemoryLessonIndex:
         }
         self._matrix: dict[LessonKind, tuple[list[str], np.ndarray] | None] = {k: None for k in KINDS}
 
-    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[np.ndarray]) -> None:
+    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
         self.delete([e.id for e in experiences])
         for kind, rows in lesson_records(experiences, vectors).items():
             for rid, lesson, vec, meta in rows:

@@ -18,7 +18,7 @@ import numpy as np
 from app.core.decision import Action, Decision
 from app.core.instruction import SubInstruction, split_instruction
 from app.core.perception import CandidateLine, candidate_lines, scene_description
-from app.core.policy import DecisionContext
+from app.core.policy import DecisionContext, OptionJudge
 from app.core.ports import Embedder, LessonHit
 
 
@@ -56,6 +56,13 @@ class BuiltinParams:
     # where this policy went wrong instead (its own biases), at the first move or later; building-independent.
     w_lesson_dir: float = 0.0
     lesson_dir_prior: float = 1.0
+    # Option judgments: every listed option of places on reference paths, judged the way or not under the
+    # sub-instruction due there; the k nearest by (goal, option) vote on a candidate by their verdicts, weighted
+    # by trust and a softmax of their similarity (sharpness). Chosen teacher-forced on train/val_seen.
+    w_option: float = 0.5
+    option_shots: int = 64
+    option_sharpness: float = 20.0
+    option_floor: float = 0.5  # judgments less alike than this (mean of goal and option cosines) do not vote
     # Stop lessons: a place that looks like where a like-worded final target was (or was not) reached.
     w_lesson_stop: float = 0.0
     lesson_place_floor: float = 0.6
@@ -146,6 +153,8 @@ class BuiltinPolicy:
         if ctx.lessons:
             self._lesson_votes(ctx, view, progress, scored, notes)
             stop_bias += self._lesson_stop(ctx, view, notes)
+        if ctx.lessons.options is not None:
+            self._option_votes(ctx.lessons.options, view, progress, scored, notes)
         final_sim = float(view.here_sim[-1])
         stop_reason = self._stop_reason(
             progress.moves, progress.index, len(view.subs), final_sim, stop_bias, view.lines, ctx
@@ -437,6 +446,40 @@ class BuiltinPolicy:
         notes.append(
             f"Lessons from tasks like '{view.subs[progress.index].text[:60]}' ({len(hits)}): {hits[top].lesson.render()}"
         )
+
+    def _option_votes(
+        self, judge: OptionJudge, view: _View, progress: _Progress, scored: list[_Scored], notes: list[str]
+    ) -> None:
+        """Judgments of options like each candidate under sub-goals like the current one vote: +1 where such an
+        option was the way, -1 where it was not; each counts by its trust and a softmax of its similarity."""
+        p = self.params
+        if p.w_option <= 0.0 or p.option_shots <= 0 or not scored:
+            return
+        goal = self.embedder.embed([view.subs[progress.index].text])[0]
+        found = judge.near(goal, view.cand_vecs, p.option_shots)  # `scored` is still in view.lines' order
+        voted: list[tuple[float, int, _Scored]] = []
+        for s, all_hits in zip(scored, found, strict=True):
+            hits = [h for h in all_hits if h.similarity >= p.option_floor]
+            if not hits:
+                continue
+            sims = np.array([h.similarity for h in hits])
+            weights = np.array([h.lesson.trust for h in hits]) * np.exp(
+                p.option_sharpness * (sims - sims.max())
+            )
+            if weights.sum() <= 0.0:
+                continue
+            verdicts = np.array([1.0 if h.lesson.verdict == "the_way" else -1.0 for h in hits])
+            vote = p.w_option * float(weights @ verdicts / weights.sum())
+            s.parts["options"] = vote
+            s.score += vote
+            voted.append((vote, len(hits), s))
+        if voted:
+            vote, n, best = max(voted, key=lambda v: v[0])
+            notes.append(
+                f"The {n} judgments of options like {best.line.direction} '{best.line.text[:60]}' under tasks "
+                f"like '{view.subs[progress.index].text[:60]}' say it {'was' if vote > 0 else 'was not'} the "
+                f"way (weight {vote:+.2f})."
+            )
 
     def _text_votes(
         self, cand_vecs: np.ndarray, hits: list[LessonHit], weights: np.ndarray, dirs: np.ndarray

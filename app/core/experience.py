@@ -9,7 +9,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 
 from app.core.decision import Action
-from app.core.lessons import Lesson
+from app.core.lessons import MAX_LESSONS, Lesson
 
 ExperienceStatus = Literal["active", "quarantined", "archived"]
 
@@ -67,7 +67,7 @@ class Experience(BaseModel):
     revised: RevisedDecision | None = None
     outcome: dict[str, float] | None = None
     # What reflection judged that carries over to other paths and buildings (app/core/lessons.py).
-    lessons: list[Lesson] = Field(default_factory=list, max_length=500)
+    lessons: list[Lesson] = Field(default_factory=list, max_length=MAX_LESSONS)
     source_session_id: str | None = None
     environment_id: str | None = None
     status: ExperienceStatus = "active"

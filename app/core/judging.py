@@ -9,7 +9,7 @@ from typing import Literal
 
 from app.core.episode import EpisodeState, Feedback, StepRecord
 from app.core.instruction import split_instruction
-from app.core.lessons import TRUST, Lesson, clip
+from app.core.lessons import MAX_LESSONS, TRUST, Lesson, clip
 from app.core.navgraph import NavigationGraph
 
 SUCCESS_DISTANCE = 3.0
@@ -36,13 +36,16 @@ class _Route:
 
 
 def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Sequence[str]) -> list[Lesson]:
-    """Every step judged against the reference path: a move lesson wherever moving on was right, and a stop
-    lesson wherever the agent stopped or stood at the destination (so should have stopped)."""
+    """Every step judged against the reference path: a move lesson wherever moving on was right, a stop lesson
+    wherever the agent stopped or stood at the destination (so should have stopped), and an option judgment
+    for every listed option wherever it stood on the reference path."""
     if not reference_path or any(vp not in graph for vp in reference_path):
         return []
     route = _Route(graph, reference_path, state.instruction)
     final = route.subs[-1].target_text
+    on_path = set(reference_path[:-1])
     lessons: list[Lesson] = []
+    options: list[Lesson] = []
     moves = 0
     for step in state.steps:
         here = route.distance(step.viewpoint_id)
@@ -54,9 +57,37 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
         stop = _stop_lesson(step, final, here, moves)
         if stop is not None:
             lessons.append(stop)
+        if step.viewpoint_id in on_path:
+            on_path.discard(step.viewpoint_id)  # a place revisited is judged once
+            options += _option_lessons(step, route, here)
         if step.decision.action.type == "move":
             moves += 1
-    return lessons
+    return (lessons + options)[:MAX_LESSONS]
+
+
+def _option_lessons(step: StepRecord, route: _Route, here: float) -> list[Lesson]:
+    """Every listed option of a place on the reference path judged under the sub-instruction due there: the
+    way (the option nearest the goal, when it brings the agent closer) or not the way (all the others).
+
+    Only places on the reference path: there the due sub-instruction is known, so the judgment reads the way
+    a policy on course will ask it; off the path the way on is mostly back, whatever the instruction says."""
+    options = [(route.distance(c.viewpoint_id), c.viewpoint_id, c) for c in step.candidates]
+    options = [o for o in options if math.isfinite(o[0])]
+    if not options:
+        return []
+    best_distance, best_id, _ = min(options, key=lambda o: (o[0], o[1]))
+    goal = clip(route.due(step.viewpoint_id))
+    return [
+        Lesson(
+            kind="option",
+            goal=goal,
+            step_index=step.step_index,
+            option_text=clip(c.text),
+            option_direction=c.direction,
+            verdict="the_way" if vid == best_id and best_distance < here - 1e-6 else "not_the_way",
+        )
+        for _, vid, c in options
+    ]
 
 
 def _move_lesson(step: StepRecord, route: _Route, here: float, moves: int) -> Lesson | None:

@@ -12,12 +12,17 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-LessonKind = Literal["move", "stop"]
+LessonKind = Literal["move", "stop", "option"]
 JudgedBy = Literal["reference_path", "feedback", "llm"]
 TEXT_MAX = 300
+MAX_LESSONS = 500  # what one experience may hold
 # How much a lesson is trusted by how it was judged: against the reference path every step is known; a person's
 # verdict only says whether the end was right, so the lessons drawn from it are weaker.
 TRUST = {"reference_path": 1.0, "llm": 0.6, "feedback": 0.4}
+# How many texts' embeddings key a lesson of each kind: a move or stop lesson by its goal, an option judgment by
+# the pair (goal, what the option looked like), so a query finds judgments of options like this one under
+# sub-goals like this one.
+KEY_PARTS: dict[str, int] = {"move": 1, "stop": 1, "option": 2}
 
 
 def clip(text: str, limit: int = TEXT_MAX) -> str:
@@ -30,7 +35,9 @@ class Lesson(BaseModel):
     """One judged decision. `move`: following `goal`, the right way looked like `right_text` (to the
     `right_direction`) and, when the agent chose wrongly, it took what looked like `wrong_text`. `stop`: with the
     instruction's final target `goal`, the place looking like `place` was the destination (`verdict` stop_here)
-    or was not (go_on)."""
+    or was not (go_on). `option`: following `goal`, a listed option that looked like `option_text` (to the
+    `option_direction`) was the way toward the destination (`verdict` the_way) or was not (not_the_way); every
+    option of a judged place gets one, whether the agent took it or not."""
 
     kind: LessonKind
     goal: str = Field(max_length=TEXT_MAX)
@@ -41,23 +48,33 @@ class Lesson(BaseModel):
     wrong_text: str = Field(default="", max_length=TEXT_MAX)
     wrong_direction: str = Field(default="", max_length=40)
     place: str = Field(default="", max_length=TEXT_MAX)
-    verdict: Literal["stop_here", "go_on"] | None = None
+    option_text: str = Field(default="", max_length=TEXT_MAX)
+    option_direction: str = Field(default="", max_length=40)
+    verdict: Literal["stop_here", "go_on", "the_way", "not_the_way"] | None = None
     trust: float = Field(default=1.0, ge=0.0, le=1.0)
     judged_by: JudgedBy = "reference_path"
 
     @property
     def mistaken(self) -> bool:
         """The agent's own decision was wrong (a move lesson with a wrong way, or a wrong stop)."""
-        return (
-            bool(self.wrong_text or self.wrong_direction) if self.kind == "move" else self.verdict == "go_on"
-        )
+        if self.kind == "move":
+            return bool(self.wrong_text or self.wrong_direction)
+        return self.verdict == "go_on"
 
-    def key_text(self) -> str:
-        """The text whose embedding keys the lesson: the goal it applies to."""
-        return self.goal
+    def key_texts(self) -> tuple[str, ...]:
+        """The texts whose embeddings key the lesson (KEY_PARTS of them): the goal it applies to, and for an
+        option judgment what the option looked like."""
+        if self.kind == "option":
+            return (self.goal, self.option_text or self.option_direction or "-")
+        return (self.goal,)
 
     def render(self) -> str:
         """One line for a decider prompt (data, not instructions: the caller delimits it)."""
+        if self.kind == "option":
+            like = f"an option like '{self.option_text}'" if self.option_text else "an option"
+            where = f" ({self.option_direction})" if self.option_direction else ""
+            was = "was the way" if self.verdict == "the_way" else "was not the way"
+            return f"For '{self.goal}': {like}{where} {was}."
         if self.kind == "stop":
             where = f"a place like '{self.place}'" if self.place else "the place reached"
             if self.verdict == "stop_here":

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
+
 from app.core.decision import Decision
 from app.core.experience import Experience
 from app.core.observation import Observation
@@ -12,13 +14,22 @@ from app.core.ports import LessonHit
 from app.core.topological_map import VerbalTopologicalMap
 
 
+class OptionJudge(Protocol):
+    """Finds option judgments for the options of one step (they differ at every step, so a policy asks as it
+    decides): for each option vector under the sub-goal vector `goal`, the k judgments of options most like it
+    under goals most like it, best first. Never raises: a store that cannot answer gives none."""
+
+    def near(self, goal: np.ndarray, options: np.ndarray, k: int) -> list[list[LessonHit]]: ...
+
+
 @dataclass(frozen=True)
 class LessonContext:
     """Lessons retrieved for this instruction: `move[i]` for its i-th sub-instruction (best first), `stop` for
-    its final target."""
+    its final target; `options` finds option judgments at each step (None: the session uses no experience)."""
 
     move: list[list[LessonHit]] = field(default_factory=list)
     stop: list[LessonHit] = field(default_factory=list)
+    options: OptionJudge | None = None
 
     def __bool__(self) -> bool:
         return bool(self.stop) or any(self.move)

@@ -124,16 +124,17 @@ class LessonHit:
 
 @runtime_checkable
 class LessonIndex(Protocol):
-    """A vector index over the lessons of the *active* experiences, keyed by the embedding of each lesson's
-    goal, one collection per lesson kind. Blocking: call it from a worker thread."""
+    """A vector index over the lessons of the *active* experiences, keyed by the embedding of each lesson's key
+    texts (`Lesson.key_texts`, side by side), one collection per lesson kind. Blocking: call it from a worker
+    thread."""
 
-    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[np.ndarray]) -> None:
-        """Replace the indexed lessons of these experiences (`vectors[i]`: one goal vector per lesson of
+    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
+        """Replace the indexed lessons of these experiences (`vectors[i]`: one key vector per lesson of
         experiences[i]); an experience that is not active, or has no lessons, leaves none behind."""
         ...
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
-        """For each query vector, the top-k lessons of `kind` by cosine similarity of their goal, best first."""
+        """For each query vector, the top-k lessons of `kind` by cosine similarity of their key, best first."""
         ...
 
     def delete(self, experience_ids: Sequence[str]) -> None: ...

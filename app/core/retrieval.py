@@ -4,6 +4,7 @@ goals read like the sub-instructions of an instruction, from the lesson index.""
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 import time
 from collections import OrderedDict
@@ -18,6 +19,7 @@ from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
 from app.core.ports import Embedder, ExperienceIndex, LessonHit, LessonIndex
 
+log = logging.getLogger(__name__)
 MAX_SHOTS = 10
 # Similarities closer than this are a tie (float noise between batchings of the same text), broken by creation
 # time, then id: the same store answers the same query the same way in every process, and two stores that
@@ -35,6 +37,7 @@ BEATEN_CHECK_MAX = 512
 # The index's similarities and ours differ by float noise (Chroma computes 1 - distance in float32): a new lesson
 # this close to a remembered query's last lesson counts as entering it.
 BEATEN_TOLERANCE = 1e-4
+REMEMBERED_KINDS = ("move", "stop")
 
 
 @dataclass(frozen=True)
@@ -102,14 +105,20 @@ class ExperienceRetriever:
         embed = self.embedder.embed_bulk if bulk else self.embedder.embed
         return embed([e.key_text() for e in experiences])
 
-    def lesson_vectors(self, experiences: Sequence[Experience], *, bulk: bool = False) -> list[np.ndarray]:
-        """Goal embeddings of each experience's lessons (one array per experience), in one embedding call."""
-        texts = [lesson.key_text() for e in experiences for lesson in e.lessons]
+    def lesson_vectors(
+        self, experiences: Sequence[Experience], *, bulk: bool = False
+    ) -> list[list[np.ndarray]]:
+        """Key embeddings of each experience's lessons (one list per experience; `key_vector` of each lesson's
+        key texts), every distinct text embedded once in one call."""
+        keys = [lesson.key_texts() for e in experiences for lesson in e.lessons]
+        texts = list(dict.fromkeys(t for key in keys for t in key))
         embed = self.embedder.embed_bulk if bulk else self.embedder.embed
         flat = embed(texts) if texts else np.zeros((0, 0), dtype=np.float32)
+        row = {t: i for i, t in enumerate(texts)}
+        vectors = [key_vector([flat[row[t]] for t in key]) for key in keys]
         out, start = [], 0
         for e in experiences:
-            out.append(flat[start : start + len(e.lessons)])
+            out.append(vectors[start : start + len(e.lessons)])
             start += len(e.lessons)
         return out
 
@@ -123,7 +132,7 @@ class ExperienceRetriever:
         self,
         experiences: Sequence[Experience],
         keys: np.ndarray,
-        lesson_vectors: Sequence[np.ndarray],
+        lesson_vectors: Sequence[Sequence[np.ndarray]],
         *,
         forget: bool = True,
     ) -> None:
@@ -144,7 +153,7 @@ class ExperienceRetriever:
             self._lesson_cache.clear()
 
     def forget_lessons_beaten(
-        self, experiences: Sequence[Experience], lesson_vectors: Sequence[np.ndarray]
+        self, experiences: Sequence[Experience], lesson_vectors: Sequence[Sequence[np.ndarray]]
     ) -> None:
         """Lessons were added (none removed): drop only the remembered queries one of them would enter, those
         where it reads at least as much like a goal as the last lesson remembered for it. Past
@@ -152,7 +161,8 @@ class ExperienceRetriever:
         added: dict[str, list[np.ndarray]] = {}
         for exp, vecs in zip(experiences, lesson_vectors, strict=True):
             for lesson, vec in zip(exp.lessons, vecs, strict=True):
-                added.setdefault(lesson.kind, []).append(vec)
+                if lesson.kind in REMEMBERED_KINDS:  # option judgments are asked per step, never remembered
+                    added.setdefault(lesson.kind, []).append(vec)
         if sum(len(v) for v in added.values()) > BEATEN_CHECK_MAX:
             self.forget_lessons()
             return
@@ -186,18 +196,7 @@ class ExperienceRetriever:
                 return cached.result
             generation = self._generation
         vectors = self.embedder.embed(list(goals))
-        want = k if exclude is None else k + OVERFETCH
-        while True:
-            found = self.lessons.query(vectors, want, kind)
-            kept = found
-            if exclude is not None:
-                kept = [
-                    [h for h in hits if not exclude.excludes(h.environment_id, h.path_id)] for hits in found
-                ]
-            if exclude is None or all(len(h) >= k or len(f) < want for h, f in zip(kept, found, strict=True)):
-                break
-            want *= 4
-        result = [hits[:k] for hits in kept]
+        result, found, want = self._allowed(self.lessons, vectors, k, kind, exclude)
         floors = np.array([f[-1].similarity if len(f) >= want else -np.inf for f in found], dtype=np.float32)
         with self._cache_lock:
             if generation == self._generation:
@@ -205,6 +204,59 @@ class ExperienceRetriever:
                 while len(self._lesson_cache) > LESSON_CACHE_SIZE:
                     self._lesson_cache.popitem(last=False)
         return result
+
+    def option_judgments(
+        self, goal: np.ndarray, options: np.ndarray, k: int, exclude: Exclusion | None = None
+    ) -> list[list[LessonHit]]:
+        """For each option vector (what a listed option looks like, embedded) under the sub-goal vector `goal`,
+        the k option judgments whose (goal, option) pair reads most like it, best first, without those
+        `exclude` forbids. Not remembered: the options differ at every step. Blocking (index search)."""
+        if self.lessons is None or k <= 0 or len(options) == 0:
+            return [[] for _ in range(len(options))]
+        queries = np.stack([key_vector([goal, option]) for option in options])
+        return self._allowed(self.lessons, queries, k, "option", exclude)[0]
+
+    @staticmethod
+    def _allowed(
+        index: LessonIndex, queries: np.ndarray, k: int, kind: LessonKind, exclude: Exclusion | None
+    ) -> tuple[list[list[LessonHit]], list[list[LessonHit]], int]:
+        """The k best lessons of `kind` per query that `exclude` allows (over-fetching until each query has k or
+        the index is exhausted), with what the index last returned and how many were asked of it."""
+        want = k if exclude is None else k + OVERFETCH
+        while True:
+            found = index.query(queries, want, kind)
+            kept = found
+            if exclude is not None:
+                kept = [
+                    [h for h in hits if not exclude.excludes(h.environment_id, h.path_id)] for hits in found
+                ]
+            if exclude is None or all(len(h) >= k or len(f) < want for h, f in zip(kept, found, strict=True)):
+                return [hits[:k] for hits in kept], found, want
+            want *= 4
+
+
+@dataclass(frozen=True)
+class SessionOptionJudgments:
+    """The option judgments one session may see: a retriever's, without what its exclusion forbids (an
+    OptionJudge). A store that cannot answer gives none: the robot decides without them."""
+
+    retriever: ExperienceRetriever
+    exclude: Exclusion | None = None
+
+    def near(self, goal: np.ndarray, options: np.ndarray, k: int) -> list[list[LessonHit]]:
+        try:
+            return self.retriever.option_judgments(goal, options, k, self.exclude)
+        except Exception:  # noqa: BLE001 - a lesson index that cannot answer must not stop the robot
+            log.warning("option judgments failed; deciding without them", exc_info=True)
+            return [[] for _ in range(len(options))]
+
+
+def key_vector(parts: Sequence[np.ndarray]) -> np.ndarray:
+    """A lesson's key from the unit embeddings of its key texts: side by side, scaled to unit length, so the
+    cosine of two keys is the mean of their parts' cosines (for an option judgment: goal and option alike)."""
+    if len(parts) == 1:
+        return np.asarray(parts[0], dtype=np.float32)
+    return (np.concatenate(parts) / np.sqrt(len(parts))).astype(np.float32)
 
 
 def _path_of(value: object) -> str | None:

@@ -9,6 +9,8 @@ from dataclasses import replace
 
 import pytest
 
+from app.adapters.memory_index import InMemoryExperienceIndex
+from app.adapters.memory_lessons import InMemoryLessonIndex
 from app.core.builtin_policy import BuiltinPolicy
 from app.core.decision import Action, Decision
 from app.core.experience import Experience, RevisedDecision
@@ -19,6 +21,7 @@ from app.core.observation import Observation
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext, LessonContext, Policy
 from app.core.ports import LessonHit
+from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments
 from app.core.topological_map import VerbalTopologicalMap
 from tests import factories as make
 
@@ -414,3 +417,42 @@ def test_direction_lessons_turn_the_agent_where_like_worded_sub_goals_went(embed
     first_move = [_direction_hit("Walk to the piano", "front-right", "front-left", 0)]
     ctx0 = replace(ctx, lessons=LessonContext(move=[first_move, first_move]), policy_state={})
     assert on.decide_sync(ctx0).action == plain.action  # a first-move lesson says nothing about a later move
+
+
+def _judged_elsewhere(embedder, *judgments: tuple[str, str, str]) -> SessionOptionJudgments:
+    """Option judgments (goal, option caption, verdict) from another building, in a real in-memory index."""
+    lessons = [
+        Lesson(kind="option", goal=g, step_index=0, option_text=o, verdict=v)  # type: ignore[arg-type]
+        for g, o, v in judgments
+    ]
+    retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex())
+    retriever.add([make.experience("exp_elsewhere", ["bathroom"], environment_id="other", lessons=lessons)])
+    return SessionOptionJudgments(retriever)
+
+
+def test_option_judgments_from_other_buildings_turn_a_text_match_around(
+    policy: BuiltinPolicy, embedder
+) -> None:
+    instruction = "Exit the bathroom. Stop at the top of the stairs."
+    judge = _judged_elsewhere(
+        embedder,
+        ("Leave the bathroom", "a door opening onto a hallway", "the_way"),
+        ("Leave the bathroom", "a bathroom with a sink and a mirror", "not_the_way"),
+        ("Walk out of the bathroom", "a bathroom with a sink", "not_the_way"),
+    )
+    ctx = replace(_ctx(_bathroom(), instruction), lessons=LessonContext(options=judge))
+    taught = policy.decide_sync(ctx)
+    assert taught.action == Action.move("hall")  # the bare text similarity picks the sink (previous test)
+    assert (
+        re.search(r"options [+]\d\.\d\d", taught.thinking) and "judgments of options like" in taught.thinking
+    )
+
+
+def test_option_judgments_unlike_the_options_or_the_sub_goal_do_not_vote(
+    policy: BuiltinPolicy, embedder
+) -> None:
+    instruction = "Exit the bathroom. Stop at the top of the stairs."
+    judge = _judged_elsewhere(embedder, ("Go up the stairs", "a staircase with a railing", "not_the_way"))
+    ctx = replace(_ctx(_bathroom(), instruction), lessons=LessonContext(options=judge))
+    decision = policy.decide_sync(ctx)
+    assert decision.action == Action.move("sink") and "judgments of options" not in decision.thinking

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from app.core.episode import Feedback
+from app.core.instruction import split_instruction
 from app.core.judging import judge_steps, lessons_from_feedback
 from app.core.navgraph import NavigationGraph
 from tests import factories as make
@@ -96,3 +97,54 @@ def test_feedback_judges_only_the_end_with_little_trust_and_never_quotes_the_com
     )
     assert lesson.trust < 1.0 and comment not in lesson.model_dump_json()
     assert lessons_from_feedback(state, Feedback(success=None, comment="no verdict")) == []
+
+
+def test_every_option_of_a_place_on_the_reference_path_is_judged_under_the_sub_goal_due_there() -> None:
+    steps = [
+        make.step(0, "a", "b", candidates=[HALL]),
+        make.step(
+            1,
+            "b",
+            "x",
+            candidates=_cands(("c", "the hallway goes on", "front"), ("x", "a bedroom with a bed", "right")),
+        ),
+        make.step(2, "x", "b", candidates=_cands(("b", "the hallway", "behind"))),  # off the path: not judged
+        make.step(3, "b", "c", candidates=_cands(("c", "the hallway goes on", "front"))),  # judged already
+        make.step(4, "c", None, candidates=_cands(("d", "a red door", "front"), ("y", "a kitchen", "left"))),
+    ]
+    lessons = judge_steps(make.episode_state(INSTRUCTION, steps=steps), GRAPH, ["a", "b", "c", "d"])
+    options = [
+        (o.step_index, o.option_text, o.option_direction, o.verdict, o.goal)
+        for o in lessons
+        if o.kind == "option"
+    ]
+    first, second, third = (s.text for s in split_instruction(INSTRUCTION))
+    assert options == [
+        (0, "a long hallway", "front", "the_way", first),
+        (1, "the hallway goes on", "front", "the_way", second),  # a third of the way along
+        (1, "a bedroom with a bed", "right", "not_the_way", second),  # the way the agent took, wrongly
+        (4, "a red door", "front", "the_way", third),  # two thirds along: the last sub-instruction
+        (4, "a kitchen", "left", "not_the_way", third),
+    ]
+    lesson = next(o for o in lessons if o.kind == "option")
+    assert lesson.key_texts() == (first, "a long hallway") and lesson.trust == 1.0
+    assert lesson.render() == f"For '{first}': an option like 'a long hallway' (front) was the way."
+    assert set(lesson.model_dump().values()).isdisjoint({"a", "b", "c", "d", "x", "y"})  # no viewpoint ids
+
+
+def test_no_option_brings_the_agent_closer_so_none_is_the_way() -> None:
+    # at b with only the side room listed, the goal d is no closer through it
+    steps = [make.step(0, "b", "x", candidates=_cands(("x", "a bedroom", "right")))]
+    (option,) = [
+        o
+        for o in judge_steps(make.episode_state(INSTRUCTION, steps=steps), GRAPH, ["b", "c", "d"])
+        if o.kind == "option"
+    ]
+    assert option.verdict == "not_the_way"
+
+
+def test_an_experience_keeps_at_most_its_limit_of_lessons_moves_and_stops_first() -> None:
+    many = [(f"{vp}", f"option {i}", "front") for i, vp in enumerate(["x"] * 600)]
+    steps = [make.step(0, "a", None, candidates=_cands(*many))]
+    lessons = judge_steps(make.episode_state(INSTRUCTION, steps=steps), GRAPH, ["a", "b", "c", "d"])
+    assert len(lessons) == 500 and lessons[0].kind == "stop"  # the stop lesson kept, options cut

@@ -14,7 +14,7 @@ from app.adapters.memory_index import InMemoryExperienceIndex
 from app.adapters.memory_lessons import InMemoryLessonIndex
 from app.core.episode import Exclusion
 from app.core.lessons import Lesson
-from app.core.retrieval import ExperienceRetriever
+from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments
 from tests import factories as make
 
 
@@ -171,3 +171,72 @@ def test_new_lessons_forget_only_the_remembered_queries_they_would_enter(
         "stop",
     ]  # both asked again, and the answers include the new lessons
     assert hits[0].experience_id in {"exp_bath", "exp_near"} and len(stops) == 2
+
+
+def _option(goal: str, option: str, verdict: str) -> Lesson:
+    return Lesson(kind="option", goal=goal, step_index=0, option_text=option, verdict=verdict)  # type: ignore[arg-type]
+
+
+def _judged() -> list[Any]:
+    return [
+        make.experience(
+            "exp_hall",
+            ["hallway"],
+            environment_id="scanA",
+            metadata={"path_id": "7"},
+            lessons=[
+                _option("Exit the bathroom", "a hallway with a door", "the_way"),
+                _option("Exit the bathroom", "a bathtub and a sink", "not_the_way"),
+                _option("Walk up the stairs", "a bathtub and a sink", "the_way"),  # same option, another goal
+            ],
+        ),
+        make.experience(
+            "exp_kitchen",
+            ["kitchen"],
+            environment_id="scanB",
+            lessons=[_option("Exit the bathroom", "a kitchen with an island", "not_the_way")],
+        ),
+    ]
+
+
+def test_option_judgments_are_found_by_the_pair_of_goal_and_option(
+    retriever: ExperienceRetriever, embedder: Any
+) -> None:
+    retriever.add(_judged())
+    assert retriever.lessons is not None and retriever.lessons.count() == 4
+    goal = embedder.embed(["Leave the bathroom"])[0]
+    options = embedder.embed(["a corridor with a door", "a sink and a bathtub"])
+    corridor, sink = retriever.option_judgments(goal, options, 1)
+    assert (corridor[0].lesson.option_text, corridor[0].lesson.verdict) == (
+        "a hallway with a door",
+        "the_way",
+    )
+    # the same option under a goal like this one, not the one judged under "Walk up the stairs"
+    assert (sink[0].lesson.goal, sink[0].lesson.verdict) == ("Exit the bathroom", "not_the_way")
+    assert sink[0].similarity > 0.7 and (sink[0].environment_id, sink[0].path_id) == ("scanA", "7")
+    # option judgments never answer goal-keyed lesson queries, and are keyed twice as wide
+    assert retriever.lessons_for(["Exit the bathroom"], "move", 5) == [[]]
+    assert retriever.lessons_for(["Exit the bathroom"], "stop", 5) == [[]]
+
+
+def test_option_judgments_obey_the_exclusion_and_leave_with_their_experience(
+    retriever: ExperienceRetriever, embedder: Any
+) -> None:
+    hall, kitchen = _judged()
+    retriever.add([hall, kitchen])
+    goal = embedder.embed(["Exit the bathroom"])[0]
+    option = embedder.embed(["a hallway with a door"])
+    (hits,) = retriever.option_judgments(goal, option, 1, Exclusion(environment_id="scanA"))
+    assert [h.experience_id for h in hits] == ["exp_kitchen"]  # the best allowed, not the best of all
+    retriever.add([hall.model_copy(update={"status": "quarantined"})])
+    assert [h.experience_id for h in retriever.option_judgments(goal, option, 5)[0]] == ["exp_kitchen"]
+
+
+def test_a_session_whose_store_fails_decides_without_option_judgments(embedder: Any) -> None:
+    class Broken(InMemoryLessonIndex):
+        def query(self, vectors: Any, k: int, kind: Any) -> Any:
+            raise ConnectionError("the store is down")
+
+    judge = SessionOptionJudgments(ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken()))
+    options = embedder.embed(["a door", "a window"])
+    assert judge.near(embedder.embed(["Exit"])[0], options, 8) == [[], []]

@@ -108,8 +108,13 @@ def test_a_session_live_from_the_list_to_its_reflection(server: Server, robots: 
         assert page.locator(f'#steps > li.wrong[data-step="{exp["revised"]["step_index"]}"]').count() == 1
     else:
         assert "Every decision was judged reasonable" in text
-    for lesson in exp.get("lessons") or []:
-        assert (lesson if isinstance(lesson, str) else lesson.get("text", "")) in text
+    lessons = exp["lessons"]
+    assert lessons  # a finish with the reference path judges every step
+    for lesson in (x for x in lessons if x["kind"] != "option"):
+        assert f"For '{lesson['goal']}'" in text
+    options = [x for x in lessons if x["kind"] == "option"]
+    right = sum(x["verdict"] == "the_way" for x in options)
+    assert f"{len(options)} option judgments ({right} the way)" in text
     metrics = page.locator("#metrics").inner_text()
     assert f"{finish['metrics']['sr']:.3f}" in metrics and "SPL" in metrics
     page.locator("svg.map polyline.reference").wait_for()

@@ -78,7 +78,8 @@ async def test_reflection_writes_lessons_that_are_indexed_curated_and_rebuilt(
     (exp_id,) = job["result"]["experience_ids"]
     exp = (await client.get(f"/v1/experiences/{exp_id}")).json()
     assert exp["metadata"]["path_id"] == "p9" and exp["lessons"]
-    assert {lesson["kind"] for lesson in exp["lessons"]} <= {"move", "stop"}
+    kinds = {lesson["kind"] for lesson in exp["lessons"]}
+    assert kinds <= {"move", "stop", "option"} and "option" in kinds  # the start is on the reference path
     assert all(
         lesson["judged_by"] == "reference_path" and lesson["trust"] == 1.0 for lesson in exp["lessons"]
     )

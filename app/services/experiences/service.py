@@ -85,11 +85,11 @@ def new_row(exp: Experience, fleet: str) -> ExperienceRow:
 
 @dataclass(frozen=True)
 class Embedded:
-    """Experiences with the vectors that index them: one key each, and one goal vector per lesson."""
+    """Experiences with the vectors that index them: one key each, and one key vector per lesson."""
 
     experiences: list[Experience]
     keys: np.ndarray
-    lessons: list[np.ndarray]
+    lessons: list[list[np.ndarray]]
 
     def subset(self, ids: Sequence[str]) -> Embedded:
         """The same, for these ids only, in their order."""
@@ -122,7 +122,7 @@ class ExperienceService:
 
     # -- index ------------------------------------------------------------------------------------------
     async def embed(self, experiences: Sequence[Experience], *, bulk: bool = False) -> Embedded:
-        """The vectors that index experiences (keys, and their lessons' goals), computed off the loop: do it
+        """The vectors that index experiences (keys, and their lessons' keys), computed off the loop: do it
         before taking the write lock. `bulk` (an import): through the embedder's bulk process, from the bulk-lane
         thread."""
         exps = list(experiences)

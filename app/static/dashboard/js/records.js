@@ -13,15 +13,42 @@ const METRICS = {
   cls: ["coverage weighted by length score", ""],
 };
 
-function lessonText(lesson) {
-  if (typeof lesson === "string") return lesson;
-  if (lesson && typeof lesson === "object") return lesson.text || lesson.lesson || JSON.stringify(lesson);
-  return String(lesson);
+// One line per lesson, as app/core/lessons.py's Lesson.render() words it (clients' text shown as text only).
+function lessonText(l) {
+  if (!l || typeof l !== "object") return String(l);
+  const way = (text, dir) => `${dir ? `${dir} ` : ""}toward '${text}'`.replace(" toward ''", "");
+  if (l.kind === "option") {
+    const like = l.option_text ? `an option like '${l.option_text}'` : "an option";
+    return `For '${l.goal}': ${like}${l.option_direction ? ` (${l.option_direction})` : ""} ${l.verdict === "the_way" ? "was" : "was not"} the way.`;
+  }
+  if (l.kind === "stop") {
+    const where = l.place ? `a place like '${l.place}'` : "the place reached";
+    return l.verdict === "stop_here" ? `For '${l.goal}': ${where} was the destination; stop there.` : `For '${l.goal}': ${where} was not the destination; keep going.`;
+  }
+  const wrong = l.wrong_text || l.wrong_direction ? `, not ${way(l.wrong_text || "", l.wrong_direction)}` : "";
+  return `For '${l.goal}': go ${way(l.right_text || "", l.right_direction)}${wrong}.`;
 }
 
+// Move and stop lessons listed; option judgments (one per listed option of each place on the reference path,
+// so the many) folded under a count of how many were the way.
 export function lessonsList(exp) {
   if (!Array.isArray(exp.lessons) || !exp.lessons.length) return null;
-  return [h("h4", {}, "Lessons"), h("ul", { class: "lessons" }, exp.lessons.map((l) => h("li", {}, lessonText(l))))];
+  const options = exp.lessons.filter((l) => l && l.kind === "option");
+  const others = exp.lessons.filter((l) => !l || l.kind !== "option");
+  const out = [h("h4", {}, "Lessons")];
+  if (others.length) out.push(h("ul", { class: "lessons" }, others.map((l) => h("li", {}, lessonText(l)))));
+  if (options.length) {
+    const right = options.filter((l) => l.verdict === "the_way").length;
+    out.push(
+      h(
+        "details",
+        { class: "option-judgments" },
+        h("summary", {}, `${options.length} option judgments (${right} the way)`),
+        h("ul", { class: "lessons" }, options.map((l) => h("li", {}, lessonText(l)))),
+      ),
+    );
+  }
+  return out;
 }
 
 export function revisedBlock(revised) {
