@@ -65,6 +65,12 @@ def run(
     limit: Annotated[
         int | None, typer.Option(min=1, help="first N episodes (default: the whole split)")
     ] = None,
+    offset: Annotated[
+        int,
+        typer.Option(
+            min=0, help="skip the first N episodes (after --shuffle): shards of one sample for parallel fills"
+        ),
+    ] = 0,
     seed: Annotated[int, typer.Option(help="synthetic world seed; the --shuffle order")] = 0,
     shuffle: Annotated[bool, typer.Option(help="seeded shuffle before --limit (not dataset order)")] = False,
     concurrency: Annotated[int, typer.Option(min=1, max=256, help="robots in parallel")] = 1,
@@ -160,6 +166,7 @@ def run(
                 {
                     "dataset": dataset,
                     "limit": limit,
+                    "offset": offset,
                     "seed": seed,
                     "shuffle": shuffle,
                     "mode": "in-process" if in_process else "http",

@@ -64,6 +64,8 @@ class BenchConfig(BaseModel):
 
     dataset: str = "synthetic:test"
     limit: int | None = Field(default=None, ge=1)
+    # Episodes skipped before --limit (after the shuffle): shards of one seeded sample for parallel fills.
+    offset: int = Field(default=0, ge=0)
     seed: int = 0
     shuffle: bool = False
     mode: Mode = "http"

@@ -66,10 +66,12 @@ class BenchResult:
 
 
 def select_episodes(world: NavigationWorld, cfg: BenchConfig) -> list[Episode]:
-    """Dataset order (the paper's protocol), or a seeded shuffle with --shuffle; then the first --limit."""
+    """Dataset order (the paper's protocol), or a seeded shuffle with --shuffle; then, past --offset, the first
+    --limit."""
     episodes = world.episodes(cfg.dataset)
     if cfg.shuffle:
         random.Random(cfg.seed).shuffle(episodes)
+    episodes = episodes[cfg.offset :]
     return episodes[: cfg.limit] if cfg.limit is not None else episodes
 
 

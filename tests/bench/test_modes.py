@@ -15,7 +15,7 @@ from app.core.prompts import decision_schema, reflection_schema
 from app.sim.synthetic import SyntheticWorld
 from bench.config import BenchConfig, LLMEndpoint
 from bench.fake_llm import FakeLLMServer, answer
-from bench.harness import BenchResult
+from bench.harness import BenchResult, select_episodes
 from bench.report import summary
 from tests.bench.benchkit import LIMIT, run_http, run_in_process
 
@@ -203,3 +203,13 @@ def test_embedded_server_environment_sets_the_embedder_processes_only_when_asked
     assert BenchConfig(concurrency=1).server_embedder_processes() == 0
     assert BenchConfig(concurrency=8).server_embedder_processes() is None
     assert BenchConfig(concurrency=1, embedder_processes=2).server_embedder_processes() == 2
+
+
+def test_an_offset_shards_one_seeded_sample(world: SyntheticWorld) -> None:
+    def ids(**kw: Any) -> list[str]:
+        cfg = BenchConfig.model_validate({"shuffle": True, "seed": 3, **kw})
+        return [e.id for e in select_episodes(world, cfg)]
+
+    whole = ids(limit=8)
+    assert ids(limit=4) + ids(offset=4, limit=4) == whole  # two shards, run apart, make up the one sample
+    assert ids(offset=len(ids())) == []
