@@ -498,11 +498,23 @@ async def test_reflection_judges_every_step_into_lessons_that_the_next_episodes_
     assert exp is not None and exp.metadata["path_id"] == "p1"
     kinds = [(lesson.kind, lesson.step_index, lesson.mistaken) for lesson in exp.lessons]
     assert ("move", 0, False) in kinds and ("move", 1, True) in kinds and ("stop", 1, True) in kinds
+    # both places stood at lie on the reference path: every option listed there is judged, one the way each
+    judged = [lesson for lesson in exp.lessons if lesson.kind == "option"]
+    assert {lesson.step_index for lesson in judged} == {0, 1}
+    assert [lesson.verdict for lesson in judged].count("the_way") == 2
     retriever.add([exp])
     assert lessons_index.count() == len(exp.lessons)
     await _drive(agent, world, episode)
     seen = policy.contexts[-1].lessons
     assert any(h.experience_id == exp.id for hits in seen.move for h in hits) and seen.stop
+    first = policy.contexts[0]
+    start = first.observation.candidates
+    goal = embedder.embed([first.instruction])[0]
+    assert seen.options is not None
+    found = seen.options.near(goal, embedder.embed([c.text or "-" for c in start]), 4)
+    assert all(h.experience_id == exp.id for hits in found for h in hits) and any(found)
     excluded = AgentConfig(exclude=Exclusion(environment_id=episode.scan))
     await _drive(agent, world, episode, config=excluded)
-    assert not policy.contexts[-1].lessons  # the session's exclusion holds for lessons too
+    hidden = policy.contexts[-1].lessons
+    assert not hidden  # the session's exclusion holds for lessons too
+    assert hidden.options is not None and not any(hidden.options.near(goal, embedder.embed(["a door"]), 4))
