@@ -3,9 +3,10 @@ for an option judgment, its goal's and its option's side by side, twice as wide)
 
 Kinds get their own collections (`sevln-lessons-move-<model>`, `sevln-lessons-stop-<model>`,
 `sevln-lessons-option-<model>`) because a metadata filter turns Chroma's HNSW search into a scan, and their keys
-differ in width; the store holds tens of lessons per experience, so these collections are the large ones. A record's document is the lesson's JSON (a few hundred bytes: a vector store's write cost
-grows with what it holds), its metadata says which experience it belongs to, so an experience's lessons are
-replaced or removed together. Only lessons of `active` experiences are indexed.
+differ in width; the store holds tens of lessons per experience, so these collections are the large ones. A
+record's document is the lesson's JSON (a few hundred bytes: a vector store's write cost grows with what it
+holds), its metadata says which experience it belongs to, so an experience's lessons are replaced or removed
+together. Only lessons of `active` experiences are indexed.
 """
 
 from __future__ import annotations

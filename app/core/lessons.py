@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
 LessonKind = Literal["move", "stop", "option"]
 JudgedBy = Literal["reference_path", "feedback", "llm"]
@@ -53,6 +53,16 @@ class Lesson(BaseModel):
     verdict: Literal["stop_here", "go_on", "the_way", "not_the_way"] | None = None
     trust: float = Field(default=1.0, ge=0.0, le=1.0)
     judged_by: JudgedBy = "reference_path"
+
+    @model_validator(mode="after")
+    def _verdict_fits_kind(self) -> Lesson:
+        """An option judgment says the_way or not_the_way (it votes by it); no other kind may say either."""
+        judged = self.verdict in ("the_way", "not_the_way")
+        if self.kind == "option" and not judged:
+            raise ValueError("an option judgment's verdict is 'the_way' or 'not_the_way'")
+        if self.kind != "option" and judged:
+            raise ValueError(f"a {self.kind} lesson's verdict is 'stop_here', 'go_on' or null")
+        return self
 
     @property
     def mistaken(self) -> bool:

@@ -95,3 +95,34 @@ async def test_reindex_check_compares_the_lesson_index_too(client: httpx.AsyncCl
     lessons.upsert([active_copy], resources_of(client).retriever.lesson_vectors([active_copy]))
     found = await experiences.divergence()  # lessons of a quarantined experience left in the index
     assert found.lessons_differ == ["exp_taught"] and found.extra == []
+
+
+async def test_option_judgments_posted_with_an_experience_are_indexed_and_rebuilt_by_reindex(
+    client: httpx.AsyncClient,
+) -> None:
+    judged = {"kind": "option", "goal": "Walk past the sofa", "step_index": 0, "option_text": "a sofa"}
+    wrong = await client.post(
+        "/v1/experiences", json={**BODY, "id": "exp_judged", "lessons": [judged]}
+    )  # an option judgment says whether it was the way
+    assert wrong.status_code == 422 and "the_way" in wrong.text
+    lessons = [
+        {**judged, "verdict": "the_way"},
+        {**judged, "option_text": "a lamp", "verdict": "not_the_way"},
+    ]
+    made = await client.post("/v1/experiences", json={**BODY, "id": "exp_judged", "lessons": lessons})
+    assert made.status_code == 201, made.text
+    retriever = resources_of(client).retriever
+    embedder = retriever.embedder
+    goal = embedder.embed(["Walk past the sofa"])[0]
+    (hits,) = retriever.option_judgments(goal, embedder.embed(["a lamp"]), 2)
+    assert [(h.experience_id, h.lesson.verdict) for h in hits] == [
+        ("exp_judged", "not_the_way"),
+        ("exp_judged", "the_way"),
+    ]
+    experiences = resources_of(client).experiences
+    assert retriever.lessons is not None
+    retriever.lessons.delete(["exp_judged"])
+    assert (await experiences.divergence()).lessons_differ == ["exp_judged"]
+    await experiences.reindex()
+    assert (await experiences.divergence()).consistent
+    assert len(retriever.option_judgments(goal, embedder.embed(["a lamp"]), 2)[0]) == 2
