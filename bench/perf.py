@@ -766,14 +766,16 @@ def perf_markdown(result: dict[str, Any]) -> str:
         lines += [
             f"## Lessons ({ls['store']}, k = {ls['k']}, policy over {ls['episodes']} episodes)",
             "",
-            "| lessons | load (s) | query p50 (ms) | query p99 | with embedding p50 (ms) | lesson write p50 (ms) | "
-            "lesson write p99 | experience write p50 (ms) | policy step p50 with / without (ms) | Δ p50 (ms) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| lessons | load (s) | query p50 (ms) | query p99 | with embedding p50 (ms) | option judgments "
+            "per step p50 (ms) | lesson write p50 (ms) | lesson write p99 | experience write p50 (ms) | policy step "
+            "p50 with / without (ms) | Δ p50 (ms) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for _size, row in sorted(ls["sizes"].items(), key=lambda kv: int(kv[0])):
+            options = row.get("option_judgments_per_step_ms", {}).get("p50", float("nan"))
             lines.append(
                 f"| {row['lessons']} | {row['load_s']:.1f} | {row['query_ms']['p50']:.2f} | "
-                f"{row['query_ms']['p99']:.2f} | {row['lessons_for_uncached_ms']['p50']:.2f} | "
+                f"{row['query_ms']['p99']:.2f} | {row['lessons_for_uncached_ms']['p50']:.2f} | {options:.2f} | "
                 f"{row['reflection_lesson_write_ms']['p50']:.2f} | {row['reflection_lesson_write_ms']['p99']:.2f} | "
                 f"{row['reflection_experience_write_ms']['p50']:.2f} | "
                 f"{row['policy_step_with_lessons_ms']['p50']:.2f} / {row['policy_step_without_lessons_ms']['p50']:.2f}"
@@ -782,10 +784,13 @@ def perf_markdown(result: dict[str, Any]) -> str:
         lines += [
             "",
             "query = ChromaLessonIndex.query of one session's 4 sub-instructions at once; with embedding = "
-            "ExperienceRetriever.lessons_for, uncached; lesson write = ChromaLessonIndex.upsert of one "
-            "reflection's experience with 8 lessons; experience write = its ChromaExperienceIndex.upsert; policy "
-            "step = BuiltinPolicy.decide on the same context with the store's lessons and with none (both orders "
-            "in turn). Targets (issue 11): query < 20 ms p50, write < 50 ms p50, policy +≤ 5 ms at 100k.",
+            "ExperienceRetriever.lessons_for, uncached; option judgments per step = "
+            "ExperienceRetriever.option_judgments of 5 options at once (k as the policy asks); lesson write = "
+            "ChromaLessonIndex.upsert of one reflection's experience with 18 lessons (11 option judgments); "
+            "experience write = its ChromaExperienceIndex.upsert; policy step = BuiltinPolicy.decide on the same "
+            "context with the store's lessons and option judgments and with none (both orders in turn). Lessons "
+            "are 60 % option judgments, 30 % move, 10 % stop. Targets (issue 11): query < 20 ms p50, write < 50 "
+            "ms p50, policy +≤ 5 ms at 100k.",
             "",
         ]
     ps = result.get("prompt_size")
