@@ -4,7 +4,8 @@ against the next reference viewpoint."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 from app.core.decision import Action, Decision
@@ -45,3 +46,18 @@ def reference_walk(
             Decision(step_index=i, viewpoint_id=vp, thinking="", planning="", action=Action.move(nxt))
         )
         heading = world.heading_after_move(episode.scan, vp, nxt)
+
+
+def tally(counts: Counter[str], walk: Iterable[tuple[int, Decision, str | None]]) -> None:
+    """Score one reference walk into `counts`: m0/n0 right first moves of all first moves, m1/n1 the same for
+    later moves, early the stops before the last place, stop/nstop the stops at the last place."""
+    for i, decision, nxt in walk:
+        stopped = decision.action.type == "stop"
+        if nxt is None:
+            counts["nstop"] += 1
+            counts["stop"] += stopped
+            return
+        key = "0" if i == 0 else "1"
+        counts["n" + key] += 1
+        counts["m" + key] += decision.action.type == "move" and decision.action.viewpoint_id == nxt
+        counts["early"] += stopped

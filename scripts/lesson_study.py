@@ -12,6 +12,7 @@ from __future__ import annotations
 import random
 import sys
 import time
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from app.core.policy import LessonContext
 from app.core.ports import LessonHit
 from app.sim.worlds import open_world
 from bench.harness import load_embedder, read_experiences
-from bench.teacher_forced import reference_walk
+from bench.teacher_forced import reference_walk, tally
 
 fill, split, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 variants = [("base", {})]
@@ -76,7 +77,7 @@ eps = world.episodes(split)
 random.Random(0).shuffle(eps)
 eps = eps[:n]
 policies = {name: BuiltinPolicy(emb, replace(BuiltinParams(), **kv)) for name, kv in variants}
-stats = {name: dict(m0=0, n0=0, m1=0, n1=0, early=0, stop=0, nstop=0) for name in policies}
+stats: dict[str, Counter[str]] = {name: Counter() for name in policies}
 
 
 def report():
@@ -101,17 +102,7 @@ for e_i, ep in enumerate(eps):
         stop=knn(stop_vecs, stop_l, [subs[-1].target_text], 48)[0],
     )
     for name, pol in policies.items():
-        st = stats[name]
-        for i, d, nxt in reference_walk(world, ep, pol, lessons):
-            if nxt is None:
-                st["nstop"] += 1
-                st["stop"] += d.action.type == "stop"
-                break
-            ok = d.action.type == "move" and d.action.viewpoint_id == nxt
-            key = "0" if i == 0 else "1"
-            st["n" + key] += 1
-            st["m" + key] += ok
-            st["early"] += d.action.type == "stop"
+        tally(stats[name], reference_walk(world, ep, pol, lessons))
 print(f"{len(eps)} episodes of {split} in {time.time() - t0:.0f}s")
 report()
 print(dict(variants))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import random
 import sys
 import time
+from collections import Counter
 from typing import Any
 
 import numpy as np
@@ -32,7 +33,7 @@ from app.core.policy import LessonContext
 from app.core.ports import LessonHit
 from app.sim.worlds import open_world
 from bench.harness import load_embedder
-from bench.teacher_forced import reference_walk
+from bench.teacher_forced import reference_walk, tally
 
 n_train, n_val = int(sys.argv[1]), int(sys.argv[2])
 variants: list[tuple[str, dict[str, float] | None]] = [("base", None)]
@@ -124,18 +125,10 @@ eps = eps[:n_val]
 policies = {name: OptionVotes(cfg) for name, cfg in variants}
 # The vote runs where lessons do: give every step a (never voting) stop lesson so `_lesson_votes` is called.
 dummy = LessonContext(stop=[LessonHit(Lesson(kind="stop", goal="-", step_index=0), 0.0, "-", "-")])
-stats = {name: {"m0": 0, "n0": 0, "m1": 0, "n1": 0, "stop": 0, "nstop": 0} for name in policies}
+stats: dict[str, Counter[str]] = {name: Counter() for name in policies}
 for ep in eps:
     for name, pol in policies.items():
-        st = stats[name]
-        for i, d, nxt in reference_walk(world, ep, pol, dummy):
-            if nxt is None:
-                st["nstop"] += 1
-                st["stop"] += d.action.type == "stop"
-                break
-            key = "0" if i == 0 else "1"
-            st["n" + key] += 1
-            st["m" + key] += d.action.type == "move" and d.action.viewpoint_id == nxt
+        tally(stats[name], reference_walk(world, ep, pol, dummy))
 print(f"{len(eps)} val_seen episodes in {time.time() - t0:.0f}s")
 for name, st in stats.items():
     print(
