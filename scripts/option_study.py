@@ -20,20 +20,13 @@ from __future__ import annotations
 import random
 import sys
 import time
-from collections import Counter
-from typing import Any
 
 import numpy as np
 
 from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
-from app.core.instruction import split_instruction
-from app.core.lessons import Lesson
-from app.core.perception import candidate_lines
-from app.core.policy import LessonContext
-from app.core.ports import LessonHit
 from app.sim.worlds import open_world
 from bench.harness import load_embedder
-from bench.teacher_forced import reference_walk, tally
+from bench.teacher_forced import accuracy, compare, judgment_keys, reference_judgments
 
 n_train, n_val = int(sys.argv[1]), int(sys.argv[2])
 variants: list[tuple[str, dict[str, float] | None]] = [("base", None)]
@@ -42,41 +35,13 @@ for arg in sys.argv[3:]:
     variants.append((name, {k: float(v) for k, v in (x.split(":") for x in kv.split(",") if x)}))
 
 
-def judgments(split: str, n: int) -> list[dict[str, Any]]:
-    world = open_world(split)
-    eps = world.episodes(split)
-    random.Random(0).shuffle(eps)
-    rows = []
-    for ep in eps[:n]:
-        g = world.graph(ep.scan)
-        goal = ep.path[-1]
-        length = max(g.path_length(list(ep.path)), 1e-6)
-        subs = split_instruction(ep.instruction)
-        heading = ep.heading
-        for i, vp in enumerate(ep.path[:-1]):
-            obs = world.observe(ep.scan, vp, heading)
-            here = g.distance(vp, goal)
-            sub = subs[min(int((1.0 - min(here / length, 1.0)) * len(subs)), len(subs) - 1)].text
-            ds = [(g.distance(ln.viewpoint_id, goal), ln) for ln in candidate_lines(obs)]
-            best = min(ds, key=lambda x: x[0])
-            for d, ln in ds:
-                right = ln is best[1] and d < here - 1e-6
-                label = 1 if right else (-1 if d > here + 1e-6 or ln is not best[1] else 0)
-                rows.append({"goal": sub, "text": ln.text or ln.direction, "y": label})
-            heading = world.heading_after_move(ep.scan, vp, ep.path[i + 1])
-    return rows
-
-
 emb = load_embedder()
 t0 = time.time()
-rows = judgments("r2r:train", n_train)
-goals = sorted({r["goal"] for r in rows})
-texts = sorted({r["text"] for r in rows})
-gi = {g: i for i, g in enumerate(goals)}
-ti = {t: i for i, t in enumerate(texts)}
-gv, tv = emb.embed(goals), emb.embed(texts)
-G = gv[[gi[r["goal"]] for r in rows]]
-T = tv[[ti[r["text"]] for r in rows]]
+train = open_world("r2r:train")
+train_eps = train.episodes("r2r:train")
+random.Random(0).shuffle(train_eps)
+rows = reference_judgments(train, train_eps[:n_train])
+G, T = judgment_keys(emb, rows)
 Y = np.array([r["y"] for r in rows], dtype=float)
 print(
     f"{len(rows)} option judgments from {n_train} train episodes, embedded in {time.time() - t0:.0f}s",
@@ -123,19 +88,10 @@ eps = world.episodes("r2r:val_seen")
 random.Random(0).shuffle(eps)
 eps = eps[:n_val]
 policies = {name: OptionVotes(cfg) for name, cfg in variants}
-# The vote runs where lessons do: give every step a (never voting) stop lesson so `_lesson_votes` is called.
-dummy = LessonContext(stop=[LessonHit(Lesson(kind="stop", goal="-", step_index=0), 0.0, "-", "-")])
-stats: dict[str, Counter[str]] = {name: Counter() for name in policies}
-for ep in eps:
-    for name, pol in policies.items():
-        tally(stats[name], reference_walk(world, ep, pol, dummy))
+stats = compare(world, eps, policies)
 print(f"{len(eps)} val_seen episodes in {time.time() - t0:.0f}s")
 for name, st in stats.items():
-    print(
-        f"{name:>10}: first move {100 * st['m0'] / st['n0']:.1f}  later {100 * st['m1'] / max(st['n1'], 1):.1f}  "
-        f"all {100 * (st['m0'] + st['m1']) / (st['n0'] + st['n1']):.1f}  "
-        f"stops at the goal {100 * st['stop'] / st['nstop']:.1f}  n={st['n0'] + st['n1']}"
-    )
+    print(f"{name:>10}: {accuracy(st)}")
 for name, pol in policies.items():
     if pol.sims:
         q = np.percentile(pol.sims, [10, 50, 90])
