@@ -4,6 +4,7 @@ against the next reference viewpoint."""
 
 from __future__ import annotations
 
+import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -127,3 +128,13 @@ def judgment_keys(embedder: Any, rows: list[dict[str, Any]]) -> tuple[np.ndarray
     ti = {t: i for i, t in enumerate(texts)}
     gv, tv = embedder.embed(goals), embedder.embed(texts)
     return gv[[gi[r["goal"]] for r in rows]], tv[[ti[r["text"]] for r in rows]]
+
+
+def split_by_building(episodes: Iterable[Episode]) -> tuple[list[Episode], list[Episode]]:
+    """The episodes of one half of the buildings and those of the other, in order: halves fixed by a stable hash
+    of the scan id (not Python's salted one), so a study learns in some buildings and decides in others."""
+    learn: list[Episode] = []
+    decide: list[Episode] = []
+    for ep in episodes:
+        (learn if zlib.crc32(ep.scan.encode()) % 2 == 0 else decide).append(ep)
+    return learn, decide

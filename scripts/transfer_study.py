@@ -23,7 +23,6 @@ import random
 import re
 import sys
 import time
-import zlib
 from collections import Counter
 from typing import Any
 
@@ -33,7 +32,7 @@ from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
 from app.core.landmarks import LandmarkMatcher
 from app.sim.worlds import open_world
 from bench.harness import load_embedder
-from bench.teacher_forced import accuracy, compare, judgment_keys, reference_judgments
+from bench.teacher_forced import accuracy, compare, judgment_keys, reference_judgments, split_by_building
 
 ACTION_WORDS = frozenset(
     [
@@ -77,11 +76,6 @@ _WORD = re.compile(r"[a-z]+")
 LANDMARKS = LandmarkMatcher()
 
 
-def judging_half(scan: str) -> bool:
-    """Half of the train buildings, fixed by the scan id (a stable hash, not Python's salted one)."""
-    return zlib.crc32(scan.encode()) % 2 == 0
-
-
 def goal_terms(goal: str) -> list[str]:
     words = set(_WORD.findall(goal.lower()))
     return ["*"] + sorted(words & ACTION_WORDS) + ["l:" + t for t in LANDMARKS.extract(goal)]
@@ -105,8 +99,8 @@ t0 = time.time()
 world = open_world("r2r:train")
 eps = world.episodes("r2r:train")
 random.Random(0).shuffle(eps)
-judge_eps = [e for e in eps if judging_half(e.scan)][:n_judge]
-decide_eps = [e for e in eps if not judging_half(e.scan)][:n_decide]
+judge_half, decide_half = split_by_building(eps)
+judge_eps, decide_eps = judge_half[:n_judge], decide_half[:n_decide]
 rows = reference_judgments(world, judge_eps)
 Y = np.array([r["y"] for r in rows], dtype=float)
 base_rate = float((Y > 0).mean())

@@ -4,7 +4,7 @@ course, at every place of a reference path."""
 from __future__ import annotations
 
 from app.sim.synthetic import SyntheticWorld
-from bench.teacher_forced import reference_judgments
+from bench.teacher_forced import reference_judgments, split_by_building
 
 
 def test_every_place_of_the_reference_path_judges_all_its_options_and_names_at_most_one_the_way() -> None:
@@ -25,3 +25,11 @@ def test_every_place_of_the_reference_path_judges_all_its_options_and_names_at_m
         assert graph.distance(episode.path[i + 1], episode.goal) < here
         heading = world.heading_after_move(episode.scan, vp, episode.path[i + 1])
     assert start == len(rows) and {r["y"] for r in rows} <= {1, 0, -1}
+
+
+def test_the_building_split_never_puts_one_building_in_both_halves() -> None:
+    world = SyntheticWorld(seed=0)
+    episodes = world.episodes("synthetic:test")
+    learn, decide = split_by_building(episodes)
+    assert len(learn) + len(decide) == len(episodes) and learn and decide
+    assert not {e.scan for e in learn} & {e.scan for e in decide}
