@@ -455,10 +455,14 @@ class BuiltinPolicy:
         p = self.params
         if p.w_option <= 0.0 or p.option_shots <= 0 or not scored:
             return
+        # A vote lies within ±w_option, so an option scoring more than 2 × w_option below the best cannot be
+        # chosen whatever its judgments say: it is not asked about (the decision is the same, the query smaller).
+        top = max(s.score for s in scored)
+        asked = [i for i, s in enumerate(scored) if s.score >= top - 2.0 * p.w_option]
         goal = self.embedder.embed([view.subs[progress.index].text])[0]
-        found = judge.near(goal, view.cand_vecs, p.option_shots)  # `scored` is still in view.lines' order
+        found = judge.near(goal, view.cand_vecs[asked], p.option_shots)  # `scored` is in view.lines' order
         voted: list[tuple[float, int, _Scored]] = []
-        for s, all_hits in zip(scored, found, strict=True):
+        for s, all_hits in zip([scored[i] for i in asked], found, strict=True):
             hits = [h for h in all_hits if h.similarity >= p.option_floor]
             if not hits:
                 continue

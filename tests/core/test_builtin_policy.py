@@ -6,6 +6,7 @@ import math
 import re
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import Any
 
 import pytest
 
@@ -456,3 +457,45 @@ def test_option_judgments_unlike_the_options_or_the_sub_goal_do_not_vote(
     ctx = replace(_ctx(_bathroom(), instruction), lessons=LessonContext(options=judge))
     decision = policy.decide_sync(ctx)
     assert decision.action == Action.move("sink") and "judgments of options" not in decision.thinking
+
+
+def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_the_same(
+    policy: BuiltinPolicy, embedder
+) -> None:
+    """A vote lies within ±w_option, so an option scoring more than 2 × w_option below the best is not looked up
+    (a smaller per-step query): here the way back, where the agent has been, is not chosen although its judgments
+    say it is the way; with a weight large enough to matter it is asked about and wins."""
+    instruction = "Exit the bathroom. Stop at the top of the stairs."
+    came_from = make.observation(
+        "entry", description="a hallway", candidates=[make.candidate("bath", distance=2.0, text="a bathroom")]
+    )
+    bathroom = make.observation(
+        "bath",
+        description="a small bathroom",
+        candidates=[
+            make.candidate("sink", 0.4, distance=2.0, text="a bathroom with a sink and a mirror"),
+            make.candidate("hall", -0.4, distance=2.0, text="a wooden door opening onto a corridor"),
+            make.candidate("entry", 3.1, distance=2.0, text="a hallway with a rug"),
+        ],
+    )
+    judge = _judged_elsewhere(
+        embedder,
+        ("Exit the bathroom", "a hallway with a rug", "the_way"),
+        ("Exit the bathroom", "a wooden door opening onto a corridor", "not_the_way"),
+    )
+    asked: list[int] = []
+
+    class Counting:
+        def near(self, goal: Any, options: Any, k: int) -> Any:
+            asked.append(len(options))
+            return judge.near(goal, options, k)
+
+    ctx = replace(
+        _ctx(bathroom, instruction, prev=[(came_from, make.decision(0, "entry", "bath"))]),
+        lessons=LessonContext(options=Counting()),
+    )
+    decision = policy.decide_sync(replace(ctx, policy_state={}))
+    assert asked == [2] and decision.action != Action.move("entry")
+    heavy = BuiltinPolicy(embedder, replace(policy.params, w_option=3.0))
+    assert heavy.decide_sync(replace(ctx, policy_state={})).action == Action.move("entry")
+    assert asked == [2, 3]
