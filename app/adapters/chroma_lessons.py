@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
+from cachetools import LRUCache
 
 from app.adapters.chroma_index import fleet_collection, reachable
 from app.adapters.embedder import collection_safe
@@ -26,6 +28,7 @@ from app.core.lessons import KEY_PARTS, LessonKind
 from app.core.ports import LessonHit
 
 COLLECTION_PREFIX = "sevln-lessons-"
+FETCHED_RECORDS = 50_000  # lessons kept in memory once fetched (~1 kB each): the ones steps keep asking for
 
 
 def lesson_collection_name(kind: LessonKind, model_name: str, fleet: str = DEFAULT_FLEET) -> str:
@@ -44,6 +47,8 @@ class ChromaLessonIndex:
         self._lock = threading.Lock()
         self._collections = {kind: self._open(kind) for kind in KINDS}
         self._batch = int(getattr(client, "get_max_batch_size", lambda: 5000)())
+        # The records already fetched, parsed, by id; bounded, the least recently used dropped first.
+        self._fetched: LRUCache[str, LessonHit] = LRUCache(maxsize=FETCHED_RECORDS)
 
     def _open(self, kind: LessonKind) -> Any:
         return self.client.get_or_create_collection(
@@ -76,29 +81,33 @@ class ChromaLessonIndex:
                     )
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
+        """Ask Chroma for ids and distances only, and fetch the lessons of ids not seen before: fetching
+        documents and metadata is most of a query's cost (~31 ms vs ~7 ms for 5 queries x 64 at 20k records),
+        and a record's id stands for one lesson (`record_id`), so what was fetched stays right."""
         queries = np.asarray(vectors, dtype=np.float32).reshape(-1, self.dimension * KEY_PARTS[kind])
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
         collection = self._collections[kind]
         with self._lock, reachable():  # an empty collection answers empty lists (no count() round trip)
-            result = collection.query(
-                query_embeddings=queries, n_results=k, include=["documents", "metadatas", "distances"]
-            )
-        out: list[list[LessonHit]] = []
-        for docs, metas, dists in zip(
-            result.get("documents") or [],
-            result.get("metadatas") or [],
-            result.get("distances") or [],
-            strict=True,
-        ):
-            out.append(
-                [
-                    hit_of(doc, dict(meta or {}), 1.0 - float(dist))
-                    for doc, meta, dist in zip(docs, metas, dists, strict=True)
-                    if doc is not None
-                ]
-            )
-        return out
+            result = collection.query(query_embeddings=queries, n_results=k, include=["distances"])
+            ids: list[list[str]] = [list(row) for row in result.get("ids") or []]
+            known = {i: self._fetched[i] for row in ids for i in row if i in self._fetched}
+            missing = sorted({i for row in ids for i in row} - known.keys())
+            if missing:
+                got = collection.get(ids=missing, include=["documents", "metadatas"])
+                for rid, doc, meta in zip(
+                    got["ids"], got.get("documents") or [], got.get("metadatas") or [], strict=True
+                ):
+                    if doc is not None:
+                        known[rid] = self._fetched[rid] = hit_of(doc, dict(meta or {}), 0.0)
+        return [
+            [
+                replace(known[rid], similarity=1.0 - float(dist))
+                for rid, dist in zip(row, dists, strict=True)
+                if rid in known
+            ]
+            for row, dists in zip(ids, result.get("distances") or [], strict=True)
+        ]
 
     def delete(self, experience_ids: Sequence[str]) -> None:
         if not experience_ids:

@@ -3,6 +3,7 @@ and how a stored record becomes a LessonHit."""
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,8 +35,17 @@ def lesson_records(
         if path is not None:
             meta["path_id"] = str(path)
         for i, (lesson, vec) in enumerate(zip(exp.lessons, vecs, strict=True)):
-            records[lesson.kind].append((f"{exp.id}:{i}", lesson, vec, {**meta, "trust": lesson.trust}))
+            records[lesson.kind].append(
+                (record_id(exp, i, lesson), lesson, vec, {**meta, "trust": lesson.trust})
+            )
     return records
+
+
+def record_id(experience: Experience, position: int, lesson: Lesson) -> str:
+    """The index id of an experience's `position`-th lesson, ending in a digest of the lesson and where it came
+    from: an id always stands for the same record, so an index may keep what it fetched for it."""
+    where = f"{experience.environment_id}\n{experience.metadata.get('path_id')}\n{lesson.model_dump_json()}"
+    return f"{experience.id}:{position}:{hashlib.blake2b(where.encode(), digest_size=8).hexdigest()}"
 
 
 def lesson_entries(metadatas: Sequence[dict[str, Any] | None]) -> dict[str, tuple[int, int]]:

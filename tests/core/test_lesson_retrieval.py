@@ -240,3 +240,31 @@ def test_a_session_whose_store_fails_decides_without_option_judgments(embedder: 
     judge = SessionOptionJudgments(ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken()))
     options = embedder.embed(["a door", "a window"])
     assert judge.near(embedder.embed(["Exit"])[0], options, 8) == [[], []]
+
+
+def test_an_index_that_fetched_a_lesson_sees_it_change_when_another_process_rewrites_it(
+    embedder: Any, tmp_path: Path
+) -> None:
+    """The Chroma lesson index keeps the lessons it fetched by record id; a record's id names its content, so a
+    rewrite made through another index on the same store (another API process) is never answered stale."""
+    client = make_client(path=tmp_path / "chroma")
+    dims = {"model_name": embedder.model_name, "dimension": embedder.dimension}
+    api_a = ExperienceRetriever(
+        embedder, ChromaExperienceIndex(client, **dims), ChromaLessonIndex(client, **dims)
+    )
+    api_b = ExperienceRetriever(
+        embedder, ChromaExperienceIndex(client, **dims), ChromaLessonIndex(client, **dims)
+    )
+    hall, _ = _judged()
+    api_a.add([hall])
+    goal = embedder.embed(["Exit the bathroom"])[0]
+    option = embedder.embed(["a hallway with a door"])
+    assert api_a.option_judgments(goal, option, 1)[0][0].lesson.verdict == "the_way"  # fetched once, kept
+    flipped = [
+        lesson.model_copy(update={"verdict": "not_the_way"}) if lesson.verdict == "the_way" else lesson
+        for lesson in hall.lessons
+    ]
+    api_b.add([hall.model_copy(update={"lessons": flipped, "version": hall.version + 1})])
+    (hits,) = api_a.option_judgments(goal, option, 1)
+    assert (hits[0].lesson.option_text, hits[0].lesson.verdict) == ("a hallway with a door", "not_the_way")
+    assert api_a.option_judgments(goal, option, 1)[0][0].lesson.verdict == "not_the_way"
