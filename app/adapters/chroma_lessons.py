@@ -82,8 +82,9 @@ class ChromaLessonIndex:
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
         """Ask Chroma for ids and distances only, and fetch the lessons of ids not seen before: fetching
-        documents and metadata is most of a query's cost (~31 ms vs ~7 ms for 5 queries x 64 at 20k records),
-        and a record's id stands for one lesson (`record_id`), so what was fetched stays right."""
+        documents and metadata is most of a query's cost, and a session's steps ask for many of the same
+        judgments (in closed loop this halves the policy's per-step time; docs/benchmarks.md). A record's id
+        stands for one lesson (`record_id`), so what was fetched stays right."""
         queries = np.asarray(vectors, dtype=np.float32).reshape(-1, self.dimension * KEY_PARTS[kind])
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
