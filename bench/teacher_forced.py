@@ -20,6 +20,10 @@ from app.core.ports import LessonHit
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.world import Episode, NavigationWorld
 
+# What a study's steps are given: one stop lesson that never votes, so the policy's `_lesson_votes` (which a
+# study replaces with its own vote) runs at every step.
+STUDY_LESSONS = LessonContext(stop=[LessonHit(Lesson(kind="stop", goal="-", step_index=0), 0.0, "-", "-")])
+
 
 def reference_walk(
     world: NavigationWorld, episode: Episode, policy: Any, lessons: LessonContext
@@ -98,13 +102,12 @@ def reference_judgments(world: NavigationWorld, episodes: Iterable[Episode]) -> 
 def compare(
     world: NavigationWorld, episodes: Iterable[Episode], policies: dict[str, Any]
 ) -> dict[str, Counter[str]]:
-    """Walk every episode teacher-forced under each policy whose lesson vote a study replaces, tallied by name.
-    Every step gets one (never voting) stop lesson so the policy's `_lesson_votes` runs."""
-    lessons = LessonContext(stop=[LessonHit(Lesson(kind="stop", goal="-", step_index=0), 0.0, "-", "-")])
+    """Walk every episode teacher-forced under each policy whose lesson vote a study replaces, tallied by name
+    (every step gets `STUDY_LESSONS`)."""
     stats: dict[str, Counter[str]] = {name: Counter() for name in policies}
     for ep in episodes:
         for name, policy in policies.items():
-            tally(stats[name], reference_walk(world, ep, policy, lessons))
+            tally(stats[name], reference_walk(world, ep, policy, STUDY_LESSONS))
     return stats
 
 

@@ -23,12 +23,9 @@ from sklearn.neighbors import KNeighborsClassifier
 from sklearn.preprocessing import StandardScaler
 
 from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
-from app.core.lessons import Lesson
-from app.core.policy import LessonContext
-from app.core.ports import LessonHit
 from app.sim.worlds import open_world
 from bench.harness import load_embedder
-from bench.teacher_forced import accuracy, compare, reference_walk, split_by_building
+from bench.teacher_forced import STUDY_LESSONS, accuracy, compare, reference_walk, split_by_building
 
 PARTS = ("text", "next", "turn", "forward", "stairs", "revisit")
 DIRECTIONS = ("front", "left", "right", "behind")
@@ -75,11 +72,10 @@ random.Random(0).shuffle(eps)
 learn, decide = split_by_building(eps)
 learn, decide = learn[:n_learn], decide[:n_decide]
 recorder = Scoring(emb)
-dummy = LessonContext(stop=[LessonHit(Lesson(kind="stop", goal="-", step_index=0), 0.0, "-", "-")])
 X: list[np.ndarray] = []
 Y: list[float] = []
 for ep in learn:
-    for _, _, nxt in reference_walk(world, ep, recorder, dummy):
+    for _, _, nxt in reference_walk(world, ep, recorder, STUDY_LESSONS):
         if nxt is not None:
             ids, rows = recorder.last
             X.append(rows)

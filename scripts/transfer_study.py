@@ -4,9 +4,9 @@ building: judgments from the train scans of one half, decisions in the other hal
 
 usage: PYTHONPATH=. python scripts/transfer_study.py N_JUDGE N_DECIDE [name=param:value,param:value ...]
 The first N_JUDGE episodes (seeded shuffle, seed 0) of r2r:train whose scan falls in the judging half are walked
-along their reference paths and every listed option at every place is judged (+1 the one nearest the goal when it
-brings the agent closer, -1 the others, under the sub-instruction due by progress: what reflection's judge writes
-for an agent on course). The first N_DECIDE episodes of the other half are then walked along their reference
+along their reference paths and every listed option at every place is judged under the sub-instruction due by
+progress, as reflection's judge does for an agent on course (bench/teacher_forced.reference_judgments: +1 the one
+nearest the goal when it brings the agent closer, 0 that one when it does not, -1 the others). The first N_DECIDE episodes of the other half are then walked along their reference
 paths; at each place every variant adds a vote to every candidate. Variants:
   kind:knn   the product's vote: softmax-weighted verdicts of the k nearest judgments by (goal, option) cosine
              (params w, k, beta, floor)
