@@ -158,13 +158,27 @@ def summary(result: BenchResult) -> dict[str, Any]:
 
 
 def _git_commit() -> str | None:
+    """The commit of the checkout this benchmark's code runs from (not of the working directory: runs are often
+    started from a results folder), with "-dirty" when tracked files differ from it; None outside a checkout."""
+    here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=False
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5, check=False
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
         )
     except OSError:
         return None
-    return out.stdout.strip() or None
+    commit = head.stdout.strip() if head.returncode == 0 else ""
+    if not commit:
+        return None
+    return f"{commit}-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else commit
 
 
 def build_report(result: BenchResult) -> dict[str, Any]:

@@ -163,3 +163,24 @@ def test_distribution_is_numpys_linear_percentile_and_rolling() -> None:
     assert stats["p90"] == round(float(np.percentile(values, 90)), 3) == 4.6  # linear, not nearest rank
     assert distribution([])["n"] == 0
     assert rolling(np.array([1.0, 0.0, 1.0, 1.0]), 2).tolist() == [1.0, 0.5, 0.5, 1.0]
+
+
+def test_the_report_names_the_checkouts_commit_even_when_run_from_another_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+    import subprocess
+
+    from bench.report import _git_commit
+
+    repo = Path(__file__).resolve().parents[2]
+    if shutil.which("git") is None or not (repo / ".git").exists():
+        pytest.skip("needs git and a git checkout of this repository (the commit is read from it)")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True)
+    monkeypatch.chdir(tmp_path)  # a results folder outside the checkout, as in `cd runs && sevln bench run`
+    commit = _git_commit()
+    assert commit is not None and commit.removesuffix("-dirty") == head.stdout.strip()
+    tracked_clean = not subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True, text=True
+    ).stdout.strip()
+    assert commit.endswith("-dirty") is not tracked_clean
