@@ -176,7 +176,9 @@ def test_the_report_names_the_checkouts_commit_even_when_run_from_another_folder
     repo = Path(__file__).resolve().parents[2]
     if shutil.which("git") is None or not (repo / ".git").exists():
         pytest.skip("needs git and a git checkout of this repository (the commit is read from it)")
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=False)
+    if head.returncode != 0:
+        pytest.skip(f"git cannot read this checkout here: {head.stderr.strip()}")
     monkeypatch.chdir(tmp_path)  # a results folder outside the checkout, as in `cd runs && sevln bench run`
     commit = _git_commit()
     assert commit is not None and commit.removesuffix("-dirty") == head.stdout.strip()
