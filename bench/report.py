@@ -162,6 +162,17 @@ def _git_commit() -> str | None:
     started from a results folder), with "-dirty" when tracked files differ from it; None outside a checkout."""
     here = Path(__file__).resolve().parent
     try:
+        # Installed into some other repository's folder (site-packages of a venv inside it), this file is not
+        # tracked there: say nothing rather than name that repository's commit.
+        tracked = subprocess.run(
+            ["git", "ls-files", "--error-unmatch", Path(__file__).name],
+            cwd=here,
+            capture_output=True,
+            timeout=5,
+            check=False,
+        )
+        if tracked.returncode != 0:
+            return None
         head = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5, check=False
         )

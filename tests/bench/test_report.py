@@ -186,3 +186,38 @@ def test_the_report_names_the_checkouts_commit_even_when_run_from_another_folder
         ["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True, text=True
     ).stdout.strip()
     assert commit.endswith("-dirty") is not tracked_clean
+
+
+def test_a_copy_of_the_benchmark_inside_another_repository_names_no_commit(tmp_path: Path) -> None:
+    import importlib.util
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None:
+        pytest.skip("needs git (the commit is read with it)")
+    other = tmp_path / "someone-elses-repo"
+    other.mkdir()
+    subprocess.run(["git", "init", "-q"], cwd=other, check=True)
+    subprocess.run(  # a repository with a commit of its own, which the copy must not claim
+        [
+            "git",
+            "-c",
+            "user.name=t",
+            "-c",
+            "user.email=t@example.org",
+            "commit",
+            "-q",
+            "--allow-empty",
+            "-m",
+            "x",
+        ],
+        cwd=other,
+        check=True,
+    )
+    copy = other / "report.py"  # as if installed into a venv inside that repository: not tracked there
+    shutil.copy(Path(__file__).resolve().parents[2] / "bench" / "report.py", copy)
+    spec = importlib.util.spec_from_file_location("report_copy", copy)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module._git_commit() is None
