@@ -161,29 +161,19 @@ def _git_commit() -> str | None:
     """The commit of the checkout this benchmark's code runs from (not of the working directory: runs are often
     started from a results folder), with "-dirty" when tracked files differ from it; None outside a checkout."""
     here = Path(__file__).resolve().parent
+
+    def git(*args: str, timeout: float = 5) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            ["git", *args], cwd=here, capture_output=True, text=True, timeout=timeout, check=False
+        )
+
     try:
         # Installed into some other repository's folder (site-packages of a venv inside it), this file is not
         # tracked there: say nothing rather than name that repository's commit.
-        tracked = subprocess.run(
-            ["git", "ls-files", "--error-unmatch", Path(__file__).name],
-            cwd=here,
-            capture_output=True,
-            timeout=5,
-            check=False,
-        )
-        if tracked.returncode != 0:
+        if git("ls-files", "--error-unmatch", Path(__file__).name).returncode != 0:
             return None
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5, check=False
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=here,
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=False,
-        )
+        head = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", timeout=10)
     except OSError:
         return None
     commit = head.stdout.strip() if head.returncode == 0 else ""
