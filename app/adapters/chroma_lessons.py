@@ -21,10 +21,17 @@ from cachetools import LRUCache
 
 from app.adapters.chroma_index import fleet_collection, reachable
 from app.adapters.embedder import collection_safe
-from app.adapters.lesson_records import KINDS, hit_of, lesson_entries, lesson_records
+from app.adapters.lesson_records import (
+    EUCLIDEAN_KINDS,
+    KINDS,
+    hit_of,
+    key_dimension,
+    lesson_entries,
+    lesson_records,
+)
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
-from app.core.lessons import KEY_PARTS, LessonKind
+from app.core.lessons import LessonKind
 from app.core.ports import LessonHit
 
 COLLECTION_PREFIX = "sevln-lessons-"
@@ -54,10 +61,10 @@ class ChromaLessonIndex:
         return self.client.get_or_create_collection(
             lesson_collection_name(kind, self.model_name, self.fleet),
             embedding_function=None,
-            configuration={"hnsw": {"space": "cosine"}},
+            configuration={"hnsw": {"space": "l2" if kind in EUCLIDEAN_KINDS else "cosine"}},
             metadata={
                 "embedding_model": self.model_name,
-                "dimension": self.dimension * KEY_PARTS[kind],
+                "dimension": key_dimension(kind, self.dimension),
                 "kind": kind,
             },
         )
@@ -85,7 +92,8 @@ class ChromaLessonIndex:
         documents and metadata is most of a query's cost, and a session's steps ask for many of the same
         judgments (in closed loop this halves the policy's per-step time; docs/benchmarks.md). A record's id
         stands for one lesson (`record_id`), so what was fetched stays right."""
-        queries = np.asarray(vectors, dtype=np.float32).reshape(-1, self.dimension * KEY_PARTS[kind])
+        queries = np.asarray(vectors, dtype=np.float32).reshape(-1, key_dimension(kind, self.dimension))
+        euclidean = kind in EUCLIDEAN_KINDS
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
         collection = self._collections[kind]
@@ -103,7 +111,7 @@ class ChromaLessonIndex:
                         known[rid] = self._fetched[rid] = hit_of(doc, dict(meta or {}), 0.0)
         return [
             [
-                replace(known[rid], similarity=1.0 - float(dist))
+                replace(known[rid], similarity=-float(dist) if euclidean else 1.0 - float(dist))
                 for rid, dist in zip(row, dists, strict=True)
                 if rid in known
             ]

@@ -10,10 +10,21 @@ from typing import Any
 import numpy as np
 
 from app.core.experience import Experience
-from app.core.lessons import Lesson, LessonKind
+from app.core.lessons import KEY_PARTS, Lesson, LessonKind
 from app.core.ports import LessonHit
+from app.core.stopping import STATE_SCALES
 
-KINDS: tuple[LessonKind, ...] = ("move", "stop", "option")
+KINDS: tuple[LessonKind, ...] = ("move", "stop", "option", "stop_state")
+# Text keys are compared by cosine; a stop-state judgment's scaled state by (squared) Euclidean distance, its
+# similarity the distance negated, so nearer is larger for every kind.
+EUCLIDEAN_KINDS: tuple[LessonKind, ...] = ("stop_state",)
+
+
+def key_dimension(kind: LessonKind, embedding_dimension: int) -> int:
+    """How wide the keys of `kind` are: KEY_PARTS embeddings side by side, or the stop state's numbers."""
+    if kind in EUCLIDEAN_KINDS:
+        return len(STATE_SCALES)
+    return embedding_dimension * KEY_PARTS[kind]
 
 
 def lesson_records(

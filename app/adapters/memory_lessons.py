@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from app.adapters.lesson_records import KINDS, hit_of, lesson_entries, lesson_records
+from app.adapters.lesson_records import EUCLIDEAN_KINDS, KINDS, hit_of, lesson_entries, lesson_records
 from app.core.experience import Experience
 from app.core.lessons import LessonKind
 from app.core.ports import LessonHit
@@ -39,7 +39,10 @@ class InMemoryLessonIndex:
             cached = (ids, np.stack([self._rows[kind][i][1] for i in ids]))
             self._matrix[kind] = cached
         ids, matrix = cached
-        sims = queries @ matrix.T
+        if kind in EUCLIDEAN_KINDS:  # negated squared distance, as Chroma's l2 space gives
+            sims = -((queries[:, None, :] - matrix[None, :, :]) ** 2).sum(axis=-1)
+        else:
+            sims = queries @ matrix.T
         out = []
         for row in sims:
             top = np.argsort(-row, kind="stable")[:k]

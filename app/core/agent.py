@@ -31,7 +31,7 @@ from app.core.observation import Observation
 from app.core.perception import candidate_lines
 from app.core.policy import DecisionContext, LessonContext, Policy
 from app.core.ports import UsageSink
-from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments
+from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments, SessionStopStates
 from app.core.scene import SceneDescriber
 from app.core.topological_map import VerbalTopologicalMap
 
@@ -153,7 +153,12 @@ class NavigationAgent:
         def find() -> LessonContext:
             move = retriever.lessons_for([s.text for s in subs], "move", LESSON_SHOTS, exclude)
             stop = retriever.lessons_for([subs[-1].target_text], "stop", LESSON_SHOTS, exclude)[0]
-            return LessonContext(move=move, stop=stop, options=SessionOptionJudgments(retriever, exclude))
+            return LessonContext(
+                move=move,
+                stop=stop,
+                options=SessionOptionJudgments(retriever, exclude),
+                stop_states=SessionStopStates(retriever, exclude),
+            )
 
         try:
             return await asyncio.to_thread(find)

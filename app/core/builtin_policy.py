@@ -20,6 +20,7 @@ from app.core.instruction import SubInstruction, split_instruction
 from app.core.perception import CandidateLine, candidate_lines, scene_description
 from app.core.policy import DecisionContext, OptionJudge
 from app.core.ports import Embedder, LessonHit
+from app.core.stopping import STATE_POLICY_KEY, StopEstimate, StopStates, stop_state
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,19 @@ class BuiltinParams:
     # Stop lessons: a place that looks like where a like-worded final target was (or was not) reached.
     w_lesson_stop: float = 0.0
     lesson_place_floor: float = 0.6
+    # Stop-state judgments (app/core/stopping.py): where the store holds at least this many, the policy stops
+    # where, over that many judged states nearest its own, the place was the destination at least as often as
+    # the next one was, and walks on otherwise; never before this many moves. Chosen on r2r:train by building.
+    stop_state_shots: int = 256
+    stop_state_min_moves: int = 2
+
+
+def _odds(learned: StopEstimate, moves: int) -> str:
+    return (
+        f"in the {learned.rows} past situations most like this one ({moves} moves made, an instruction as long, "
+        f"the target reading as much like this place) the place was the destination {100 * learned.here:.0f}% "
+        f"of the time and the next one {100 * learned.next:.0f}%"
+    )
 
 
 def scene_key(description: str, limit: int = 300) -> str:
@@ -156,15 +170,30 @@ class BuiltinPolicy:
         if ctx.lessons.options is not None:
             self._option_votes(ctx.lessons.options, view, progress, scored, notes)
         final_sim = float(view.here_sim[-1])
+        learned = self._stop_estimate(ctx, progress.moves, final_sim)
         stop_reason = self._stop_reason(
-            progress.moves, progress.index, len(view.subs), final_sim, stop_bias, view.lines, ctx
+            progress.moves, progress.index, len(view.subs), final_sim, stop_bias, view.lines, ctx, learned
         )
+        if learned is not None and stop_reason is None:
+            notes.append("Walking on is the better bet: " + _odds(learned, progress.moves) + ".")
         scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
         ctx.policy_state["sub_index"] = progress.index
         ctx.policy_state["sub_started"] = progress.started
         if stop_reason or not scored:
             return self._stop(ctx, view, progress, stop_reason, final_sim, notes)
         return self._move(ctx, view, progress, scored, notes)
+
+    def _stop_estimate(self, ctx: DecisionContext, moves: int, final_sim: float) -> StopEstimate | None:
+        """Record this step's stop state in the session (reflection judges it), and, where the store holds
+        enough judged states and the move count allows a stop, what the nearest of them say."""
+        p = self.params
+        state = stop_state(moves, ctx.instruction, final_sim)
+        ctx.policy_state.setdefault(STATE_POLICY_KEY, {})[str(ctx.step_index)] = state
+        judge = ctx.lessons.stop_states
+        if judge is None or p.stop_state_shots <= 0 or moves < p.stop_state_min_moves:
+            return None
+        hits = judge.near(state, p.stop_state_shots)
+        return StopStates([h.lesson for h in hits]).estimate(state, p.stop_state_shots)
 
     def _look(self, ctx: DecisionContext) -> _View:
         """Embed the sub-instructions' targets, what is seen here, each candidate's text and the scene, at once."""
@@ -283,18 +312,21 @@ class BuiltinPolicy:
         stop_bias: float,
         lines: list[CandidateLine],
         ctx: DecisionContext,
+        learned: StopEstimate | None = None,
     ) -> str | None:
         p = self.params
         if stop_bias >= p.experience_stop and moves >= 1:
             return "Past experience says this place is the destination"
         if ctx.step_index >= ctx.max_steps - 1:
             return f"This is my last allowed step ({ctx.max_steps})"
+        if not lines:
+            return "There is nowhere to go from here"
+        if learned is not None:
+            return "Stopping here is the better bet: " + _odds(learned, moves) if learned.stop else None
         if moves >= p.max_moves:
             return f"I have walked {moves} moves, the usual length of such a route"
         if moves >= p.min_moves and idx >= n_subs - 1 and final_sim + stop_bias >= p.stop_similarity:
             return "I am on the last part of the instruction and its target is in view"
-        if not lines:
-            return "There is nowhere to go from here"
         return None
 
     def _score(

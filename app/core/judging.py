@@ -11,6 +11,7 @@ from app.core.episode import EpisodeState, Feedback, StepRecord
 from app.core.instruction import split_instruction
 from app.core.lessons import MAX_LESSONS, TRUST, Lesson, clip
 from app.core.navgraph import NavigationGraph
+from app.core.stopping import STATE_POLICY_KEY
 
 SUCCESS_DISTANCE = 3.0
 
@@ -37,8 +38,9 @@ class _Route:
 
 def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Sequence[str]) -> list[Lesson]:
     """Every step judged against the reference path: a move lesson wherever moving on was right, a stop lesson
-    wherever the agent stopped or stood at the destination (so should have stopped), and an option judgment
-    for every listed option wherever it stood on the reference path."""
+    wherever the agent stopped or stood at the destination (so should have stopped), an option judgment
+    for every listed option wherever it stood on the reference path, and a stop-state judgment wherever the
+    policy recorded its stop state (app/core/stopping.py)."""
     if not reference_path or any(vp not in graph for vp in reference_path):
         return []
     route = _Route(graph, reference_path, state.instruction)
@@ -46,8 +48,9 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
     on_path = set(reference_path[:-1])
     lessons: list[Lesson] = []
     options: list[Lesson] = []
+    states = _stop_states(state)
     moves = 0
-    for step in state.steps:
+    for position, step in enumerate(state.steps):
         here = route.distance(step.viewpoint_id)
         if not math.isfinite(here):
             break  # off the registered graph: nothing after this can be judged
@@ -60,9 +63,46 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
         if step.viewpoint_id in on_path:
             on_path.discard(step.viewpoint_id)  # a place revisited is judged once
             options += _option_lessons(step, route, here)
+        recorded = states.get(str(step.step_index))
+        if recorded:
+            following = state.steps[position + 1] if position + 1 < len(state.steps) else None
+            after = route.distance(following.viewpoint_id) if following is not None else math.inf
+            lessons.append(
+                Lesson(
+                    kind="stop_state",
+                    goal=clip(final),
+                    step_index=step.step_index,
+                    moves=moves,
+                    state=recorded,
+                    verdict="stop_here" if here < SUCCESS_DISTANCE else "go_on",
+                    next_verdict=None
+                    if following is None or not math.isfinite(after)
+                    else ("stop_here" if after < SUCCESS_DISTANCE else "go_on"),
+                )
+            )
         if step.decision.action.type == "move":
             moves += 1
     return (lessons + options)[:MAX_LESSONS]
+
+
+def _stop_states(state: EpisodeState) -> dict[str, dict[str, float]]:
+    """The stop state the policy recorded at each step (by step index), where it recorded one: only numbers,
+    whatever the session's policy state holds, so a malformed entry is skipped rather than judged."""
+    raw = state.policy_state.get(STATE_POLICY_KEY)
+    if not isinstance(raw, dict):
+        return {}
+    out: dict[str, dict[str, float]] = {}
+    for key, value in raw.items():
+        if (
+            isinstance(value, dict)
+            and value
+            and all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in value.values()
+            )
+        ):
+            out[str(key)] = {str(k)[:40]: float(v) for k, v in list(value.items())[:8]}
+    return out
 
 
 def _option_lessons(step: StepRecord, route: _Route, here: float) -> list[Lesson]:
@@ -146,7 +186,24 @@ def lessons_from_feedback(state: EpisodeState, feedback: Feedback) -> list[Lesso
     last = state.steps[-1]
     final = split_instruction(state.instruction)[-1].target_text
     moves = sum(1 for s in state.steps if s.decision.action.type == "move")
-    return [
+    recorded = _stop_states(state).get(str(last.step_index))
+    judged = (
+        [
+            Lesson(
+                kind="stop_state",
+                goal=clip(final),
+                step_index=last.step_index,
+                moves=moves,
+                state=recorded,
+                verdict="stop_here" if feedback.success else "go_on",
+                trust=TRUST["feedback"],
+                judged_by="feedback",
+            )
+        ]
+        if recorded
+        else []
+    )
+    return judged + [
         Lesson(
             kind="stop",
             goal=clip(final),

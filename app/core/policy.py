@@ -22,14 +22,23 @@ class OptionJudge(Protocol):
     def near(self, goal: np.ndarray, options: np.ndarray, k: int) -> list[list[LessonHit]]: ...
 
 
+class StopJudge(Protocol):
+    """Finds the k stop-state judgments (app/core/stopping.py) nearest a policy's stop state, nearest first.
+    Never raises: a store that cannot answer gives none."""
+
+    def near(self, state: dict[str, float], k: int) -> list[LessonHit]: ...
+
+
 @dataclass(frozen=True)
 class LessonContext:
     """Lessons retrieved for this instruction: `move[i]` for its i-th sub-instruction (best first), `stop` for
-    its final target; `options` finds option judgments at each step (None: the session uses no experience)."""
+    its final target; `options` finds option judgments and `stop_states` stop-state judgments at each step
+    (None: the session uses no experience)."""
 
     move: list[list[LessonHit]] = field(default_factory=list)
     stop: list[LessonHit] = field(default_factory=list)
     options: OptionJudge | None = None
+    stop_states: StopJudge | None = None
 
     def __bool__(self) -> bool:
         return bool(self.stop) or any(self.move)

@@ -18,6 +18,7 @@ from app.core.experience import Experience, landmark_query_text
 from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
 from app.core.ports import Embedder, ExperienceIndex, LessonHit, LessonIndex
+from app.core.stopping import state_key
 
 log = logging.getLogger(__name__)
 MAX_SHOTS = 10
@@ -109,13 +110,19 @@ class ExperienceRetriever:
         self, experiences: Sequence[Experience], *, bulk: bool = False
     ) -> list[list[np.ndarray]]:
         """Key embeddings of each experience's lessons (one list per experience; `key_vector` of each lesson's
-        key texts), every distinct text embedded once in one call."""
-        keys = [lesson.key_texts() for e in experiences for lesson in e.lessons]
+        key texts, or a stop-state judgment's scaled state), every distinct text embedded once in one call."""
+        lessons = [lesson for e in experiences for lesson in e.lessons]
+        keys = [lesson.key_texts() for lesson in lessons]
         texts = list(dict.fromkeys(t for key in keys for t in key))
         embed = self.embedder.embed_bulk if bulk else self.embedder.embed
         flat = embed(texts) if texts else np.zeros((0, 0), dtype=np.float32)
         row = {t: i for i, t in enumerate(texts)}
-        vectors = [key_vector([flat[row[t]] for t in key]) for key in keys]
+        vectors = [
+            state_key(lesson.state).astype(np.float32)
+            if lesson.kind == "stop_state"
+            else key_vector([flat[row[t]] for t in key])
+            for lesson, key in zip(lessons, keys, strict=True)
+        ]
         out, start = [], 0
         for e in experiences:
             out.append(vectors[start : start + len(e.lessons)])
@@ -216,6 +223,16 @@ class ExperienceRetriever:
         queries = np.stack([key_vector([goal, option]) for option in options])
         return self._allowed(self.lessons, queries, k, "option", exclude)[0]
 
+    def stop_states(
+        self, state: dict[str, float], k: int, exclude: Exclusion | None = None
+    ) -> list[LessonHit]:
+        """The k stop-state judgments whose states lie nearest `state` (scaled, app/core/stopping.py), nearest
+        first, without those `exclude` forbids. Not remembered: the state differs at every step. Blocking."""
+        if self.lessons is None or k <= 0:
+            return []
+        query = state_key(state).astype(np.float32)[None, :]
+        return self._allowed(self.lessons, query, k, "stop_state", exclude)[0][0]
+
     @staticmethod
     def _allowed(
         index: LessonIndex, queries: np.ndarray, k: int, kind: LessonKind, exclude: Exclusion | None
@@ -249,6 +266,22 @@ class SessionOptionJudgments:
         except Exception:  # noqa: BLE001 - a lesson index that cannot answer must not stop the robot
             log.warning("option judgments failed; deciding without them", exc_info=True)
             return [[] for _ in range(len(options))]
+
+
+@dataclass(frozen=True)
+class SessionStopStates:
+    """The stop-state judgments one session may see: a retriever's, without what its exclusion forbids (a
+    StopJudge). A store that cannot answer gives none: the policy then stops by its own rule."""
+
+    retriever: ExperienceRetriever
+    exclude: Exclusion | None = None
+
+    def near(self, state: dict[str, float], k: int) -> list[LessonHit]:
+        try:
+            return self.retriever.stop_states(state, k, self.exclude)
+        except Exception:  # noqa: BLE001 - a lesson index that cannot answer must not stop the robot
+            log.warning("stop-state judgments failed; stopping by the policy's own rule", exc_info=True)
+            return []
 
 
 def key_vector(parts: Sequence[np.ndarray]) -> np.ndarray:

@@ -22,7 +22,7 @@ from app.core.observation import Observation
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext, LessonContext, Policy
 from app.core.ports import LessonHit
-from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments
+from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments, SessionStopStates
 from app.core.topological_map import VerbalTopologicalMap
 from tests import factories as make
 
@@ -499,3 +499,66 @@ def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_
     heavy = BuiltinPolicy(embedder, replace(policy.params, w_option=3.0))
     assert heavy.decide_sync(replace(ctx, policy_state={})).action == Action.move("entry")
     assert asked == [2, 3]
+
+
+def _corridor(moves: int) -> list[tuple[Observation, Decision]]:
+    return [
+        (
+            make.observation(
+                f"p{i}",
+                description=f"corridor {i}",
+                candidates=[make.candidate(f"p{i + 1}", text="a corridor")],
+            ),
+            make.decision(i, f"p{i}", f"p{i + 1}"),
+        )
+        for i in range(moves)
+    ]
+
+
+def _stop_states(embedder, moves: int, here: str, after: str, n: int) -> SessionStopStates:
+    """A store of n stop-state judgments from another building, all at `moves` moves for an instruction as long."""
+    words = float(len(INSTRUCTION.split()))
+    judged = [
+        Lesson(
+            kind="stop_state",
+            goal="the piano",
+            step_index=moves,
+            state={"moves": float(moves), "words": words, "final_sim": 0.1 + 0.001 * i},
+            verdict=here,  # type: ignore[arg-type]
+            next_verdict=after,  # type: ignore[arg-type]
+        )
+        for i in range(n)
+    ]
+    retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex())
+    retriever.add([make.experience("exp_elsewhere", ["piano"], environment_id="other", lessons=judged)])
+    return SessionStopStates(retriever)
+
+
+def test_judged_stop_states_from_another_building_make_it_walk_past_its_move_budget(policy, embedder) -> None:
+    moves = policy.params.max_moves
+    ctx = _ctx(_hall(), prev=_corridor(moves))
+    assert policy.decide_sync(ctx).action == Action.stop()  # its own rule: the usual length is walked
+    judge = _stop_states(embedder, moves, "go_on", "stop_here", policy.params.stop_state_shots)
+    ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
+    dec = policy.decide_sync(ctx)
+    assert dec.action.type == "move"
+    assert "Walking on is the better bet" in dec.thinking and "destination 0%" in dec.thinking
+    assert ctx.policy_state["stop_states"][str(moves)]["moves"] == float(moves)  # reflection will judge it
+
+
+def test_judged_stop_states_make_it_stop_early_but_never_before_the_least_moves(policy, embedder) -> None:
+    judge = _stop_states(embedder, 2, "stop_here", "go_on", policy.params.stop_state_shots)
+    ctx = replace(_ctx(_hall(), prev=_corridor(2)), lessons=LessonContext(stop_states=judge))
+    assert policy.decide_sync(_ctx(_hall(), prev=_corridor(2))).action.type == "move"  # its own rule walks on
+    dec = policy.decide_sync(ctx)
+    assert dec.action == Action.stop() and "Stopping here is the better bet" in dec.thinking
+    early = replace(_ctx(_hall(), prev=_corridor(1)), lessons=LessonContext(stop_states=judge))
+    assert policy.decide_sync(early).action.type == "move"  # one move is fewer than stop_state_min_moves
+
+
+def test_too_few_judged_stop_states_leave_the_policy_own_rule(policy, embedder) -> None:
+    moves = policy.params.max_moves
+    judge = _stop_states(embedder, moves, "go_on", "stop_here", policy.params.stop_state_shots - 1)
+    ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
+    dec = policy.decide_sync(ctx)
+    assert dec.action == Action.stop() and f"walked {moves} moves" in dec.thinking

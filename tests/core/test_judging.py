@@ -57,7 +57,9 @@ def test_every_step_is_judged_not_only_the_first_wrong_one() -> None:
     assert (wrong.right_text, wrong.right_direction) == ("the hallway goes on", "front")
     assert (wrong.wrong_text, wrong.wrong_direction) == ("a bedroom with a bed", "right") and wrong.mistaken
     assert back.wrong_direction == "here"  # stopping in the bedroom when the way on was back to the hallway
-    assert set(wrong.model_dump().values()).isdisjoint({"a", "b", "c", "d", "x", "y"})  # no viewpoint ids
+    assert set(wrong.model_dump(exclude={"state"}).values()).isdisjoint(
+        {"a", "b", "c", "d", "x", "y"}
+    )  # no ids
     assert [(s.step_index, s.verdict, s.place) for s in stops] == [(2, "go_on", "a bedroom")]
     assert stops[0].goal == "red door" and all(lesson.trust == 1.0 for lesson in lessons)
 
@@ -129,7 +131,9 @@ def test_every_option_of_a_place_on_the_reference_path_is_judged_under_the_sub_g
     lesson = next(o for o in lessons if o.kind == "option")
     assert lesson.key_texts() == (first, "a long hallway") and lesson.trust == 1.0
     assert lesson.render() == f"For '{first}': an option like 'a long hallway' (front) was the way."
-    assert set(lesson.model_dump().values()).isdisjoint({"a", "b", "c", "d", "x", "y"})  # no viewpoint ids
+    assert set(lesson.model_dump(exclude={"state"}).values()).isdisjoint(
+        {"a", "b", "c", "d", "x", "y"}
+    )  # no ids
 
 
 def test_no_option_brings_the_agent_closer_so_none_is_the_way() -> None:
@@ -148,3 +152,35 @@ def test_an_experience_keeps_at_most_its_limit_of_lessons_moves_and_stops_first(
     steps = [make.step(0, "a", None, candidates=_cands(*many))]
     lessons = judge_steps(make.episode_state(INSTRUCTION, steps=steps), GRAPH, ["a", "b", "c", "d"])
     assert len(lessons) == 500 and lessons[0].kind == "stop"  # the stop lesson kept, options cut
+
+
+def test_each_recorded_stop_state_is_judged_here_and_at_the_next_place() -> None:
+    steps = [
+        make.step(0, "a", "b", candidates=[HALL]),
+        make.step(1, "b", "c", candidates=_cands(("c", "the hallway goes on", "front"))),
+        make.step(2, "c", "d", candidates=_cands(("d", "a red door", "front"))),
+        make.step(3, "d", None, candidates=_cands(("c", "the hallway", "behind"))),
+    ]
+    recorded = {str(i): {"moves": float(i), "words": 17.0, "final_sim": 0.1 * i} for i in (0, 1, 3)}
+    recorded["2"] = {"moves": float("nan")}  # not a number the policy would write: skipped, not judged
+    state = make.episode_state(INSTRUCTION, steps=steps, policy_state={"stop_states": recorded})
+    judged = [ls for ls in judge_steps(state, GRAPH, ["a", "b", "c", "d"]) if ls.kind == "stop_state"]
+    assert [(j.step_index, j.verdict, j.next_verdict) for j in judged] == [
+        (0, "go_on", "go_on"),  # b is 6 m from d
+        (1, "go_on", "go_on"),  # c is 3 m from d: not within 3 m
+        (3, "stop_here", None),  # it stopped at d, so there is no next place
+    ]
+    assert judged[1].state == {"moves": 1.0, "words": 17.0, "final_sim": 0.1}
+    assert judged[0].goal == split_instruction(INSTRUCTION)[-1].target_text and judged[0].trust == 1.0
+
+
+def test_feedback_judges_the_last_stop_state_weakly() -> None:
+    steps = [make.step(0, "a", "b", candidates=[HALL]), make.step(1, "b", None)]
+    recorded = {"1": {"moves": 1.0, "words": 17.0, "final_sim": 0.5}}
+    state = make.episode_state(INSTRUCTION, steps=steps, policy_state={"stop_states": recorded})
+    judged = [ls for ls in lessons_from_feedback(state, Feedback(success=False)) if ls.kind == "stop_state"]
+    assert [(j.step_index, j.verdict, j.next_verdict, j.trust) for j in judged] == [(1, "go_on", None, 0.4)]
+    assert [
+        ls.kind
+        for ls in lessons_from_feedback(make.episode_state(INSTRUCTION, steps=steps), Feedback(success=True))
+    ] == ["stop"]

@@ -14,7 +14,7 @@ from app.adapters.memory_index import InMemoryExperienceIndex
 from app.adapters.memory_lessons import InMemoryLessonIndex
 from app.core.episode import Exclusion
 from app.core.lessons import Lesson
-from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments
+from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments, SessionStopStates
 from tests import factories as make
 
 
@@ -268,3 +268,55 @@ def test_an_index_that_fetched_a_lesson_sees_it_change_when_another_process_rewr
     (hits,) = api_a.option_judgments(goal, option, 1)
     assert (hits[0].lesson.option_text, hits[0].lesson.verdict) == ("a hallway with a door", "not_the_way")
     assert api_a.option_judgments(goal, option, 1)[0][0].lesson.verdict == "not_the_way"
+
+
+def _state_judgment(moves: float, verdict: str, next_verdict: str | None = None) -> Lesson:
+    return Lesson(
+        kind="stop_state",
+        goal="the red door",
+        step_index=int(moves),
+        state={"moves": moves, "words": 20.0, "final_sim": 0.4},
+        verdict=verdict,  # type: ignore[arg-type]
+        next_verdict=next_verdict,  # type: ignore[arg-type]
+    )
+
+
+def test_stop_state_judgments_are_found_by_nearness_of_state_and_obey_the_exclusion(
+    retriever: ExperienceRetriever,
+) -> None:
+    retriever.add(
+        [
+            make.experience(
+                "exp_a",
+                ["door"],
+                environment_id="scanA",
+                lessons=[_state_judgment(2.0, "go_on", "go_on"), _state_judgment(5.0, "stop_here")],
+            ),
+            make.experience(
+                "exp_b",
+                ["door"],
+                environment_id="scanB",
+                lessons=[_state_judgment(4.0, "go_on", "stop_here")],
+            ),
+        ]
+    )
+    near = retriever.stop_states({"moves": 5.0, "words": 20.0, "final_sim": 0.4}, 2)
+    assert [(h.experience_id, h.lesson.state["moves"]) for h in near] == [("exp_a", 5.0), ("exp_b", 4.0)]
+    assert near[0].similarity == pytest.approx(0.0, abs=1e-5) and near[1].similarity == pytest.approx(
+        -1 / 16, abs=1e-4
+    )
+    allowed = retriever.stop_states(
+        {"moves": 5.0, "words": 20.0, "final_sim": 0.4}, 1, Exclusion(environment_id="scanA")
+    )
+    assert [h.experience_id for h in allowed] == ["exp_b"]
+    # a state-keyed judgment answers no goal-keyed query
+    assert retriever.lessons_for(["the red door"], "stop", 5) == [[]]
+
+
+def test_a_session_whose_store_fails_stops_by_the_policy_own_rule(embedder: Any) -> None:
+    class Broken(InMemoryLessonIndex):
+        def query(self, vectors: Any, k: int, kind: Any) -> Any:
+            raise ConnectionError("the store is down")
+
+    judge = SessionStopStates(ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken()))
+    assert judge.near({"moves": 3.0, "words": 20.0, "final_sim": 0.4}, 8) == []
