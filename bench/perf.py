@@ -349,11 +349,11 @@ def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesso
 
 def _unit_keys(lessons: Sequence[Lesson], dimension: int, rng: np.random.Generator) -> list[np.ndarray]:
     """Random unit key vectors, as wide as each lesson's kind is keyed (an option judgment's twice)."""
-    from app.core.lessons import KEY_PARTS
+    from app.adapters.lesson_records import key_dimension
 
     out = []
     for lesson in lessons:
-        v = rng.standard_normal(dimension * KEY_PARTS[lesson.kind]).astype(np.float32)
+        v = rng.standard_normal(key_dimension(lesson.kind, dimension)).astype(np.float32)
         out.append(v / np.linalg.norm(v))
     return out
 

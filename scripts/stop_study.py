@@ -1,0 +1,333 @@
+"""Closed-loop stop study (issue 11): can rows of the policy's own state, judged stop-here or go-on by reference
+paths of other buildings, tell the built-in policy where to stop? Such a row holds no caption, so it cannot
+depend on the building.
+
+usage: PYTHONPATH=. python scripts/stop_study.py walk SPLIT N OUT.npz [HALF SCANS]  # stop disabled
+(HALF a or b of r2r:train by building, its first SCANS buildings; all, 0 for a val split)
+       PYTHONPATH=. python scripts/stop_study.py eval LEARN.npz TEST.npz [k=..,tau=..] ...   # threshold rules
+       PYTHONPATH=. python scripts/stop_study.py ahead LEARN.npz TEST.npz COLS K            # the look-ahead
+A walk lets the policy choose its moves as usual but never stop (until the last allowed step), recording at every
+place the state the stop rule reads and whether the place lies within 3 m of the goal. Moves do not depend on the
+stop rule, so any stop rule's trajectory is a prefix of the walk and its SR is exact offline; the default rule's
+SR on the walk equals the benchmark's no-experience SR.
+"""
+
+from __future__ import annotations
+
+import random
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from app.core.builtin_policy import BuiltinParams, BuiltinPolicy, _Scored
+from app.core.decision import Decision
+from app.core.perception import scene_description
+from app.core.policy import DecisionContext
+from app.core.topological_map import VerbalTopologicalMap
+from app.sim.worlds import open_world
+from bench.harness import load_embedder
+from bench.teacher_forced import split_by_building
+
+FEATURES = (
+    "moves",
+    "n_subs",
+    "index",
+    "last",
+    "final_sim",
+    "prev_max_final",
+    "ahead_final",
+    "words",
+    "walked",
+    "sub_sim",
+    "n_cands",
+    "visits",
+)
+
+
+class Walker(BuiltinPolicy):
+    """The built-in policy that records the stop rule's inputs and its verdict, then moves anyway."""
+
+    def __init__(self, embedder: Any) -> None:
+        super().__init__(embedder, BuiltinParams())
+        self.row: list[float] = []
+        self.default_stop = False
+
+    @staticmethod
+    def _here_texts_of(obs: Any) -> list[str]:
+        texts = [v.text for v in obs.views if v.text]
+        if obs.description:
+            texts.append(obs.description)
+        if obs.objects:
+            texts.append(", ".join(dict.fromkeys(o.name for o in obs.objects)))
+        return texts
+
+    def decide_sync(self, ctx: DecisionContext) -> Decision:
+        view = self._look(ctx)
+        progress = self._progress(ctx, view)
+        sub = view.subs[progress.index]
+        scored: list[_Scored] = [
+            self._score(ctx, ln, view.cand_vecs[i], view.sub_vecs, progress.index, sub, progress.first_of_sub)
+            for i, ln in enumerate(view.lines)
+        ]
+        final_sim = float(view.here_sim[-1])
+        reason = self._stop_reason(
+            progress.moves, progress.index, len(view.subs), final_sim, 0.0, view.lines, ctx
+        )
+        st = ctx.policy_state
+        prev_max = float(st.get("max_final", 0.0))
+        ahead = float((view.cand_vecs @ view.sub_vecs[-1]).max()) if len(view.lines) else 0.0
+        self.row = [
+            progress.moves,
+            len(view.subs),
+            progress.index,
+            float(progress.index == len(view.subs) - 1),
+            final_sim,
+            prev_max,
+            ahead,
+            len(ctx.instruction.split()),
+            float(st.get("walked", 0.0)),
+            float(view.here_sim[progress.index]),
+            len(view.lines),
+            ctx.map.visits(ctx.observation.viewpoint_id),
+        ]
+        self.default_stop = reason is not None
+        st["max_final"] = max(prev_max, final_sim)
+        scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
+        st["sub_index"] = progress.index
+        st["sub_started"] = progress.started
+        if not scored:
+            return self._stop(ctx, view, progress, "nowhere", final_sim, [])
+        st["walked"] = float(st.get("walked", 0.0)) + float(scored[0].line.distance or 0.0)
+        return self._move(ctx, view, progress, scored, [])
+
+
+def walk(
+    world: Any, ep: Any, policy: Walker, max_steps: int = 15
+) -> tuple[list[list[float]], list[int], list[int]]:
+    vmap = VerbalTopologicalMap()
+    state: dict[str, Any] = {}
+    heading, here = ep.heading, ep.start
+    graph = world.graph(ep.scan)
+    goal = ep.path[-1]
+    rows, at_goal, default = [], [], []
+    for i in range(max_steps):
+        obs = world.observe(ep.scan, here, heading)
+        vmap.observe(obs, scene_description(obs))
+        ctx = DecisionContext(
+            step_index=i,
+            instruction=ep.instruction,
+            landmarks=[],
+            observation=obs,
+            map=vmap,
+            experiences=[],
+            policy_state=state,
+            max_steps=max_steps,
+        )
+        decision = policy.decide_sync(ctx)
+        state = ctx.policy_state
+        rows.append(policy.row)
+        at_goal.append(int(graph.distance(here, goal) < 3.0))
+        default.append(int(policy.default_stop))
+        if decision.action.type == "stop" or i == max_steps - 1:
+            break
+        vmap.record(decision)
+        nxt = str(decision.action.viewpoint_id)
+        heading = world.heading_after_move(ep.scan, here, nxt)
+        here = nxt
+    return rows, at_goal, default
+
+
+def warm(world: Any, emb: Any, scans: list[str]) -> None:
+    """Embed every text of the scans' viewpoints in large batches (the embedder caches them): batches of
+    hundreds cost far less per text than a step's dozen."""
+    texts: set[str] = set()
+    for scan in scans:
+        for vp in world.graph(scan).graph.nodes:
+            obs = world.observe(scan, vp, 0.0)
+            texts.update(Walker._here_texts_of(obs))
+            texts.update(c.text.strip() for c in obs.candidates if c.text and c.text.strip())
+    ordered = sorted(texts, key=len)
+    for s in range(0, len(ordered), 512):
+        emb.embed(ordered[s : s + 512])
+
+
+def select(split: str, n: int, half: str = "all", scans: int = 0) -> tuple[Any, list[Any]]:
+    """The world and the episodes a walk covers: SPLIT in dataset order, or for r2r:train a seeded shuffle's
+    half `a` or `b` by building; only the first `scans` buildings met (0: all), then the first n."""
+    world = open_world(split)
+    eps = world.episodes(split)
+    if split == "r2r:train":
+        random.Random(0).shuffle(eps)
+        a, b = split_by_building(eps)
+        eps = {"a": a, "b": b, "all": eps}[half]
+    if scans:
+        order = list(dict.fromkeys(e.scan for e in eps))[:scans]
+        eps = [e for e in eps if e.scan in order]
+    return world, eps[:n]
+
+
+def cmd_walk(split: str, n: int, out: str, half: str = "all", scans: int = 0) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.time()
+    emb = load_embedder()
+    world, eps = select(split, n, half, scans)
+    warm(world, emb, sorted({e.scan for e in eps}))
+    print(f"warmed {len({e.scan for e in eps})} scans in {time.time() - t0:.0f}s", flush=True)
+    policy = Walker(emb)
+    X, Y, D, E = [], [], [], []
+    for j, ep in enumerate(eps):
+        rows, y, d = walk(world, ep, policy)
+        X += rows
+        Y += y
+        D += d
+        E += [j] * len(rows)
+        if j % 200 == 0:
+            print(f"{j}/{len(eps)} {time.time() - t0:.0f}s", flush=True)
+    np.savez(out, x=np.array(X), y=np.array(Y), d=np.array(D), e=np.array(E))
+    print(f"{len(X)} rows from {len(eps)} episodes in {time.time() - t0:.0f}s")
+
+
+def first_stop(stop: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """Index of the row where each episode stops: the first flagged row, else its last row."""
+    out = {}
+    for i in range(len(e)):
+        ep = int(e[i])
+        if ep in out:
+            continue
+        last = i + 1 >= len(e) or e[i + 1] != ep
+        if stop[i] or last:
+            out[ep] = i
+    return np.array([out[k] for k in sorted(out)])
+
+
+def sr(stop: np.ndarray, y: np.ndarray, e: np.ndarray) -> float:
+    return 100.0 * float(y[first_stop(stop, e)].mean())
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "walk":
+        cmd_walk(sys.argv[2], int(sys.argv[3]), sys.argv[4], *sys.argv[5:6], *(int(a) for a in sys.argv[6:7]))
+
+
+def knn_prob(xl: np.ndarray, yl: np.ndarray, xt: np.ndarray, k: int, cols: list[int]) -> np.ndarray:
+    """P(within 3 m of the goal) of each test row: the share of its k nearest learn rows (standardised
+    features) that were."""
+    mu, sd = xl[:, cols].mean(0), xl[:, cols].std(0) + 1e-9
+    a, b = (xl[:, cols] - mu) / sd, (xt[:, cols] - mu) / sd
+    out = np.empty(len(b))
+    an = (a * a).sum(1)
+    for s in range(0, len(b), 256):
+        q = b[s : s + 256]
+        d = an[None, :] - 2.0 * q @ a.T  # squared distance less the query's own norm: same order
+        idx = np.argpartition(d, k, axis=1)[:, :k]
+        out[s : s + 256] = yl[idx].mean(1)
+    return out
+
+
+def cmd_eval(learn: str, test: str, specs: list[str]) -> None:
+    zl, zt = np.load(learn), np.load(test)
+    xl, yl, xt, yt, et, dt = zl["x"], zl["y"], zt["x"], zt["y"], zt["e"], zt["d"]
+    n_ep = len(np.unique(et))
+    oracle = 100 * np.mean([yt[et == k].max() for k in np.unique(et)])
+    print(
+        f"learn {len(xl)} rows, test {len(xt)} rows / {n_ep} episodes; default SR {sr(dt, yt, et):.2f}, oracle {oracle:.2f}"
+    )
+    for spec in specs:
+        kv = dict(p.split("=") for p in spec.split(","))
+        k = int(kv.get("k", 64))
+        cols = (
+            [FEATURES.index(c) for c in kv["cols"].split("+")] if "cols" in kv else list(range(len(FEATURES)))
+        )
+        p = knn_prob(xl, yl, xt, k, cols)
+        for tau in [float(t) for t in kv.get("tau", "0.3+0.4+0.5+0.6").split("+")]:
+            mode = kv.get("mode", "replace")
+            min_moves = int(kv.get("min", 1))
+            if mode == "replace":
+                stop = (p >= tau) & (xt[:, 0] >= min_moves)
+            elif mode == "or":  # default rule, plus stop early where the rows are confident
+                stop = dt.astype(bool) | ((p >= tau) & (xt[:, 0] >= min_moves))
+            else:  # "veto": the default rule, but never where the rows say the goal is unlikely
+                stop = dt.astype(bool) & (p >= tau)
+            steps = xt[first_stop(stop, et), 0].mean()
+            print(f"  {spec} tau={tau}: SR {sr(stop, yt, et):.2f}  moves {steps:.2f}")
+
+
+if __name__ == "__main__" and sys.argv[1] == "eval":
+    cmd_eval(sys.argv[2], sys.argv[3], sys.argv[4:])
+
+
+def final_targets(split: str, half: str, scans: int) -> list[str]:
+    from app.core.instruction import split_instruction
+
+    _, eps = select(split, 10**9, half, scans)
+    return [split_instruction(e.instruction)[-1].target_text for e in eps]
+
+
+def goal_knn_prob(
+    xl: np.ndarray,
+    yl: np.ndarray,
+    el: np.ndarray,
+    xt: np.ndarray,
+    et: np.ndarray,
+    sims: np.ndarray,
+    m_rows: int,
+    k: int,
+    cols: list[int],
+) -> np.ndarray:
+    """As knn_prob, but among the learn rows of the episodes whose final targets read most like the test
+    episode's (about m_rows rows: what a session would fetch once by its final target)."""
+    mu, sd = xl[:, cols].mean(0), xl[:, cols].std(0) + 1e-9
+    a, b = (xl[:, cols] - mu) / sd, (xt[:, cols] - mu) / sd
+    rows_of = [np.flatnonzero(el == j) for j in range(int(el.max()) + 1)]
+    out = np.empty(len(b))
+    for t in np.unique(et):
+        order = np.argsort(-sims[t])
+        picked, n = [], 0
+        for j in order:
+            picked.append(rows_of[j])
+            n += len(rows_of[j])
+            if n >= m_rows:
+                break
+        pool = np.concatenate(picked)
+        sel = np.flatnonzero(et == t)
+        d = ((b[sel, None, :] - a[None, pool, :]) ** 2).sum(-1)
+        kk = min(k, len(pool) - 1)
+        idx = np.argpartition(d, kk, axis=1)[:, :kk]
+        out[sel] = yl[pool][idx].mean(1)
+    return out
+
+
+def next_labels(y: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """Whether the place after each row's (same episode) was within 3 m of the goal; a walk's last row keeps
+    its own."""
+    out = y.astype(float).copy()
+    same = np.r_[e[1:] == e[:-1], False]
+    out[:-1][same[:-1]] = y[1:][same[:-1]]
+    return out
+
+
+def cmd_ahead(learn: str, test: str, colset: str, k: int) -> None:
+    """The look-ahead rule: stop (from the second move on) where, over the k nearest learn rows, the place was
+    the goal at least as often as the next one was; SR against the default rule, paired."""
+    zl, zt = np.load(learn), np.load(test)
+    xl, yl, el = zl["x"], zl["y"], zl["e"]
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    cols = [FEATURES.index(c) for c in colset.split("+")]
+    here = knn_prob(xl, yl, xt, k, cols)
+    ahead = knn_prob(xl, next_labels(yl, el), xt, k, cols)
+    stop = (here >= ahead) & (xt[:, 0] >= 2)
+    a, b = yt[first_stop(stop, et)], yt[first_stop(dt.astype(bool), et)]
+    n = len(a)
+    print(
+        f"{colset} k={k}: default SR {100 * b.mean():.2f}, look-ahead {100 * a.mean():.2f}, "
+        f"paired {100 * (a - b).mean():+.2f} ± {100 * (a - b).std() / np.sqrt(n):.2f} "
+        f"({int(((a == 1) & (b == 0)).sum())} gained / {int(((a == 0) & (b == 1)).sum())} lost, {n} episodes)"
+    )
+
+
+if __name__ == "__main__" and sys.argv[1] == "ahead":
+    cmd_ahead(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]))
