@@ -79,7 +79,9 @@ async def test_reflection_writes_lessons_that_are_indexed_curated_and_rebuilt(
     exp = (await client.get(f"/v1/experiences/{exp_id}")).json()
     assert exp["metadata"]["path_id"] == "p9" and exp["lessons"]
     kinds = {lesson["kind"] for lesson in exp["lessons"]}
-    assert kinds <= {"move", "stop", "option"} and "option" in kinds  # the start is on the reference path
+    assert kinds <= {"move", "stop", "option", "stop_state"} and "option" in kinds  # the start is on the path
+    # the built-in policy recorded its stop state at every step, and each was judged (curated and rebuilt below)
+    assert "stop_state" in kinds
     assert all(
         lesson["judged_by"] == "reference_path" and lesson["trust"] == 1.0 for lesson in exp["lessons"]
     )
