@@ -331,3 +331,25 @@ def cmd_ahead(learn: str, test: str, colset: str, k: int) -> None:
 
 if __name__ == "__main__" and sys.argv[1] == "ahead":
     cmd_ahead(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]))
+
+
+def cmd_sizes(learn: str, test: str, colset: str, k: int, sizes: list[int]) -> None:
+    """Fig. 4 for the look-ahead: SR on TEST with rows from the first n learn episodes, for each n (0: the
+    policy's own rule)."""
+    zl, zt = np.load(learn), np.load(test)
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    cols = [FEATURES.index(c) for c in colset.split("+")]
+    for n in sizes:
+        if n == 0:
+            print(f"0 episodes: SR {sr(dt, yt, et):.2f}")
+            continue
+        keep = zl["e"] < n
+        xl, yl, el = zl["x"][keep], zl["y"][keep], zl["e"][keep]
+        here = knn_prob(xl, yl, xt, k, cols)
+        ahead = knn_prob(xl, next_labels(yl, el), xt, k, cols)
+        stop = (here >= ahead) & (xt[:, 0] >= 2)
+        print(f"{n} episodes ({int(keep.sum())} rows): SR {sr(stop, yt, et):.2f}", flush=True)
+
+
+if __name__ == "__main__" and sys.argv[1] == "sizes":
+    cmd_sizes(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), [int(a) for a in sys.argv[6:]])

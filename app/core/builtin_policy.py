@@ -69,9 +69,11 @@ class BuiltinParams:
     lesson_place_floor: float = 0.6
     # Stop-state judgments (app/core/stopping.py): where the store holds at least this many, the policy stops
     # where, over that many judged states nearest its own, the place was the destination at least as often as
-    # the next one was, and walks on otherwise; never before this many moves. Chosen on r2r:train by building.
+    # the next one was, and walks on otherwise; never before this many moves, and only where the farthest of them
+    # lies within `stop_state_radius` (squared scaled distance). Chosen on r2r:train by building.
     stop_state_shots: int = 256
     stop_state_min_moves: int = 2
+    stop_state_radius: float = 0.5
 
 
 def _odds(learned: StopEstimate, moves: int) -> str:
@@ -193,7 +195,7 @@ class BuiltinPolicy:
         if judge is None or p.stop_state_shots <= 0 or moves < p.stop_state_min_moves:
             return None
         hits = judge.near(state, p.stop_state_shots)
-        return StopStates([h.lesson for h in hits]).estimate(state, p.stop_state_shots)
+        return StopStates([h.lesson for h in hits]).estimate(state, p.stop_state_shots, p.stop_state_radius)
 
     def _look(self, ctx: DecisionContext) -> _View:
         """Embed the sub-instructions' targets, what is seen here, each candidate's text and the scene, at once."""

@@ -10,6 +10,7 @@ how it was chosen and what it achieves.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -64,13 +65,16 @@ class StopStates:
     def __len__(self) -> int:
         return len(self.here)
 
-    def estimate(self, state: Mapping[str, float], k: int) -> StopEstimate | None:
+    def estimate(self, state: Mapping[str, float], k: int, radius: float = math.inf) -> StopEstimate | None:
         """The look-ahead over the k judged states nearest `state` (ties broken by order, so deterministic);
-        None when there are fewer than k, or none of them moved on."""
+        None when there are fewer than k, when the k-th lies farther than `radius` (squared scaled distance: a
+        small store's nearest are not like this state), or when none of them moved on."""
         if k <= 0 or len(self) < k:
             return None
         dist = ((self.keys - state_key(state)) ** 2).sum(axis=1)
         near = np.argsort(dist, kind="stable")[:k]
+        if float(dist[near[-1]]) > radius:
+            return None
         w = self.trust[near]
         w_next = w * self.moved_on[near]
         if w.sum() <= 0.0 or w_next.sum() <= 0.0:

@@ -515,15 +515,21 @@ def _corridor(moves: int) -> list[tuple[Observation, Decision]]:
     ]
 
 
-def _stop_states(embedder, moves: int, here: str, after: str, n: int) -> SessionStopStates:
-    """A store of n stop-state judgments from another building, all at `moves` moves for an instruction as long."""
-    words = float(len(INSTRUCTION.split()))
+def _state_at(policy: BuiltinPolicy, moves: int) -> dict[str, float]:
+    """The stop state the policy records in the hallway after `moves` moves."""
+    ctx = _ctx(_hall(), prev=_corridor(moves))
+    policy.decide_sync(ctx)
+    return ctx.policy_state["stop_states"][str(moves)]
+
+
+def _stop_states(embedder, state: dict[str, float], here: str, after: str, n: int) -> SessionStopStates:
+    """A store of n stop-state judgments from another building, all of states next to `state`."""
     judged = [
         Lesson(
             kind="stop_state",
             goal="the piano",
-            step_index=moves,
-            state={"moves": float(moves), "words": words, "final_sim": 0.1 + 0.001 * i},
+            step_index=int(state["moves"]),
+            state={**state, "final_sim": state["final_sim"] + 0.0001 * i},
             verdict=here,  # type: ignore[arg-type]
             next_verdict=after,  # type: ignore[arg-type]
         )
@@ -538,7 +544,9 @@ def test_judged_stop_states_from_another_building_make_it_walk_past_its_move_bud
     moves = policy.params.max_moves
     ctx = _ctx(_hall(), prev=_corridor(moves))
     assert policy.decide_sync(ctx).action == Action.stop()  # its own rule: the usual length is walked
-    judge = _stop_states(embedder, moves, "go_on", "stop_here", policy.params.stop_state_shots)
+    judge = _stop_states(
+        embedder, _state_at(policy, moves), "go_on", "stop_here", policy.params.stop_state_shots
+    )
     ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
     dec = policy.decide_sync(ctx)
     assert dec.action.type == "move"
@@ -547,7 +555,7 @@ def test_judged_stop_states_from_another_building_make_it_walk_past_its_move_bud
 
 
 def test_judged_stop_states_make_it_stop_early_but_never_before_the_least_moves(policy, embedder) -> None:
-    judge = _stop_states(embedder, 2, "stop_here", "go_on", policy.params.stop_state_shots)
+    judge = _stop_states(embedder, _state_at(policy, 2), "stop_here", "go_on", policy.params.stop_state_shots)
     ctx = replace(_ctx(_hall(), prev=_corridor(2)), lessons=LessonContext(stop_states=judge))
     assert policy.decide_sync(_ctx(_hall(), prev=_corridor(2))).action.type == "move"  # its own rule walks on
     dec = policy.decide_sync(ctx)
@@ -558,7 +566,12 @@ def test_judged_stop_states_make_it_stop_early_but_never_before_the_least_moves(
 
 def test_too_few_judged_stop_states_leave_the_policy_own_rule(policy, embedder) -> None:
     moves = policy.params.max_moves
-    judge = _stop_states(embedder, moves, "go_on", "stop_here", policy.params.stop_state_shots - 1)
+    state = _state_at(policy, moves)
+    judge = _stop_states(embedder, state, "go_on", "stop_here", policy.params.stop_state_shots - 1)
     ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
     dec = policy.decide_sync(ctx)
     assert dec.action == Action.stop() and f"walked {moves} moves" in dec.thinking
+    # as many, but from states unlike this one (10 moves away): a small store's nearest do not decide either
+    far = _stop_states(embedder, {**state, "moves": state["moves"] + 10}, "go_on", "stop_here", 300)
+    ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=far))
+    assert policy.decide_sync(ctx).action == Action.stop()

@@ -40,6 +40,9 @@ def test_the_nearest_states_decide_and_weaker_trust_counts_less() -> None:
     assert est is not None and est.rows == 3
     assert est.here == pytest.approx(1 / 2.4) and est.next == pytest.approx(0.4 / 2.4) and est.stop
     assert rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 9) is None  # fewer than asked
+    # the 4 nearest reach 7 moves away (49/16 in scaled units): not like this state, within a radius of 1
+    assert rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 4, radius=1.0) is None
+    assert rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 3, radius=1.0) is not None
 
 
 def test_states_that_never_moved_on_cannot_say_what_lies_ahead() -> None:
