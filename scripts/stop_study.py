@@ -17,6 +17,7 @@ from __future__ import annotations
 import random
 import sys
 import time
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -56,12 +57,8 @@ class Walker(BuiltinPolicy):
 
     @staticmethod
     def _here_texts_of(obs: Any) -> list[str]:
-        texts = [v.text for v in obs.views if v.text]
-        if obs.description:
-            texts.append(obs.description)
-        if obs.objects:
-            texts.append(", ".join(dict.fromkeys(o.name for o in obs.objects)))
-        return texts
+        """What the policy compares the targets with at a place (BuiltinPolicy._here_texts of a bare context)."""
+        return BuiltinPolicy._here_texts(SimpleNamespace(observation=obs))  # type: ignore[arg-type]
 
     def decide_sync(self, ctx: DecisionContext) -> Decision:
         view = self._look(ctx)
