@@ -68,14 +68,13 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
             following = state.steps[position + 1] if position + 1 < len(state.steps) else None
             after = route.distance(following.viewpoint_id) if following is not None else math.inf
             lessons.append(
-                Lesson(
-                    kind="stop_state",
-                    goal=clip(final),
-                    step_index=step.step_index,
-                    moves=moves,
-                    state=recorded,
-                    verdict="stop_here" if here < SUCCESS_DISTANCE else "go_on",
-                    next_verdict=None
+                _stop_state_lesson(
+                    final,
+                    step.step_index,
+                    moves,
+                    recorded,
+                    "stop_here" if here < SUCCESS_DISTANCE else "go_on",
+                    None
                     if following is None or not math.isfinite(after)
                     else ("stop_here" if after < SUCCESS_DISTANCE else "go_on"),
                 )
@@ -83,6 +82,29 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
         if step.decision.action.type == "move":
             moves += 1
     return (lessons + options)[:MAX_LESSONS]
+
+
+def _stop_state_lesson(
+    final: str,
+    step_index: int,
+    moves: int,
+    recorded: dict[str, float],
+    verdict: Literal["stop_here", "go_on"],
+    next_verdict: Literal["stop_here", "go_on"] | None,
+    judged_by: Literal["reference_path", "feedback"] = "reference_path",
+) -> Lesson:
+    """A stop-state judgment of one recorded state, trusted as its judge is."""
+    return Lesson(
+        kind="stop_state",
+        goal=clip(final),
+        step_index=step_index,
+        moves=moves,
+        state=recorded,
+        verdict=verdict,
+        next_verdict=next_verdict,
+        trust=TRUST[judged_by],
+        judged_by=judged_by,
+    )
 
 
 def _stop_states(state: EpisodeState) -> dict[str, dict[str, float]]:
@@ -187,19 +209,9 @@ def lessons_from_feedback(state: EpisodeState, feedback: Feedback) -> list[Lesso
     final = split_instruction(state.instruction)[-1].target_text
     moves = sum(1 for s in state.steps if s.decision.action.type == "move")
     recorded = _stop_states(state).get(str(last.step_index))
+    verdict: Literal["stop_here", "go_on"] = "stop_here" if feedback.success else "go_on"
     judged = (
-        [
-            Lesson(
-                kind="stop_state",
-                goal=clip(final),
-                step_index=last.step_index,
-                moves=moves,
-                state=recorded,
-                verdict="stop_here" if feedback.success else "go_on",
-                trust=TRUST["feedback"],
-                judged_by="feedback",
-            )
-        ]
+        [_stop_state_lesson(final, last.step_index, moves, recorded, verdict, None, "feedback")]
         if recorded
         else []
     )
