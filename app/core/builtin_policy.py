@@ -20,7 +20,7 @@ from app.core.instruction import SubInstruction, split_instruction
 from app.core.perception import CandidateLine, candidate_lines, scene_description
 from app.core.policy import DecisionContext, OptionJudge
 from app.core.ports import Embedder, LessonHit
-from app.core.stopping import STATE_POLICY_KEY, StopEstimate, StopStates, stop_state
+from app.core.stopping import NEXT_POLICY_KEY, STATE_POLICY_KEY, StopEstimate, StopStates, stop_state
 
 
 @dataclass(frozen=True)
@@ -182,6 +182,8 @@ class BuiltinPolicy:
         ctx.policy_state["sub_index"] = progress.index
         ctx.policy_state["sub_started"] = progress.started
         if stop_reason or not scored:
+            if scored:  # where it would have gone on to: reflection judges that place too
+                ctx.policy_state[NEXT_POLICY_KEY] = {str(ctx.step_index): scored[0].line.viewpoint_id}
             return self._stop(ctx, view, progress, stop_reason, final_sim, notes)
         return self._move(ctx, view, progress, scored, notes)
 

@@ -11,7 +11,7 @@ from app.core.episode import EpisodeState, Feedback, StepRecord
 from app.core.instruction import split_instruction
 from app.core.lessons import MAX_LESSONS, TRUST, Lesson, clip
 from app.core.navgraph import NavigationGraph
-from app.core.stopping import STATE_POLICY_KEY
+from app.core.stopping import NEXT_POLICY_KEY, STATE_POLICY_KEY
 
 SUCCESS_DISTANCE = 3.0
 
@@ -66,7 +66,9 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
         recorded = states.get(str(step.step_index))
         if recorded:
             following = state.steps[position + 1] if position + 1 < len(state.steps) else None
-            after = route.distance(following.viewpoint_id) if following is not None else math.inf
+            after = route.distance(
+                following.viewpoint_id if following is not None else _would_move_to(state, step)
+            )
             lessons.append(
                 _stop_state_lesson(
                     final,
@@ -74,9 +76,7 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
                     moves,
                     recorded,
                     "stop_here" if here < SUCCESS_DISTANCE else "go_on",
-                    None
-                    if following is None or not math.isfinite(after)
-                    else ("stop_here" if after < SUCCESS_DISTANCE else "go_on"),
+                    "stop_here" if after < SUCCESS_DISTANCE else "go_on" if math.isfinite(after) else None,
                 )
             )
         if step.decision.action.type == "move":
@@ -105,6 +105,17 @@ def _stop_state_lesson(
         trust=TRUST[judged_by],
         judged_by=judged_by,
     )
+
+
+def _would_move_to(state: EpisodeState, step: StepRecord) -> str:
+    """Where the policy would have moved at the place it stopped at, as it recorded: one of the step's listed
+    options, else "" (no such place, so the next place is not judged)."""
+    raw = state.policy_state.get(NEXT_POLICY_KEY)
+    if step.decision.action.type != "stop" or not isinstance(raw, dict):
+        return ""
+    target = raw.get(str(step.step_index))
+    listed = {c.viewpoint_id for c in step.candidates}
+    return target if isinstance(target, str) and target in listed else ""
 
 
 def _stop_states(state: EpisodeState) -> dict[str, dict[str, float]]:

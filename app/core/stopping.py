@@ -21,9 +21,12 @@ from app.core.lessons import Lesson
 # The stop state's numbers and the scale each is divided by before distances are taken (about one standard
 # deviation of each in judged states of r2r:train), so that a move, 12 words and 0.15 of cosine count alike.
 STATE_SCALES: dict[str, float] = {"moves": 4.0, "words": 12.0, "final_sim": 0.15}
-STATE_POLICY_KEY = (
-    "stop_states"  # where the built-in policy keeps each step's state in the session's policy state
-)
+# Where the built-in policy keeps, in the session's policy state, each step's stop state, and where it would have
+# moved at the place it stopped at (so that reflection can judge the next place of a stop too: without it, the
+# judged states at which the policy stopped say nothing about walking on, and the look-ahead learns "next" only
+# from the states where it already walked on).
+STATE_POLICY_KEY = "stop_states"
+NEXT_POLICY_KEY = "stop_next"
 
 
 def stop_state(moves: int, instruction: str, final_sim: float) -> dict[str, float]:

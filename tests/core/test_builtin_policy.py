@@ -557,9 +557,12 @@ def test_judged_stop_states_from_another_building_make_it_walk_past_its_move_bud
 def test_judged_stop_states_make_it_stop_early_but_never_before_the_least_moves(policy, embedder) -> None:
     judge = _stop_states(embedder, _state_at(policy, 2), "stop_here", "go_on", policy.params.stop_state_shots)
     ctx = replace(_ctx(_hall(), prev=_corridor(2)), lessons=LessonContext(stop_states=judge))
-    assert policy.decide_sync(_ctx(_hall(), prev=_corridor(2))).action.type == "move"  # its own rule walks on
+    walked_on = policy.decide_sync(_ctx(_hall(), prev=_corridor(2))).action
+    assert walked_on.type == "move"  # its own rule walks on
     dec = policy.decide_sync(ctx)
     assert dec.action == Action.stop() and "Stopping here is the better bet" in dec.thinking
+    # where it would have walked on to, so that reflection can judge stopping against it
+    assert ctx.policy_state["stop_next"] == {"2": walked_on.viewpoint_id}
     early = replace(_ctx(_hall(), prev=_corridor(1)), lessons=LessonContext(stop_states=judge))
     assert policy.decide_sync(early).action.type == "move"  # one move is fewer than stop_state_min_moves
 

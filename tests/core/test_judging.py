@@ -174,6 +174,29 @@ def test_each_recorded_stop_state_is_judged_here_and_at_the_next_place() -> None
     assert judged[0].goal == split_instruction(INSTRUCTION)[-1].target_text and judged[0].trust == 1.0
 
 
+def test_a_stop_is_judged_at_the_place_the_policy_would_have_moved_to() -> None:
+    steps = [
+        make.step(0, "a", "b", candidates=[HALL]),
+        make.step(1, "b", "c", candidates=_cands(("c", "the hallway goes on", "front"))),
+        make.step(2, "c", None, candidates=_cands(("d", "a red door", "front"), ("y", "a closet", "left"))),
+    ]
+    recorded = {str(i): {"moves": float(i), "words": 17.0, "final_sim": 0.2} for i in range(3)}
+
+    def judged(would: dict[str, object]) -> list[tuple[int, str | None, str | None]]:
+        state = make.episode_state(
+            INSTRUCTION, steps=steps, policy_state={"stop_states": recorded, "stop_next": would}
+        )
+        lessons = judge_steps(state, GRAPH, ["a", "b", "c", "d"])
+        return [(ls.step_index, ls.verdict, ls.next_verdict) for ls in lessons if ls.kind == "stop_state"]
+
+    # it stopped at c, 3 m short; walking on it would have reached d: stopping was the worse bet
+    assert judged({"2": "d"})[-1] == (2, "go_on", "stop_here")
+    assert judged({"2": "y"})[-1] == (2, "go_on", "go_on")
+    # a place it was not offered there, another step's record, or no record: the next place is not judged
+    assert judged({"2": "x"})[-1] == judged({"1": "d"})[-1] == judged({})[-1] == (2, "go_on", None)
+    assert judged({"2": "d"})[:2] == judged({})[:2]  # steps it moved on from are judged by where it went
+
+
 def test_feedback_judges_the_last_stop_state_weakly() -> None:
     steps = [make.step(0, "a", "b", candidates=[HALL]), make.step(1, "b", None)]
     recorded = {"1": {"moves": 1.0, "words": 17.0, "final_sim": 0.5}}
