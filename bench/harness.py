@@ -20,6 +20,7 @@ from app.sim.worlds import open_world
 from bench.config import BenchConfig
 from bench.http_backend import HttpBackend
 from bench.http_robot import http_client
+from bench.provenance import code_commit
 from bench.records import EpisodeRecord
 
 
@@ -63,6 +64,8 @@ class BenchResult:
     error: str | None = None
     planned: int = 0
     experiences: list[Experience] = field(default_factory=list)
+    # read when the run starts: the code a long run ran, whatever lands meanwhile
+    git_commit: str | None = None
 
 
 def select_episodes(world: NavigationWorld, cfg: BenchConfig) -> list[Episode]:
@@ -223,6 +226,7 @@ async def run_bench(
     world = world or open_world(cfg.dataset, cfg.data_dir, seed=cfg.seed)
     episodes = select_episodes(world, cfg)
     started_at = time.time()
+    commit = code_commit()
     async with open_backend(cfg, world, embedder=embedder, client=client, log_dir=log_dir) as (backend, info):
         if cfg.store_from is not None:
             await backend.load(read_experiences(cfg.store_from, cfg.store_size))
@@ -270,6 +274,7 @@ async def run_bench(
         store_end=store_end,
         backend=info,
         error=error,
+        git_commit=commit,
         planned=len(episodes),
         experiences=created,
     )

@@ -7,7 +7,6 @@ import math
 import os
 import platform
 import statistics
-import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -157,31 +156,6 @@ def summary(result: BenchResult) -> dict[str, Any]:
     return out
 
 
-def _git_commit() -> str | None:
-    """The commit of the checkout this benchmark's code runs from (not of the working directory: runs are often
-    started from a results folder), with "-dirty" when tracked files differ from it; None outside a checkout."""
-    here = Path(__file__).resolve().parent
-
-    def git(*args: str, timeout: float = 5) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(
-            ["git", *args], cwd=here, capture_output=True, text=True, timeout=timeout, check=False
-        )
-
-    try:
-        # Installed into some other repository's folder (site-packages of a venv inside it), this file is not
-        # tracked there: say nothing rather than name that repository's commit.
-        if git("ls-files", "--error-unmatch", Path(__file__).name).returncode != 0:
-            return None
-        head = git("rev-parse", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no", timeout=10)
-    except OSError:
-        return None
-    commit = head.stdout.strip() if head.returncode == 0 else ""
-    if not commit:
-        return None
-    return f"{commit}-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else commit
-
-
 def build_report(result: BenchResult) -> dict[str, Any]:
     """The whole report.json document."""
     return {
@@ -193,7 +167,7 @@ def build_report(result: BenchResult) -> dict[str, Any]:
             "python": platform.python_version(),
             "platform": platform.platform(),
             "cpu_count": os.cpu_count(),
-            "git_commit": _git_commit(),
+            "git_commit": result.git_commit,
             "load_avg_at_end": list(os.getloadavg()),
         },
         "started_at": result.started_at,

@@ -171,7 +171,7 @@ def test_the_report_names_the_checkouts_commit_even_when_run_from_another_folder
     import shutil
     import subprocess
 
-    from bench.report import _git_commit
+    from bench.provenance import code_commit
 
     repo = Path(__file__).resolve().parents[2]
     if shutil.which("git") is None or not (repo / ".git").exists():
@@ -180,12 +180,25 @@ def test_the_report_names_the_checkouts_commit_even_when_run_from_another_folder
     if head.returncode != 0:
         pytest.skip(f"git cannot read this checkout here: {head.stderr.strip()}")
     monkeypatch.chdir(tmp_path)  # a results folder outside the checkout, as in `cd runs && sevln bench run`
-    commit = _git_commit()
+    commit = code_commit()
     assert commit is not None and commit.removesuffix("-dirty") == head.stdout.strip()
     tracked_clean = not subprocess.run(
         ["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True, text=True
     ).stdout.strip()
     assert commit.endswith("-dirty") is not tracked_clean
+
+
+def test_the_report_names_the_commit_its_run_started_on_not_the_one_it_ended_on(
+    inproc_result: BenchResult, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import dataclasses
+
+    import bench.provenance
+
+    # a commit that lands while a long run goes on must not be named as the code the run ran
+    monkeypatch.setattr(bench.provenance, "code_commit", lambda: "landed-meanwhile")
+    started = dataclasses.replace(inproc_result, git_commit="started-on")
+    assert write_outputs(started, tmp_path)["host"]["git_commit"] == "started-on"
 
 
 def test_a_copy_of_the_benchmark_inside_another_repository_names_no_commit(tmp_path: Path) -> None:
@@ -214,10 +227,10 @@ def test_a_copy_of_the_benchmark_inside_another_repository_names_no_commit(tmp_p
         cwd=other,
         check=True,
     )
-    copy = other / "report.py"  # as if installed into a venv inside that repository: not tracked there
-    shutil.copy(Path(__file__).resolve().parents[2] / "bench" / "report.py", copy)
-    spec = importlib.util.spec_from_file_location("report_copy", copy)
+    copy = other / "provenance.py"  # as if installed into a venv inside that repository: not tracked there
+    shutil.copy(Path(__file__).resolve().parents[2] / "bench" / "provenance.py", copy)
+    spec = importlib.util.spec_from_file_location("provenance_copy", copy)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert module._git_commit() is None
+    assert module.code_commit() is None
