@@ -184,6 +184,10 @@ async def _follow(
                         recv = asyncio.ensure_future(ws.recv())
                         done, _ = await asyncio.wait([recv, *waits], return_when=asyncio.FIRST_COMPLETED)
                         if recv not in done:
+                            if reconnect is not None and reconnect.is_set():
+                                # taken now, not after the close: a restart that comes while this connection
+                                # is still closing (a loaded machine) must make it reconnect once more
+                                reconnect.clear()
                             recv.cancel()
                             with contextlib.suppress(BaseException):
                                 await recv
@@ -193,8 +197,6 @@ async def _follow(
                 finally:
                     for w in waits:
                         w.cancel()
-        if reconnect is not None:
-            reconnect.clear()
 
 
 async def test_five_redis_restarts_under_ten_robots_lose_and_repeat_no_event(stack: Stack) -> None:
