@@ -129,6 +129,28 @@ class ChromaLessonIndex:
         with self._lock, reachable():
             return sum(int(c.count()) for c in self._collections.values())
 
+    def kind_count(self, kind: LessonKind) -> int:
+        with self._lock, reachable():
+            return int(self._collections[kind].count())
+
+    def lessons_of(self, kind: LessonKind) -> list[LessonHit]:
+        """Page through the kind's collection (documents and metadata, no embeddings)."""
+        out: list[LessonHit] = []
+        collection = self._collections[kind]
+        offset = 0
+        with self._lock, reachable():
+            while True:
+                got = collection.get(include=["documents", "metadatas"], limit=self._batch, offset=offset)
+                offset += len(got["ids"])
+                docs, metas = got.get("documents") or [], got.get("metadatas") or []
+                out += [
+                    hit_of(doc, dict(meta or {}), 0.0)
+                    for doc, meta in zip(docs, metas, strict=True)
+                    if doc is not None
+                ]
+                if len(got["ids"]) < self._batch:
+                    return out
+
     def entries(self) -> dict[str, tuple[int, int]]:
         """(lessons, experience version) by experience id, over all kinds (for `sevln reindex --check`)."""
         metas: list[dict[str, Any] | None] = []

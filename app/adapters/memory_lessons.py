@@ -66,6 +66,12 @@ class InMemoryLessonIndex:
     def count(self) -> int:
         return sum(len(rows) for rows in self._rows.values())
 
+    def kind_count(self, kind: LessonKind) -> int:
+        return len(self._rows[kind])
+
+    def lessons_of(self, kind: LessonKind) -> list[LessonHit]:
+        return [hit_of(doc, dict(meta), 0.0) for doc, _, meta in self._rows[kind].values()]
+
     def entries(self) -> dict[str, tuple[int, int]]:
         """(lessons, experience version) by experience id (for `sevln reindex --check`)."""
         return lesson_entries([row[2] for rows in self._rows.values() for row in rows.values()])

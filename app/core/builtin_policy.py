@@ -20,7 +20,7 @@ from app.core.instruction import SubInstruction, split_instruction
 from app.core.perception import CandidateLine, candidate_lines, scene_description
 from app.core.policy import DecisionContext, OptionJudge
 from app.core.ports import Embedder, LessonHit
-from app.core.stopping import NEXT_POLICY_KEY, STATE_POLICY_KEY, StopEstimate, StopStates, stop_state
+from app.core.stopping import NEXT_POLICY_KEY, STATE_POLICY_KEY, StopEstimate, stop_state
 
 
 @dataclass(frozen=True)
@@ -68,20 +68,23 @@ class BuiltinParams:
     w_lesson_stop: float = 0.0
     lesson_place_floor: float = 0.6
     # Stop-state judgments (app/core/stopping.py): where the store holds at least this many, the policy stops
-    # where, over that many judged states nearest its own, the place was the destination at least as often as
-    # the next one was, and walks on otherwise; never before this many moves, and only where the farthest of them
-    # lies within `stop_state_radius` (squared scaled distance). Chosen on r2r:train by building.
-    stop_state_shots: int = 256
+    # where their model says this place is likelier the destination than the next one, and walks on otherwise;
+    # never before this many moves. Chosen on r2r:train by building (docs/self-evolution.md).
+    stop_model_min_rows: int = 4000
     stop_state_min_moves: int = 2
-    stop_state_radius: float = 0.5
 
 
 def _odds(learned: StopEstimate, moves: int) -> str:
     return (
-        f"in the {learned.rows} past situations most like this one ({moves} moves made, an instruction as long, "
-        f"the target reading as much like this place) the place was the destination {100 * learned.here:.0f}% "
-        f"of the time and the next one {100 * learned.next:.0f}%"
+        f"learnt from {learned.rows} judged past situations, after {moves} moves this place is "
+        f"{100 * abs(learned.advantage):.0f} points {'more' if learned.stop else 'less'} likely the destination "
+        "than the next one"
     )
+
+
+def _number(value: object) -> float:
+    """A float the policy kept in the session's policy state (0 where it kept none, or something else)."""
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else 0.0
 
 
 def scene_key(description: str, limit: int = 300) -> str:
@@ -172,7 +175,7 @@ class BuiltinPolicy:
         if ctx.lessons.options is not None:
             self._option_votes(ctx.lessons.options, view, progress, scored, notes)
         final_sim = float(view.here_sim[-1])
-        learned = self._stop_estimate(ctx, progress.moves, final_sim)
+        learned = self._stop_estimate(ctx, view, progress)
         stop_reason = self._stop_reason(
             progress.moves, progress.index, len(view.subs), final_sim, stop_bias, view.lines, ctx, learned
         )
@@ -187,17 +190,39 @@ class BuiltinPolicy:
             return self._stop(ctx, view, progress, stop_reason, final_sim, notes)
         return self._move(ctx, view, progress, scored, notes)
 
-    def _stop_estimate(self, ctx: DecisionContext, moves: int, final_sim: float) -> StopEstimate | None:
+    def _stop_estimate(self, ctx: DecisionContext, view: _View, progress: _Progress) -> StopEstimate | None:
         """Record this step's stop state in the session (reflection judges it), and, where the store holds
-        enough judged states and the move count allows a stop, what the nearest of them say."""
+        enough judged states and the move count allows a stop, what their model says."""
         p = self.params
-        state = stop_state(moves, ctx.instruction, final_sim)
+        state = self.stop_state_of(ctx, view, progress)
         ctx.policy_state.setdefault(STATE_POLICY_KEY, {})[str(ctx.step_index)] = state
         judge = ctx.lessons.stop_states
-        if judge is None or p.stop_state_shots <= 0 or moves < p.stop_state_min_moves:
+        if judge is None or p.stop_model_min_rows <= 0 or progress.moves < p.stop_state_min_moves:
             return None
-        hits = judge.near(state, p.stop_state_shots)
-        return StopStates([h.lesson for h in hits]).estimate(state, p.stop_state_shots, p.stop_state_radius)
+        model = judge.model(p.stop_model_min_rows)
+        return None if model is None else model.estimate(state)
+
+    @staticmethod
+    def stop_state_of(ctx: DecisionContext, view: _View, progress: _Progress) -> dict[str, float]:
+        """What the policy knows here when it decides whether to stop (app/core/stopping.py STOP_FEATURES);
+        keeps the most any place so far read like the final target in the session's policy state."""
+        final_sim = float(view.here_sim[-1])
+        prev_max = _number(ctx.policy_state.get("max_final"))
+        ctx.policy_state["max_final"] = max(prev_max, final_sim)
+        ahead = float((view.cand_vecs @ view.sub_vecs[-1]).max()) if len(view.lines) else 0.0
+        return stop_state(
+            moves=progress.moves,
+            n_subs=len(view.subs),
+            index=progress.index,
+            final_sim=final_sim,
+            prev_max_final=prev_max,
+            ahead_final=ahead,
+            instruction=ctx.instruction,
+            walked=_number(ctx.policy_state.get("walked")),
+            sub_sim=float(view.here_sim[progress.index]),
+            n_cands=len(view.lines),
+            visits=ctx.map.visits(ctx.observation.viewpoint_id),
+        )
 
     def _look(self, ctx: DecisionContext) -> _View:
         """Embed the sub-instructions' targets, what is seen here, each candidate's text and the scene, at once."""
@@ -271,6 +296,9 @@ class BuiltinPolicy:
         sub = view.subs[progress.index]
         best = scored[0]
         runner = scored[1] if len(scored) > 1 else None
+        ctx.policy_state["walked"] = _number(ctx.policy_state.get("walked")) + float(
+            best.line.distance or 0.0
+        )
         why = ", ".join(f"{k} {v:+.2f}" for k, v in best.parts.items() if abs(v) >= 0.01)
         thinking = (
             f"{'I reached the landmark of the previous step, so now' if progress.advanced else 'Now'} I follow "

@@ -25,7 +25,7 @@ TRUST = {"reference_path": 1.0, "llm": 0.6, "feedback": 0.4}
 # sub-goals like this one.
 # A stop-state judgment is keyed by no text: by its `state`, scaled (app/core/stopping.py), in a narrow index.
 KEY_PARTS: dict[str, int] = {"move": 1, "stop": 1, "option": 2, "stop_state": 0}
-MAX_STATE = 8  # numbers a stop-state judgment's `state` may hold (app/core/stopping.py says which)
+MAX_STATE = 16  # numbers a stop-state judgment's `state` may hold (app/core/stopping.py says which)
 
 
 def clip(text: str, limit: int = TEXT_MAX) -> str:

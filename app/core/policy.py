@@ -11,6 +11,7 @@ from app.core.decision import Decision
 from app.core.experience import Experience
 from app.core.observation import Observation
 from app.core.ports import LessonHit
+from app.core.stopping import StopModel
 from app.core.topological_map import VerbalTopologicalMap
 
 
@@ -23,16 +24,16 @@ class OptionJudge(Protocol):
 
 
 class StopJudge(Protocol):
-    """Finds the k stop-state judgments (app/core/stopping.py) nearest a policy's stop state, nearest first.
-    Never raises: a store that cannot answer gives none."""
+    """The model of the stop-state judgments (app/core/stopping.py) a session may learn from, fitted when there
+    are at least `min_rows` of them. Never raises: a store that cannot answer gives none."""
 
-    def near(self, state: dict[str, float], k: int) -> list[LessonHit]: ...
+    def model(self, min_rows: int) -> StopModel | None: ...
 
 
 @dataclass(frozen=True)
 class LessonContext:
     """Lessons retrieved for this instruction: `move[i]` for its i-th sub-instruction (best first), `stop` for
-    its final target; `options` finds option judgments and `stop_states` stop-state judgments at each step
+    its final target; `options` finds option judgments and `stop_states` the model of the stop-state judgments
     (None: the session uses no experience)."""
 
     move: list[list[LessonHit]] = field(default_factory=list)

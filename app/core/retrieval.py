@@ -18,7 +18,7 @@ from app.core.experience import Experience, landmark_query_text
 from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
 from app.core.ports import Embedder, ExperienceIndex, LessonHit, LessonIndex
-from app.core.stopping import state_key
+from app.core.stopping import StopModel, state_key
 
 log = logging.getLogger(__name__)
 MAX_SHOTS = 10
@@ -39,6 +39,26 @@ BEATEN_CHECK_MAX = 512
 # this close to a remembered query's last lesson counts as entering it.
 BEATEN_TOLERANCE = 1e-4
 REMEMBERED_KINDS = ("move", "stop")
+# Stop models (app/core/stopping.py) kept, one per exclusion (a test-time protocol excludes per session), and how
+# long one is trusted once the judgments have changed by less than a quarter.
+STOP_MODELS_KEPT = 64
+STOP_MODEL_TTL_S = 300.0
+STOP_MODEL_REFIT_GROWTH = 1.25
+
+
+@dataclass(frozen=True)
+class _FittedStopModel:
+    """A stop model (None: too few judgments), with the judgment count and the time it was fitted at."""
+
+    model: StopModel | None
+    count: int
+    at: float
+
+    def stale(self, count: int, now: float) -> bool:
+        if count == self.count:
+            return False
+        grown = count >= self.count * STOP_MODEL_REFIT_GROWTH or count * STOP_MODEL_REFIT_GROWTH <= self.count
+        return grown or now - self.at >= STOP_MODEL_TTL_S
 
 
 @dataclass(frozen=True)
@@ -65,6 +85,8 @@ class ExperienceRetriever:
         self._lesson_cache: OrderedDict[tuple[object, ...], _Remembered] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._generation = 0
+        self._stop_models: OrderedDict[tuple[object, ...], _FittedStopModel] = OrderedDict()
+        self._stop_lock = threading.Lock()
 
     def query_vector(self, landmarks: Sequence[str], instruction: str) -> np.ndarray:
         return self.embedder.embed([landmark_query_text(list(landmarks), instruction)])[0]
@@ -223,15 +245,36 @@ class ExperienceRetriever:
         queries = np.stack([key_vector([goal, option]) for option in options])
         return self._allowed(self.lessons, queries, k, "option", exclude)[0]
 
-    def stop_states(
-        self, state: dict[str, float], k: int, exclude: Exclusion | None = None
-    ) -> list[LessonHit]:
-        """The k stop-state judgments whose states lie nearest `state` (scaled, app/core/stopping.py), nearest
-        first, without those `exclude` forbids. Not remembered: the state differs at every step. Blocking."""
-        if self.lessons is None or k <= 0:
-            return []
-        query = state_key(state).astype(np.float32)[None, :]
-        return self._allowed(self.lessons, query, k, "stop_state", exclude)[0][0]
+    def stop_model(self, exclude: Exclusion | None, min_rows: int) -> StopModel | None:
+        """The model of the stop-state judgments `exclude` allows (app/core/stopping.py), or None with fewer than
+        `min_rows`. Fitted once and kept per exclusion while the store stays about the same size: refitted when
+        the judgments have grown or shrunk by a quarter, or changed at all and the model is STOP_MODEL_TTL_S
+        old (a quarantine takes effect within that). Blocking."""
+        if self.lessons is None or min_rows <= 0:
+            return None
+        count = self.lessons.kind_count("stop_state")
+        key = (None if exclude is None else (exclude.environment_id, exclude.path_id), min_rows)
+        with self._stop_lock:
+            fitted = self._stop_models.get(key)
+            if fitted is not None and not fitted.stale(count, time.monotonic()):
+                self._stop_models.move_to_end(key)
+                return fitted.model
+            model = None
+            if count >= min_rows:  # exclusion only removes judgments: fewer than min_rows need no fetch
+                hits = [
+                    h
+                    for h in self.lessons.lessons_of("stop_state")
+                    if exclude is None or not exclude.excludes(h.environment_id, h.path_id)
+                ]
+                # the same judgments in the same order, whatever order the index lists them in
+                hits.sort(
+                    key=lambda h: (h.experience_id, h.lesson.step_index, sorted(h.lesson.state.items()))
+                )
+                model = StopModel.fit([h.lesson for h in hits], min_rows)
+            self._stop_models[key] = _FittedStopModel(model, count, time.monotonic())
+            while len(self._stop_models) > STOP_MODELS_KEPT:
+                self._stop_models.popitem(last=False)
+            return model
 
     @staticmethod
     def _allowed(
@@ -270,18 +313,19 @@ class SessionOptionJudgments:
 
 @dataclass(frozen=True)
 class SessionStopStates:
-    """The stop-state judgments one session may see: a retriever's, without what its exclusion forbids (a
-    StopJudge). A store that cannot answer gives none: the policy then stops by its own rule."""
+    """The model of the stop-state judgments one session may learn from: a retriever's, without what its
+    exclusion forbids (a StopJudge). A store that cannot answer gives none: the policy then stops by its own
+    rule."""
 
     retriever: ExperienceRetriever
     exclude: Exclusion | None = None
 
-    def near(self, state: dict[str, float], k: int) -> list[LessonHit]:
+    def model(self, min_rows: int) -> StopModel | None:
         try:
-            return self.retriever.stop_states(state, k, self.exclude)
+            return self.retriever.stop_model(self.exclude, min_rows)
         except Exception:  # noqa: BLE001 - a lesson index that cannot answer must not stop the robot
             log.warning("stop-state judgments failed; stopping by the policy's own rule", exc_info=True)
-            return []
+            return None
 
 
 def key_vector(parts: Sequence[np.ndarray]) -> np.ndarray:

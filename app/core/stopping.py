@@ -1,11 +1,11 @@
 """When to stop, learned from other episodes: what the built-in policy knew at each place (its stop state) and
 whether that place, and the one it moved on to, was the destination.
 
-A stop state holds no caption and no id (moves made, the instruction's length in words, how much the place read
-like the final target), so a judged state from one building means the same in another. At a place the policy
-compares, over the judged states nearest its own, how often the place was the destination with how often the
-next one was: it stops where stopping was the better bet (a one-step look-ahead). docs/self-evolution.md says
-how it was chosen and what it achieves.
+A stop state holds no caption and no id (moves made, the instruction's shape, how much the place read like the
+final target, ...), so a judged state from one building means the same in another. From the judged states of
+its store the policy learns, as a small model, how much likelier the place is to be the destination than the
+next one (a one-step look-ahead), and stops where stopping is the better bet. docs/self-evolution.md says how it
+was chosen and what it achieves.
 """
 
 from __future__ import annotations
@@ -13,13 +13,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from app.core.lessons import Lesson
 
-# The stop state's numbers and the scale each is divided by before distances are taken (about one standard
-# deviation of each in judged states of r2r:train), so that a move, 12 words and 0.15 of cosine count alike.
+# The numbers a stop-state judgment is indexed by, each divided by its scale (about one standard deviation in
+# judged states of r2r:train): the index is the judgments' store (SQL keeps the record), the model reads them all.
 STATE_SCALES: dict[str, float] = {"moves": 4.0, "words": 12.0, "final_sim": 0.15}
 # Where the built-in policy keeps, in the session's policy state, each step's stop state, and where it would have
 # moved at the place it stopped at (so that reflection can judge the next place of a stop too: without it, the
@@ -29,59 +30,119 @@ STATE_POLICY_KEY = "stop_states"
 NEXT_POLICY_KEY = "stop_next"
 
 
-def stop_state(moves: int, instruction: str, final_sim: float) -> dict[str, float]:
-    """What the built-in policy knows at a place when it decides whether to stop."""
-    return {"moves": float(moves), "words": float(len(instruction.split())), "final_sim": round(final_sim, 4)}
+# What the built-in policy knows at a place when it decides whether to stop (all of it its own computation, no
+# caption or id): moves made; the instruction's sub-instructions, the one being followed and whether it is the
+# last; how much the place reads like the final target, the most any earlier place did, and the most any option
+# ahead does; the instruction's length in words; metres walked; how much the place reads like the target being
+# followed; options listed; visits to the place. A judged state lacking one (an older store) leaves it missing.
+STOP_FEATURES = (
+    "moves",
+    "n_subs",
+    "index",
+    "last",
+    "final_sim",
+    "prev_max_final",
+    "ahead_final",
+    "words",
+    "walked",
+    "sub_sim",
+    "n_cands",
+    "visits",
+)
+
+
+def stop_state(
+    *,
+    moves: int,
+    n_subs: int,
+    index: int,
+    final_sim: float,
+    prev_max_final: float,
+    ahead_final: float,
+    instruction: str,
+    walked: float,
+    sub_sim: float,
+    n_cands: int,
+    visits: int,
+) -> dict[str, float]:
+    """The stop state (STOP_FEATURES) of one step, rounded to 4 decimals."""
+    values = {
+        "moves": moves,
+        "n_subs": n_subs,
+        "index": index,
+        "last": float(index == n_subs - 1),
+        "final_sim": final_sim,
+        "prev_max_final": prev_max_final,
+        "ahead_final": ahead_final,
+        "words": len(instruction.split()),
+        "walked": walked,
+        "sub_sim": sub_sim,
+        "n_cands": n_cands,
+        "visits": visits,
+    }
+    return {name: round(float(v), 4) for name, v in values.items()}
 
 
 def state_key(state: Mapping[str, float]) -> np.ndarray:
-    """The scaled vector distances are taken on (a name the state lacks counts as 0)."""
+    """The scaled vector a stop-state judgment is indexed by (a name the state lacks counts as 0)."""
     return np.array([float(state.get(name, 0.0)) / scale for name, scale in STATE_SCALES.items()])
+
+
+def state_row(state: Mapping[str, float]) -> np.ndarray:
+    """A state as the model reads it: STOP_FEATURES in order, NaN where the state lacks one."""
+    return np.array([float(state.get(name, math.nan)) for name in STOP_FEATURES])
 
 
 @dataclass(frozen=True)
 class StopEstimate:
-    """Over the `rows` judged states nearest this one: the trust-weighted share whose place was the destination
-    (`here`), and the share of those that moved on whose next place was (`next`)."""
+    """What the judged states say about stopping here: the predicted chance that this place is the destination
+    less the chance that the next one is (`advantage`), from a model of `rows` judged states."""
 
-    here: float
-    next: float
+    advantage: float
     rows: int
 
     @property
     def stop(self) -> bool:
-        return self.here >= self.next
+        return self.advantage >= 0.0
 
 
-class StopStates:
-    """Judged stop states (stop lessons that carry one), searched exactly: a session holds a few hundred, so a
-    numpy distance per step costs microseconds and gives the same answer every time."""
+class StopModel:
+    """A one-step look-ahead learned from judged stop states: gradient-boosted trees (scikit-learn) regress
+    "this place was the destination" minus "the next place was" on the state, each judgment weighted by its
+    trust. Fitted once per store version, it answers a step in well under a millisecond; the same rows in the
+    same order give the same model."""
 
-    def __init__(self, lessons: Sequence[Lesson]) -> None:
-        judged = [ls for ls in lessons if ls.kind == "stop_state" and ls.verdict is not None]
-        self.keys = np.array([state_key(ls.state) for ls in judged]).reshape(len(judged), len(STATE_SCALES))
-        self.here = np.array([ls.verdict == "stop_here" for ls in judged], dtype=float)
-        self.moved_on = np.array([ls.next_verdict is not None for ls in judged], dtype=float)
-        self.next = np.array([ls.next_verdict == "stop_here" for ls in judged], dtype=float)
-        self.trust = np.array([ls.trust for ls in judged], dtype=float)
+    def __init__(self, regressor: Any, rows: int, unknown: np.ndarray) -> None:
+        self.regressor = regressor
+        self.rows = rows
+        self.unknown = unknown  # features no judged state had (an older store's): read as 0, not learnt from
 
-    def __len__(self) -> int:
-        return len(self.here)
+    @classmethod
+    def fit(cls, lessons: Sequence[Lesson], min_rows: int) -> StopModel | None:
+        """The model of the stop-state judgments among `lessons` whose next place was judged; None with fewer
+        than `min_rows` (a small store's model is worse than the policy's own rule: docs/self-evolution.md)."""
+        from sklearn.ensemble import HistGradientBoostingRegressor
 
-    def estimate(self, state: Mapping[str, float], k: int, radius: float = math.inf) -> StopEstimate | None:
-        """The look-ahead over the k judged states nearest `state` (ties broken by order, so deterministic);
-        None when there are fewer than k, when the k-th lies farther than `radius` (squared scaled distance: a
-        small store's nearest are not like this state), or when none of them moved on."""
-        if k <= 0 or len(self) < k:
+        judged = [
+            ls
+            for ls in lessons
+            if ls.kind == "stop_state" and ls.verdict is not None and ls.next_verdict is not None
+        ]
+        if len(judged) < max(min_rows, 1):
             return None
-        dist = ((self.keys - state_key(state)) ** 2).sum(axis=1)
-        near = np.argsort(dist, kind="stable")[:k]
-        if float(dist[near[-1]]) > radius:
-            return None
-        w = self.trust[near]
-        w_next = w * self.moved_on[near]
-        if w.sum() <= 0.0 or w_next.sum() <= 0.0:
-            return None
-        here = float(w @ self.here[near] / w.sum())
-        nxt = float(w_next @ self.next[near] / w_next.sum())
-        return StopEstimate(here=here, next=nxt, rows=k)
+        x = np.array([state_row(ls.state) for ls in judged])
+        unknown = np.isnan(x).all(axis=0)
+        x[:, unknown] = 0.0
+        here = np.array([ls.verdict == "stop_here" for ls in judged], dtype=float)
+        nxt = np.array([ls.next_verdict == "stop_here" for ls in judged], dtype=float)
+        regressor = HistGradientBoostingRegressor(
+            max_iter=150, learning_rate=0.05, max_leaf_nodes=8, min_samples_leaf=200, random_state=0
+        )
+        regressor.fit(x, here - nxt, sample_weight=np.array([ls.trust for ls in judged], dtype=float))
+        return cls(regressor, len(judged), unknown)
+
+    def estimate(self, state: Mapping[str, float]) -> StopEstimate:
+        row = state_row(state)
+        row[self.unknown] = 0.0
+        advantage = float(self.regressor.predict(row[None, :])[0])
+        return StopEstimate(advantage=advantage, rows=self.rows)

@@ -23,6 +23,7 @@ from app.core.perception import scene_description
 from app.core.policy import DecisionContext, LessonContext, Policy
 from app.core.ports import LessonHit
 from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments, SessionStopStates
+from app.core.stopping import STOP_FEATURES
 from app.core.topological_map import VerbalTopologicalMap
 from tests import factories as make
 
@@ -529,14 +530,21 @@ def _stop_states(embedder, state: dict[str, float], here: str, after: str, n: in
             kind="stop_state",
             goal="the piano",
             step_index=int(state["moves"]),
-            state={**state, "final_sim": state["final_sim"] + 0.0001 * i},
+            state={**state, "final_sim": state["final_sim"] + 0.0001 * (i % 7)},
             verdict=here,  # type: ignore[arg-type]
             next_verdict=after,  # type: ignore[arg-type]
         )
         for i in range(n)
     ]
     retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex())
-    retriever.add([make.experience("exp_elsewhere", ["piano"], environment_id="other", lessons=judged)])
+    retriever.add(
+        [
+            make.experience(
+                f"exp_elsewhere_{j}", ["piano"], environment_id="other", lessons=judged[j : j + 500]
+            )
+            for j in range(0, n, 500)
+        ]
+    )
     return SessionStopStates(retriever)
 
 
@@ -545,17 +553,20 @@ def test_judged_stop_states_from_another_building_make_it_walk_past_its_move_bud
     ctx = _ctx(_hall(), prev=_corridor(moves))
     assert policy.decide_sync(ctx).action == Action.stop()  # its own rule: the usual length is walked
     judge = _stop_states(
-        embedder, _state_at(policy, moves), "go_on", "stop_here", policy.params.stop_state_shots
+        embedder, _state_at(policy, moves), "go_on", "stop_here", policy.params.stop_model_min_rows
     )
     ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
     dec = policy.decide_sync(ctx)
     assert dec.action.type == "move"
-    assert "Walking on is the better bet" in dec.thinking and "destination 0%" in dec.thinking
-    assert ctx.policy_state["stop_states"][str(moves)]["moves"] == float(moves)  # reflection will judge it
+    assert "Walking on is the better bet" in dec.thinking and "100 points less likely" in dec.thinking
+    recorded = ctx.policy_state["stop_states"][str(moves)]  # reflection will judge it
+    assert list(recorded) == list(STOP_FEATURES) and recorded["moves"] == float(moves)
 
 
 def test_judged_stop_states_make_it_stop_early_but_never_before_the_least_moves(policy, embedder) -> None:
-    judge = _stop_states(embedder, _state_at(policy, 2), "stop_here", "go_on", policy.params.stop_state_shots)
+    judge = _stop_states(
+        embedder, _state_at(policy, 2), "stop_here", "go_on", policy.params.stop_model_min_rows
+    )
     ctx = replace(_ctx(_hall(), prev=_corridor(2)), lessons=LessonContext(stop_states=judge))
     walked_on = policy.decide_sync(_ctx(_hall(), prev=_corridor(2))).action
     assert walked_on.type == "move"  # its own rule walks on
@@ -570,11 +581,7 @@ def test_judged_stop_states_make_it_stop_early_but_never_before_the_least_moves(
 def test_too_few_judged_stop_states_leave_the_policy_own_rule(policy, embedder) -> None:
     moves = policy.params.max_moves
     state = _state_at(policy, moves)
-    judge = _stop_states(embedder, state, "go_on", "stop_here", policy.params.stop_state_shots - 1)
+    judge = _stop_states(embedder, state, "go_on", "stop_here", policy.params.stop_model_min_rows - 1)
     ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
     dec = policy.decide_sync(ctx)
     assert dec.action == Action.stop() and f"walked {moves} moves" in dec.thinking
-    # as many, but from states unlike this one (10 moves away): a small store's nearest do not decide either
-    far = _stop_states(embedder, {**state, "moves": state["moves"] + 10}, "go_on", "stop_here", 300)
-    ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=far))
-    assert policy.decide_sync(ctx).action == Action.stop()

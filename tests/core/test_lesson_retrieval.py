@@ -12,7 +12,9 @@ from app.adapters.chroma_index import ChromaExperienceIndex, make_client
 from app.adapters.chroma_lessons import ChromaLessonIndex
 from app.adapters.memory_index import InMemoryExperienceIndex
 from app.adapters.memory_lessons import InMemoryLessonIndex
+from app.core import retrieval
 from app.core.episode import Exclusion
+from app.core.experience import Experience
 from app.core.lessons import Lesson
 from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments, SessionStopStates
 from tests import factories as make
@@ -281,42 +283,66 @@ def _state_judgment(moves: float, verdict: str, next_verdict: str | None = None)
     )
 
 
-def test_stop_state_judgments_are_found_by_nearness_of_state_and_obey_the_exclusion(
+def _judging(exp_id: str, scan: str, n: int, verdict: str, next_verdict: str) -> Experience:
+    """An experience of n judgments of one state (5 moves in): the place was / was not the destination."""
+    return make.experience(
+        exp_id,
+        ["door"],
+        environment_id=scan,
+        lessons=[_state_judgment(5.0, verdict, next_verdict)] * n,
+    )
+
+
+def test_the_stop_model_learns_only_from_the_judgments_the_exclusion_allows(
     retriever: ExperienceRetriever,
 ) -> None:
+    if isinstance(retriever.lessons, ChromaLessonIndex):
+        retriever.lessons._batch = 70  # lessons_of pages through the collection
     retriever.add(
         [
-            make.experience(
-                "exp_a",
-                ["door"],
-                environment_id="scanA",
-                lessons=[_state_judgment(2.0, "go_on", "go_on"), _state_judgment(5.0, "stop_here")],
-            ),
-            make.experience(
-                "exp_b",
-                ["door"],
-                environment_id="scanB",
-                lessons=[_state_judgment(4.0, "go_on", "stop_here")],
-            ),
+            _judging("exp_a", "scanA", 300, "stop_here", "go_on"),
+            _judging("exp_b", "scanB", 300, "go_on", "stop_here"),
         ]
     )
-    near = retriever.stop_states({"moves": 5.0, "words": 20.0, "final_sim": 0.4}, 2)
-    assert [(h.experience_id, h.lesson.state["moves"]) for h in near] == [("exp_a", 5.0), ("exp_b", 4.0)]
-    assert near[0].similarity == pytest.approx(0.0, abs=1e-5) and near[1].similarity == pytest.approx(
-        -1 / 16, abs=1e-4
+    assert retriever.lessons is not None and len(retriever.lessons.lessons_of("stop_state")) == 600
+    here = {"moves": 5.0, "words": 20.0, "final_sim": 0.4}
+    both = retriever.stop_model(None, 250)
+    assert (
+        both is not None and both.rows == 600 and both.estimate(here).advantage == pytest.approx(0, abs=1e-6)
     )
-    allowed = retriever.stop_states(
-        {"moves": 5.0, "words": 20.0, "final_sim": 0.4}, 1, Exclusion(environment_id="scanA")
-    )
-    assert [h.experience_id for h in allowed] == ["exp_b"]
+    only_b = retriever.stop_model(Exclusion(environment_id="scanA"), 250)
+    assert only_b is not None and only_b.rows == 300 and not only_b.estimate(here).stop
+    only_a = retriever.stop_model(Exclusion(environment_id="scanB"), 250)
+    assert only_a is not None and only_a.estimate(here).stop
+    assert retriever.stop_model(Exclusion(environment_id="scanB"), 301) is None  # too few allowed
     # a state-keyed judgment answers no goal-keyed query
     assert retriever.lessons_for(["the red door"], "stop", 5) == [[]]
 
 
+def test_the_stop_model_is_kept_until_the_judgments_change_by_a_quarter(
+    retriever: ExperienceRetriever, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    retriever.add([_judging("exp_a", "scanA", 400, "stop_here", "go_on")])
+    first = retriever.stop_model(None, 250)
+    assert first is not None and retriever.stop_model(None, 250) is first
+    retriever.add([_judging("exp_b", "scanB", 60, "go_on", "stop_here")])  # 15 % more: kept
+    assert retriever.stop_model(None, 250) is first
+    retriever.add([_judging("exp_c", "scanC", 100, "go_on", "stop_here")])  # 40 % more: refitted
+    refitted = retriever.stop_model(None, 250)
+    assert refitted is not first and refitted is not None and refitted.rows == 560
+    # a quarantine takes effect once the model is STOP_MODEL_TTL_S old
+    c = _judging("exp_c", "scanC", 100, "go_on", "stop_here")
+    retriever.add([c.model_copy(update={"status": "quarantined", "version": c.version + 1})])
+    assert retriever.stop_model(None, 250) is refitted
+    monkeypatch.setattr(retrieval, "STOP_MODEL_TTL_S", 0.0)
+    latest = retriever.stop_model(None, 250)
+    assert latest is not None and latest.rows == 460
+
+
 def test_a_session_whose_store_fails_stops_by_the_policy_own_rule(embedder: Any) -> None:
     class Broken(InMemoryLessonIndex):
-        def query(self, vectors: Any, k: int, kind: Any) -> Any:
+        def kind_count(self, kind: Any) -> int:
             raise ConnectionError("the store is down")
 
     judge = SessionStopStates(ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken()))
-    assert judge.near({"moves": 3.0, "words": 20.0, "final_sim": 0.4}, 8) == []
+    assert judge.model(8) is None

@@ -1,53 +1,100 @@
-"""Stop states: judged exactly by the nearest states, the look-ahead between here and the next place."""
+"""Stop states: what the policy knows at a place, and the look-ahead model learnt from judged ones."""
 
 from __future__ import annotations
+
+import math
+import random
 
 import pytest
 from pydantic import ValidationError
 
 from app.core.lessons import Lesson
-from app.core.stopping import StopStates, state_key, stop_state
+from app.core.stopping import STOP_FEATURES, StopModel, state_key, state_row, stop_state
 
 
-def _judged(moves: float, verdict: str, after: str | None, trust: float = 1.0) -> Lesson:
+def _state(moves: float, final_sim: float, **more: float) -> dict[str, float]:
+    return {"moves": moves, "words": 24.0, "final_sim": final_sim, **more}
+
+
+def _judged(state: dict[str, float], verdict: str, after: str | None, trust: float = 1.0) -> Lesson:
     return Lesson(
         kind="stop_state",
         goal="the door",
-        step_index=0,
-        state={"moves": moves, "words": 24.0, "final_sim": 0.3},
+        step_index=int(state["moves"]),
+        state=state,
         verdict=verdict,  # type: ignore[arg-type]
         next_verdict=after,  # type: ignore[arg-type]
         trust=trust,
     )
 
 
-def test_the_state_is_what_the_policy_knows_scaled_alike() -> None:
-    state = stop_state(4, "Walk past the sofa and stop at the door.", 0.41234)
-    assert state == {"moves": 4.0, "words": 9.0, "final_sim": 0.4123}
-    assert state_key(state) == pytest.approx([1.0, 0.75, 0.4123 / 0.15])
+def _episodes(n: int, seed: int = 0) -> list[Lesson]:
+    """Judged walks in which the destination lies 4 moves out and reads like the target (final_sim high)."""
+    rng = random.Random(seed)
+    out = []
+    for _ in range(n):
+        for moves in range(8):
+            sim = 0.7 if moves == 4 else 0.2 + 0.1 * rng.random()
+            out.append(
+                _judged(
+                    _state(float(moves), sim),
+                    "stop_here" if moves == 4 else "go_on",
+                    "stop_here" if moves == 3 else "go_on",
+                )
+            )
+    return out
 
 
-def test_the_nearest_states_decide_and_weaker_trust_counts_less() -> None:
-    rows = StopStates(
-        [
-            _judged(5, "stop_here", "go_on"),
-            _judged(5, "go_on", "go_on"),
-            _judged(5, "go_on", "stop_here", 0.4),
-        ]
-        + [_judged(12, "stop_here", None)] * 5  # far away: not among the 3 nearest
+def test_the_state_is_what_the_policy_knows_rounded() -> None:
+    state = stop_state(
+        moves=4,
+        n_subs=3,
+        index=2,
+        final_sim=0.41234,
+        prev_max_final=0.5,
+        ahead_final=0.2,
+        instruction="Walk past the sofa and stop at the door.",
+        walked=7.25,
+        sub_sim=0.41234,
+        n_cands=5,
+        visits=1,
     )
-    est = rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 3)
-    assert est is not None and est.rows == 3
-    assert est.here == pytest.approx(1 / 2.4) and est.next == pytest.approx(0.4 / 2.4) and est.stop
-    assert rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 9) is None  # fewer than asked
-    # the 4 nearest reach 7 moves away (49/16 in scaled units): not like this state, within a radius of 1
-    assert rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 4, radius=1.0) is None
-    assert rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 3, radius=1.0) is not None
+    assert list(state) == list(STOP_FEATURES)
+    assert state["words"] == 9.0 and state["last"] == 1.0 and state["final_sim"] == 0.4123
+    assert state_key(state) == pytest.approx([1.0, 0.75, 0.4123 / 0.15])  # what the index is keyed by
+    # a judged state from an older store lacks features: the model reads them as missing, not as zero
+    row = state_row({"moves": 3.0, "words": 10.0, "final_sim": 0.2})
+    assert row[0] == 3.0 and math.isnan(row[STOP_FEATURES.index("walked")])
 
 
-def test_states_that_never_moved_on_cannot_say_what_lies_ahead() -> None:
-    rows = StopStates([_judged(5, "stop_here", None)] * 4)
-    assert rows.estimate({"moves": 5.0, "words": 24.0, "final_sim": 0.3}, 4) is None
+def test_the_model_learns_to_stop_where_the_destination_was_and_walk_on_before_it() -> None:
+    model = StopModel.fit(_episodes(120), min_rows=500)
+    assert model is not None and model.rows == 960
+    here = model.estimate(_state(4.0, 0.7))
+    assert here.stop and here.advantage > 0.5
+    before = model.estimate(_state(3.0, 0.25))  # the next place is the destination: walk on
+    assert not before.stop and before.advantage < -0.5
+    # far from it neither place was the destination: little to choose between them
+    assert abs(model.estimate(_state(1.0, 0.25)).advantage) < 0.2
+    # fitted again from the same judgments, it is the same model
+    again = StopModel.fit(_episodes(120), min_rows=500)
+    assert again is not None and again.estimate(_state(3.0, 0.25)) == before
+
+
+def test_too_few_judgments_or_none_that_moved_on_give_no_model() -> None:
+    assert StopModel.fit(_episodes(10), min_rows=500) is None  # 80 judgments
+    unjudged_next = [_judged(_state(4.0, 0.7), "stop_here", None)] * 600  # feedback: no next place
+    assert StopModel.fit(unjudged_next, min_rows=500) is None
+
+
+def test_weakly_trusted_judgments_count_less() -> None:
+    sure = [_judged(_state(5.0, 0.5), "go_on", "stop_here")] * 300
+    weak = [_judged(_state(5.0, 0.5), "stop_here", "go_on", trust=0.4)] * 300
+    model = StopModel.fit(sure + weak, min_rows=500)
+    assert model is not None
+    est = model.estimate(_state(5.0, 0.5))
+    # trust-weighted mean of here - next: (300 * -1 + 120 * +1) / 420
+    assert est.advantage == pytest.approx((-300 + 120) / 420, abs=0.05) and not est.stop
 
 
 def test_only_a_stop_state_judgment_carries_a_state() -> None:
@@ -57,3 +104,11 @@ def test_only_a_stop_state_judgment_carries_a_state() -> None:
         Lesson(kind="stop_state", goal="g", step_index=0, verdict="go_on")  # no state
     with pytest.raises(ValidationError):
         Lesson(kind="stop_state", goal="g", step_index=0, state={"moves": float("inf")}, verdict="go_on")
+    with pytest.raises(ValidationError):
+        Lesson(
+            kind="stop_state",
+            goal="g",
+            step_index=0,
+            state={f"f{i}": 1.0 for i in range(17)},  # more numbers than a state holds
+            verdict="go_on",
+        )
