@@ -26,25 +26,13 @@ from app.core.builtin_policy import BuiltinParams, BuiltinPolicy, _Scored
 from app.core.decision import Decision
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext
+from app.core.stopping import STOP_FEATURES
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.worlds import open_world
 from bench.harness import load_embedder
 from bench.teacher_forced import split_by_building
 
-FEATURES = (
-    "moves",
-    "n_subs",
-    "index",
-    "last",
-    "final_sim",
-    "prev_max_final",
-    "ahead_final",
-    "words",
-    "walked",
-    "sub_sim",
-    "n_cands",
-    "visits",
-)
+FEATURES = STOP_FEATURES  # the columns of a walk's rows
 
 
 class Walker(BuiltinPolicy):
@@ -72,31 +60,14 @@ class Walker(BuiltinPolicy):
         reason = self._stop_reason(
             progress.moves, progress.index, len(view.subs), final_sim, 0.0, view.lines, ctx
         )
-        st = ctx.policy_state
-        prev_max = float(st.get("max_final", 0.0))
-        ahead = float((view.cand_vecs @ view.sub_vecs[-1]).max()) if len(view.lines) else 0.0
-        self.row = [
-            progress.moves,
-            len(view.subs),
-            progress.index,
-            float(progress.index == len(view.subs) - 1),
-            final_sim,
-            prev_max,
-            ahead,
-            len(ctx.instruction.split()),
-            float(st.get("walked", 0.0)),
-            float(view.here_sim[progress.index]),
-            len(view.lines),
-            ctx.map.visits(ctx.observation.viewpoint_id),
-        ]
+        state = self.stop_state_of(ctx, view, progress)  # what the product records and learns from
+        self.row = [state[name] for name in FEATURES]
         self.default_stop = reason is not None
-        st["max_final"] = max(prev_max, final_sim)
         scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
-        st["sub_index"] = progress.index
-        st["sub_started"] = progress.started
+        ctx.policy_state["sub_index"] = progress.index
+        ctx.policy_state["sub_started"] = progress.started
         if not scored:
             return self._stop(ctx, view, progress, "nowhere", final_sim, [])
-        st["walked"] = float(st.get("walked", 0.0)) + float(scored[0].line.distance or 0.0)
         return self._move(ctx, view, progress, scored, [])
 
 
@@ -383,3 +354,149 @@ def cmd_radius(learn: str, test: str, sizes: list[int]) -> None:
 
 if __name__ == "__main__" and sys.argv[1] == "radius":
     cmd_radius(sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]])
+
+
+def _here_probs(zl: Any, xt: np.ndarray, n: int, k: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every test row, over the k learn rows (first n learn episodes) nearest it in the shipped scaled
+    state: P(the place was the goal), P(the next place was), and the farthest one's squared distance."""
+    from app.core.stopping import STATE_SCALES
+
+    cols = [FEATURES.index(c) for c in STATE_SCALES]
+    scale = np.array(list(STATE_SCALES.values()))
+    keep = zl["e"] < n
+    a = zl["x"][keep][:, cols] / scale
+    yl, yn = zl["y"][keep].astype(float), next_labels(zl["y"][keep], zl["e"][keep])
+    b = xt[:, cols] / scale
+    here, ahead, far = np.empty(len(b)), np.empty(len(b)), np.empty(len(b))
+    an, bn = (a * a).sum(1), (b * b).sum(1)
+    for s in range(0, len(b), 256):
+        d = an[None, :] - 2 * b[s : s + 256] @ a.T + bn[s : s + 256, None]
+        idx = np.argpartition(d, k - 1, axis=1)[:, :k]
+        here[s : s + 256], ahead[s : s + 256] = yl[idx].mean(1), yn[idx].mean(1)
+        far[s : s + 256] = np.take_along_axis(d, idx, 1).max(1)
+    return here, ahead, far
+
+
+def cmd_back(learn: str, test: str, n: int, margins: list[float], max_moves: int = 14) -> None:
+    """Stop where the shipped rule stops, then go back along the way walked to the earlier place whose state
+    the rows rate likeliest to be the goal, where it beats here by `margin` and the way back fits the step
+    budget (2t - j <= max_moves). SR exact offline, paired against the shipped rule and the policy's own."""
+    zl, zt = np.load(learn), np.load(test)
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    here, ahead, far = _here_probs(zl, xt, n)
+    ok = (far <= 0.5) & (xt[:, 0] >= 2)
+    shipped = np.where(ok, here >= ahead, dt.astype(bool))
+    stops = first_stop(shipped, et)
+    starts = {int(et[i]): i for i in range(len(et) - 1, -1, -1)}
+    own = yt[first_stop(dt.astype(bool), et)]
+    base = yt[stops]
+    print(f"{n} learn episodes; own rule SR {100 * own.mean():.2f}, shipped {100 * base.mean():.2f}")
+    for margin in margins:
+        final, extra = [], []
+        for t in stops:
+            s = starts[int(et[t])]
+            j_best, p_best = t, here[t] + margin
+            for j in range(s, t):
+                if (t - s) + (t - j) <= max_moves and here[j] > p_best:
+                    j_best, p_best = j, here[j]
+            final.append(yt[j_best])
+            extra.append(t - j_best)
+        a = np.array(final)
+        m = len(a)
+        print(
+            f"  margin {margin}: SR {100 * a.mean():.2f}, vs shipped {100 * (a - base).mean():+.2f} ± "
+            f"{100 * (a - base).std() / np.sqrt(m):.2f}, vs own {100 * (a - own).mean():+.2f} ± "
+            f"{100 * (a - own).std() / np.sqrt(m):.2f}; went back in {100 * np.mean(np.array(extra) > 0):.1f} %"
+            f" ({np.mean(extra):.2f} moves back on average)",
+            flush=True,
+        )
+
+
+if __name__ == "__main__" and sys.argv[1] == "back":
+    cmd_back(sys.argv[2], sys.argv[3], int(sys.argv[4]), [float(a) for a in sys.argv[5:]])
+
+
+def cmd_horizon(learn: str, test: str, n: int, horizons: list[int], max_moves: int = 14) -> None:
+    """Walk `h` moves (or to the walk's end), then go back to the place of the walk the rows rate likeliest to
+    be the goal (within the step budget). An upper-bound-like check of how well the rows rank places."""
+    zl, zt = np.load(learn), np.load(test)
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    here, _, _ = _here_probs(zl, xt, n)
+    own = yt[first_stop(dt.astype(bool), et)]
+    for h in horizons:
+        final = []
+        for ep in np.unique(et):
+            rows = np.flatnonzero(et == ep)
+            t = min(len(rows) - 1, h)
+            cand = [j for j in range(t + 1) if t + (t - j) <= max_moves]
+            j = max(cand, key=lambda j: (here[rows[j]], j))
+            final.append(yt[rows[j]])
+        a = np.array(final)
+        print(
+            f"  horizon {h}: SR {100 * a.mean():.2f}, vs own {100 * (a - own).mean():+.2f} ± "
+            f"{100 * (a - own).std() / np.sqrt(len(a)):.2f}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__" and sys.argv[1] == "horizon":
+    cmd_horizon(sys.argv[2], sys.argv[3], int(sys.argv[4]), [int(a) for a in sys.argv[5:]])
+
+
+def _paired(a: np.ndarray, b: np.ndarray) -> str:
+    n = len(a)
+    return (
+        f"SR {100 * a.mean():.2f}, paired {100 * (a - b).mean():+.2f} ± {100 * (a - b).std() / np.sqrt(n):.2f} "
+        f"({int(((a == 1) & (b == 0)).sum())} gained / {int(((a == 0) & (b == 1)).sum())} lost)"
+    )
+
+
+def cmd_gb(learn: str, test: str, colset: str, n: int, leaves: list[int]) -> None:
+    """A learned look-ahead: gradient-boosted trees (scikit-learn) regress 'here was the goal' minus 'the next
+    place was' on the learn rows of the first n episodes; stop (from the 2nd move) where the prediction >= 0."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    zl, zt = np.load(learn), np.load(test)
+    keep = zl["e"] < n
+    xl, yl, el = zl["x"][keep], zl["y"][keep], zl["e"][keep]
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    cols = list(range(len(FEATURES))) if colset == "all" else [FEATURES.index(c) for c in colset.split("+")]
+    own = yt[first_stop(dt.astype(bool), et)]
+    for leaf in leaves:
+        model = HistGradientBoostingRegressor(
+            max_iter=150, learning_rate=0.05, max_leaf_nodes=8, min_samples_leaf=leaf, random_state=0
+        ).fit(xl[:, cols], yl - next_labels(yl, el))
+        stop = (model.predict(xt[:, cols]) >= 0.0) & (xt[:, 0] >= 2)
+        print(f"{colset} n={n} leaf={leaf}: {_paired(yt[first_stop(stop, et)], own)}", flush=True)
+
+
+if __name__ == "__main__" and sys.argv[1] == "gb":
+    cmd_gb(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), [int(a) for a in sys.argv[6:]])
+
+
+def cmd_scaled(learn: str, test: str, n: int, specs: list[str], k: int = 256) -> None:
+    """The shipped look-ahead (k nearest, squared scaled distance) over other states: each spec names
+    features and the scale each is divided by, e.g. moves:4+words:12+final_sim:0.15+ahead_final:0.15."""
+    zl, zt = np.load(learn), np.load(test)
+    keep = zl["e"] < n
+    xl, yl, el = zl["x"][keep], zl["y"][keep], zl["e"][keep]
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    yn = next_labels(yl, el)
+    own = yt[first_stop(dt.astype(bool), et)]
+    for spec in specs:
+        parts = [p.split(":") for p in spec.split("+")]
+        cols = [FEATURES.index(name) for name, _ in parts]
+        scale = np.array([float(s) for _, s in parts])
+        a, b = xl[:, cols] / scale, xt[:, cols] / scale
+        here, ahead = np.empty(len(b)), np.empty(len(b))
+        an, bn = (a * a).sum(1), (b * b).sum(1)
+        for s in range(0, len(b), 256):
+            d = an[None, :] - 2 * b[s : s + 256] @ a.T + bn[s : s + 256, None]
+            idx = np.argpartition(d, k - 1, axis=1)[:, :k]
+            here[s : s + 256], ahead[s : s + 256] = yl[idx].mean(1), yn[idx].mean(1)
+        stop = (here >= ahead) & (xt[:, 0] >= 2)
+        print(f"{spec}: {_paired(yt[first_stop(stop, et)], own)}", flush=True)
+
+
+if __name__ == "__main__" and sys.argv[1] == "scaled":
+    cmd_scaled(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5:])
