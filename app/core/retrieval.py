@@ -87,6 +87,7 @@ class ExperienceRetriever:
         self._generation = 0
         self._stop_models: OrderedDict[tuple[object, ...], _FittedStopModel] = OrderedDict()
         self._stop_lock = threading.Lock()
+        self._stop_fitting: set[tuple[object, ...]] = set()
 
     def query_vector(self, landmarks: Sequence[str], instruction: str) -> np.ndarray:
         return self.embedder.embed([landmark_query_text(list(landmarks), instruction)])[0]
@@ -247,34 +248,60 @@ class ExperienceRetriever:
 
     def stop_model(self, exclude: Exclusion | None, min_rows: int) -> StopModel | None:
         """The model of the stop-state judgments `exclude` allows (app/core/stopping.py), or None with fewer than
-        `min_rows`. Fitted once and kept per exclusion while the store stays about the same size: refitted when
+        `min_rows`. Fitted once and kept per exclusion while the store stays about the same size; refitted when
         the judgments have grown or shrunk by a quarter, or changed at all and the model is STOP_MODEL_TTL_S
-        old (a quarantine takes effect within that). Blocking."""
+        old (a quarantine takes effect within that). A refit runs in the background while steps keep using the
+        model they had (a fit at 100k judgments takes seconds); only the first fit is waited for. Blocking."""
         if self.lessons is None or min_rows <= 0:
             return None
         count = self.lessons.kind_count("stop_state")
         key = (None if exclude is None else (exclude.environment_id, exclude.path_id), min_rows)
         with self._stop_lock:
             fitted = self._stop_models.get(key)
-            if fitted is not None and not fitted.stale(count, time.monotonic()):
+            if fitted is not None:
                 self._stop_models.move_to_end(key)
-                return fitted.model
-            model = None
-            if count >= min_rows:  # exclusion only removes judgments: fewer than min_rows need no fetch
-                hits = [
-                    h
-                    for h in self.lessons.lessons_of("stop_state")
-                    if exclude is None or not exclude.excludes(h.environment_id, h.path_id)
-                ]
-                # the same judgments in the same order, whatever order the index lists them in
-                hits.sort(
-                    key=lambda h: (h.experience_id, h.lesson.step_index, sorted(h.lesson.state.items()))
-                )
-                model = StopModel.fit([h.lesson for h in hits], min_rows)
-            self._stop_models[key] = _FittedStopModel(model, count, time.monotonic())
+                if key in self._stop_fitting or not fitted.stale(count, time.monotonic()):
+                    return fitted.model
+                if fitted.model is not None:
+                    self._stop_fitting.add(key)
+                    threading.Thread(
+                        target=self._refit_stop_model, args=(key, exclude, min_rows, count), daemon=True
+                    ).start()
+                    return fitted.model
+        model = self._fit_stop_model(exclude, min_rows, count)
+        self._keep_stop_model(key, _FittedStopModel(model, count, time.monotonic()))
+        return model
+
+    def _fit_stop_model(self, exclude: Exclusion | None, min_rows: int, count: int) -> StopModel | None:
+        if self.lessons is None or count < min_rows:  # exclusion only removes judgments: no fetch needed
+            return None
+        hits = [
+            h
+            for h in self.lessons.lessons_of("stop_state")
+            if exclude is None or not exclude.excludes(h.environment_id, h.path_id)
+        ]
+        # the same judgments in the same order, whatever order the index lists them in
+        hits.sort(key=lambda h: (h.experience_id, h.lesson.step_index, sorted(h.lesson.state.items())))
+        return StopModel.fit([h.lesson for h in hits], min_rows)
+
+    def _refit_stop_model(
+        self, key: tuple[object, ...], exclude: Exclusion | None, min_rows: int, count: int
+    ) -> None:
+        try:
+            model = self._fit_stop_model(exclude, min_rows, count)
+            self._keep_stop_model(key, _FittedStopModel(model, count, time.monotonic()))
+        except Exception:  # noqa: BLE001 - a failed refit keeps the model in use; the next step tries again
+            log.warning("refitting the stop model failed; keeping the one in use", exc_info=True)
+        finally:
+            with self._stop_lock:
+                self._stop_fitting.discard(key)
+
+    def _keep_stop_model(self, key: tuple[object, ...], fitted: _FittedStopModel) -> None:
+        with self._stop_lock:
+            self._stop_models[key] = fitted
+            self._stop_models.move_to_end(key)
             while len(self._stop_models) > STOP_MODELS_KEPT:
                 self._stop_models.popitem(last=False)
-            return model
 
     @staticmethod
     def _allowed(

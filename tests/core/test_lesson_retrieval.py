@@ -3,6 +3,7 @@ one, found for the sub-instructions of a new instruction, and filtered by the se
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from app.core.episode import Exclusion
 from app.core.experience import Experience
 from app.core.lessons import Lesson
 from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments, SessionStopStates
+from app.core.stopping import StopModel
 from tests import factories as make
 
 
@@ -328,15 +330,49 @@ def test_the_stop_model_is_kept_until_the_judgments_change_by_a_quarter(
     retriever.add([_judging("exp_b", "scanB", 60, "go_on", "stop_here")])  # 15 % more: kept
     assert retriever.stop_model(None, 250) is first
     retriever.add([_judging("exp_c", "scanC", 100, "go_on", "stop_here")])  # 40 % more: refitted
-    refitted = retriever.stop_model(None, 250)
-    assert refitted is not first and refitted is not None and refitted.rows == 560
+    assert retriever.stop_model(None, 250) is first  # the step is not kept waiting for the refit
+    refitted = _next_model(retriever, first)
+    assert refitted is not None and refitted.rows == 560
     # a quarantine takes effect once the model is STOP_MODEL_TTL_S old
     c = _judging("exp_c", "scanC", 100, "go_on", "stop_here")
     retriever.add([c.model_copy(update={"status": "quarantined", "version": c.version + 1})])
     assert retriever.stop_model(None, 250) is refitted
     monkeypatch.setattr(retrieval, "STOP_MODEL_TTL_S", 0.0)
-    latest = retriever.stop_model(None, 250)
+    latest = _next_model(retriever, refitted)
     assert latest is not None and latest.rows == 460
+
+
+def _next_model(retriever: ExperienceRetriever, current: object) -> StopModel | None:
+    """The model a background refit puts in place of `current` (asked for as steps would)."""
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        model = retriever.stop_model(None, 250)
+        if model is not current:
+            return model
+        time.sleep(0.05)
+    raise AssertionError("the stop model was not refitted in 30 s")
+
+
+def test_a_failed_refit_keeps_the_model_in_use(embedder: Any) -> None:
+    class Flaky(InMemoryLessonIndex):
+        fail = False
+
+        def lessons_of(self, kind: Any) -> Any:
+            if self.fail:
+                raise ConnectionError("the store is down")
+            return super().lessons_of(kind)
+
+    index = Flaky()
+    retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), index)
+    retriever.add([_judging("exp_a", "scanA", 400, "stop_here", "go_on")])
+    first = retriever.stop_model(None, 250)
+    index.fail = True
+    retriever.add([_judging("exp_b", "scanB", 300, "go_on", "stop_here")])
+    for _ in range(20):  # refits fail in the background; steps keep the model they had
+        assert retriever.stop_model(None, 250) is first
+        time.sleep(0.02)
+    index.fail = False
+    assert _next_model(retriever, first) is not None
 
 
 def test_a_session_whose_store_fails_stops_by_the_policy_own_rule(embedder: Any) -> None:
