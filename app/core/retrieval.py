@@ -247,15 +247,19 @@ class ExperienceRetriever:
         return self._allowed(self.lessons, queries, k, "option", exclude)[0]
 
     def stop_model(self, exclude: Exclusion | None, min_rows: int) -> StopModel | None:
-        """The model of the stop-state judgments `exclude` allows (app/core/stopping.py), or None with fewer than
-        `min_rows`. Fitted once and kept per exclusion while the store stays about the same size; refitted when
+        """The model of the stop-state judgments `exclude` allows (for an excluded path: those of other buildings;
+        app/core/stopping.py), or None with fewer than `min_rows`. Fitted once and kept per exclusion while the store stays about the same size; refitted when
         the judgments have grown or shrunk by a quarter, or changed at all and the model is STOP_MODEL_TTL_S
         old (a quarantine takes effect within that). A refit runs in the background while steps keep using the
         model they had (a fit at 100k judgments takes seconds); only the first fit is waited for. Blocking."""
         if self.lessons is None or min_rows <= 0:
             return None
+        if exclude is not None and exclude.path_id is not None:
+            # One model per building, not per path: leaving out the whole building is stricter than leaving out
+            # the path (still leakage-free), and a fit per session would cost seconds at every session's start.
+            exclude = Exclusion(environment_id=exclude.environment_id)
         count = self.lessons.kind_count("stop_state")
-        key = (None if exclude is None else (exclude.environment_id, exclude.path_id), min_rows)
+        key = (None if exclude is None else exclude.environment_id, min_rows)
         with self._stop_lock:
             fitted = self._stop_models.get(key)
             if fitted is not None:

@@ -317,6 +317,9 @@ def test_the_stop_model_learns_only_from_the_judgments_the_exclusion_allows(
     only_a = retriever.stop_model(Exclusion(environment_id="scanB"), 250)
     assert only_a is not None and only_a.estimate(here).stop
     assert retriever.stop_model(Exclusion(environment_id="scanB"), 301) is None  # too few allowed
+    # excluding a path leaves out its whole building: one model per building, still leakage-free
+    per_path = retriever.stop_model(Exclusion(environment_id="scanB", path_id="elsewhere"), 250)
+    assert per_path is only_a
     # a state-keyed judgment answers no goal-keyed query
     assert retriever.lessons_for(["the red door"], "stop", 5) == [[]]
 
