@@ -9,7 +9,7 @@ from typing import Literal
 
 from app.core.episode import EpisodeState, Feedback, StepRecord
 from app.core.instruction import split_instruction
-from app.core.lessons import MAX_LESSONS, TRUST, Lesson, clip
+from app.core.lessons import MAX_LESSONS, MAX_STATE, TRUST, Lesson, clip
 from app.core.navgraph import NavigationGraph
 from app.core.stopping import NEXT_POLICY_KEY, STATE_POLICY_KEY
 
@@ -134,7 +134,7 @@ def _stop_states(state: EpisodeState) -> dict[str, dict[str, float]]:
                 for v in value.values()
             )
         ):
-            out[str(key)] = {str(k)[:40]: float(v) for k, v in list(value.items())[:8]}
+            out[str(key)] = {str(k)[:40]: float(v) for k, v in list(value.items())[:MAX_STATE]}
     return out
 
 

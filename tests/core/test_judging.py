@@ -5,7 +5,9 @@ from __future__ import annotations
 from app.core.episode import Feedback
 from app.core.instruction import split_instruction
 from app.core.judging import judge_steps, lessons_from_feedback
+from app.core.lessons import MAX_STATE
 from app.core.navgraph import NavigationGraph
+from app.core.stopping import stop_state
 from tests import factories as make
 
 # a corridor a - b - c - d (3 m apart) with a side room x off b, and y off c
@@ -195,6 +197,28 @@ def test_a_stop_is_judged_at_the_place_the_policy_would_have_moved_to() -> None:
     # a place it was not offered there, another step's record, or no record: the next place is not judged
     assert judged({"2": "x"})[-1] == judged({"1": "d"})[-1] == judged({})[-1] == (2, "go_on", None)
     assert judged({"2": "d"})[:2] == judged({})[:2]  # steps it moved on from are judged by where it went
+
+
+def test_the_whole_stop_state_the_policy_records_is_judged() -> None:
+    full = stop_state(
+        moves=1,
+        n_subs=3,
+        index=0,
+        final_sim=0.3,
+        prev_max_final=0.2,
+        ahead_final=0.4,
+        instruction=INSTRUCTION,
+        walked=3.0,
+        sub_sim=0.5,
+        n_cands=2,
+        visits=1,
+    )
+    steps = [make.step(0, "a", "b", candidates=[HALL]), make.step(1, "b", None, candidates=[HALL])]
+    recorded = {"0": full, "1": {**full, **{f"extra{i}": 1.0 for i in range(MAX_STATE)}}}
+    state = make.episode_state(INSTRUCTION, steps=steps, policy_state={"stop_states": recorded})
+    judged = [ls for ls in judge_steps(state, GRAPH, ["a", "b", "c", "d"]) if ls.kind == "stop_state"]
+    assert judged[0].state == full  # all 12 numbers the model learns from, none cut
+    assert len(judged[1].state) == MAX_STATE  # more than a judgment holds: the first MAX_STATE kept
 
 
 def test_feedback_judges_the_last_stop_state_weakly() -> None:
