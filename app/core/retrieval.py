@@ -39,8 +39,8 @@ BEATEN_CHECK_MAX = 512
 # this close to a remembered query's last lesson counts as entering it.
 BEATEN_TOLERANCE = 1e-4
 REMEMBERED_KINDS = ("move", "stop")
-# Stop models (app/core/stopping.py) kept, one per exclusion (a test-time protocol excludes per session), and how
-# long one is trusted once the judgments have changed by less than a quarter.
+# Stop models (app/core/stopping.py) kept, one per excluded building (a test-time protocol excludes per session),
+# how long one is trusted once the judgments have changed by less than a quarter, and the growth that refits it.
 STOP_MODELS_KEPT = 64
 STOP_MODEL_TTL_S = 300.0
 STOP_MODEL_REFIT_GROWTH = 1.25
@@ -247,11 +247,12 @@ class ExperienceRetriever:
         return self._allowed(self.lessons, queries, k, "option", exclude)[0]
 
     def stop_model(self, exclude: Exclusion | None, min_rows: int) -> StopModel | None:
-        """The model of the stop-state judgments `exclude` allows (for an excluded path: those of other buildings;
-        app/core/stopping.py), or None with fewer than `min_rows`. Fitted once and kept per exclusion while the store stays about the same size; refitted when
-        the judgments have grown or shrunk by a quarter, or changed at all and the model is STOP_MODEL_TTL_S
-        old (a quarantine takes effect within that). A refit runs in the background while steps keep using the
-        model they had (a fit at 100k judgments takes seconds); only the first fit is waited for. Blocking."""
+        """The model of the stop-state judgments `exclude` allows (for an excluded path: those of other
+        buildings; app/core/stopping.py), or None with fewer than `min_rows`. Fitted once and kept per exclusion
+        while the store stays about the same size; refitted when the judgments have grown or shrunk by a
+        quarter, or changed at all and the model is STOP_MODEL_TTL_S old (a quarantine takes effect within
+        that). A refit runs in the background while steps keep using the model they had (a fit at 100k
+        judgments takes seconds); only the first fit is waited for. Blocking."""
         if self.lessons is None or min_rows <= 0:
             return None
         if exclude is not None and exclude.path_id is not None:
