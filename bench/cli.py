@@ -105,6 +105,14 @@ def run(
         str | None, typer.Option(envvar="SEVLN_BENCH_API_KEY", help="bearer key for --server")
     ] = None,
     max_steps: Annotated[int, typer.Option(min=1, max=100)] = 15,
+    look_past_stop: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            max=8,
+            help="in-process fills: walk on N places past each stop so reflection judges them too",
+        ),
+    ] = 0,
     data_dir: DataDir = None,
     llm_base_url: Annotated[str | None, typer.Option(envvar="SEVLN_LLM_BASE_URL")] = None,
     llm_model: Annotated[str | None, typer.Option(envvar="SEVLN_LLM_MODEL")] = None,
@@ -184,6 +192,7 @@ def run(
                     "store_from": store_from,
                     "store_size": store_size,
                     "max_steps": max_steps,
+                    "look_past_stop": look_past_stop,
                     "data_dir": data_dir,
                     "llm": llm,
                     "job_timeout_s": job_timeout_s,

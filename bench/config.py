@@ -85,6 +85,9 @@ class BenchConfig(BaseModel):
     store_from: Path | None = None
     store_size: int | None = Field(default=None, ge=0)
     max_steps: int = Field(default=15, ge=1, le=100)
+    # In-process fills: after an episode stops, walk on this many places (built-in policy, never stopping) so
+    # that reflection judges the stop states beyond it too; the episode's own trajectory and metrics are its stop's.
+    look_past_stop: int = Field(default=0, ge=0, le=8)
     data_dir: Path | None = None
     llm: LLMEndpoint | None = None
     job_timeout_s: float = Field(default=300.0, gt=0)
@@ -115,6 +118,10 @@ class BenchConfig(BaseModel):
             raise ValueError(
                 "the llm policy needs an OpenAI-compatible endpoint: --llm-base-url and --llm-model "
                 "(or SEVLN_LLM_BASE_URL / SEVLN_LLM_MODEL), or --fake-llm"
+            )
+        if self.look_past_stop and (self.mode != "in-process" or not self.reflection):
+            raise ValueError(
+                "--look-past-stop walks on in the simulator before reflecting: it needs --in-process and reflection"
             )
         if self.builtin_params:
             unknown = sorted(set(self.builtin_params) - set(builtin_param_types()))
@@ -159,5 +166,6 @@ class BenchConfig(BaseModel):
         if self.store_from is not None:
             size = "all" if self.store_size is None else f"{self.store_size:,}"
             parts.append(f"store: {size} from {self.store_from.parent.name}/{self.store_from.name}")
+        parts += [f"look past stop {self.look_past_stop}"] if self.look_past_stop else []
         parts += [f"{k}={v:g}" for k, v in sorted(self.builtin_params.items())]
         return " · ".join(parts)

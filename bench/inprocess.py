@@ -254,7 +254,9 @@ class InProcessBackend:
             probe.leaks = lambda origin: is_leak(cfg.protocol, episode, origin)
         _PROBE.set(probe)
         # The protocol is the session's own exclusion: retrieval drops what it forbids before the top-N cut.
-        runner = EpisodeRunner(self.world, self.agent, cfg.agent_config(exclude))
+        runner = EpisodeRunner(
+            self.world, self.agent, cfg.agent_config(exclude), look_past_stop=cfg.look_past_stop
+        )
         started_at = time.time()
         t0 = time.perf_counter()
         report = await runner.run_episode(episode)

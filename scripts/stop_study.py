@@ -500,3 +500,45 @@ def cmd_scaled(learn: str, test: str, n: int, specs: list[str], k: int = 256) ->
 
 if __name__ == "__main__" and sys.argv[1] == "scaled":
     cmd_scaled(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5:])
+
+
+def cmd_cost(learn: str, sizes: list[int]) -> None:
+    """What the stop model costs: its fit, and one step's estimate, at n judged states (a walk's rows as
+    judgments, repeated up to n)."""
+    from app.core.lessons import Lesson
+    from app.core.stopping import StopModel
+
+    z = np.load(learn)
+    x, y, e = z["x"], z["y"], z["e"]
+    nxt = next_labels(y, e)
+    lessons = [
+        Lesson(
+            kind="stop_state",
+            goal="g",
+            step_index=0,
+            state={f: float(v) for f, v in zip(FEATURES, row, strict=True)},
+            verdict="stop_here" if a else "go_on",
+            next_verdict="stop_here" if b else "go_on",
+        )
+        for row, a, b in zip(x, y, nxt, strict=True)
+    ]
+    for n in sizes:
+        rows = (lessons * (n // len(lessons) + 1))[:n]
+        t = time.perf_counter()
+        model = StopModel.fit(rows, 1)
+        fit = time.perf_counter() - t
+        assert model is not None
+        took = []
+        for ls in rows[:300]:
+            t = time.perf_counter()
+            model.estimate(ls.state)
+            took.append(1000 * (time.perf_counter() - t))
+        print(
+            f"{n} judgments: fit {fit:.2f} s; estimate p50 {np.median(took):.3f} ms, "
+            f"p90 {np.percentile(took, 90):.3f} ms",
+            flush=True,
+        )
+
+
+if __name__ == "__main__" and sys.argv[1] == "cost":
+    cmd_cost(sys.argv[2], [int(a) for a in sys.argv[3:]])

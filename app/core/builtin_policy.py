@@ -72,6 +72,9 @@ class BuiltinParams:
     # never before this many moves. Chosen on r2r:train by building (docs/self-evolution.md).
     stop_model_min_rows: int = 4000
     stop_state_min_moves: int = 2
+    # Never stop before the last allowed step: only for the simulator's look past a stop (app/sim/runner.py),
+    # which walks on from where an episode stopped so that reflection can judge the places beyond it.
+    walk_on: bool = False
 
 
 def _odds(learned: StopEstimate, moves: int) -> str:
@@ -179,6 +182,8 @@ class BuiltinPolicy:
         stop_reason = self._stop_reason(
             progress.moves, progress.index, len(view.subs), final_sim, stop_bias, view.lines, ctx, learned
         )
+        if self.params.walk_on and view.lines and ctx.step_index < ctx.max_steps - 1:
+            stop_reason = None
         if learned is not None and stop_reason is None:
             notes.append("Walking on is the better bet: " + _odds(learned, progress.moves) + ".")
         scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))

@@ -11,9 +11,10 @@ from app.core.episode import EpisodeState, Feedback, StepRecord
 from app.core.instruction import split_instruction
 from app.core.lessons import MAX_LESSONS, MAX_STATE, TRUST, Lesson, clip
 from app.core.navgraph import NavigationGraph
-from app.core.stopping import NEXT_POLICY_KEY, STATE_POLICY_KEY
+from app.core.stopping import BEYOND_POLICY_KEY, NEXT_POLICY_KEY, STATE_POLICY_KEY
 
 SUCCESS_DISTANCE = 3.0
+MAX_BEYOND = 8  # places past the stop a simulator may have walked on to and recorded, per episode
 
 
 class _Route:
@@ -81,7 +82,37 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
             )
         if step.decision.action.type == "move":
             moves += 1
+    lessons += _beyond_lessons(state, route, final)
     return (lessons + options)[:MAX_LESSONS]
+
+
+def _beyond_lessons(state: EpisodeState, route: _Route, final: str) -> list[Lesson]:
+    """Stop-state judgments of the places a simulator walked on to past the stop (BEYOND_POLICY_KEY): what
+    stopping there, or walking on from there, would have brought. Malformed entries are skipped."""
+    raw = state.policy_state.get(BEYOND_POLICY_KEY)
+    if not isinstance(raw, dict):
+        return []
+    out = []
+    for key, entry in list(raw.items())[:MAX_BEYOND]:
+        if not isinstance(entry, dict) or not str(key).isdigit():
+            continue
+        recorded = _numbers(entry.get("state"))
+        at, nxt = entry.get("at"), entry.get("next")
+        here = route.distance(at) if isinstance(at, str) else math.inf
+        if not recorded or not math.isfinite(here):
+            continue
+        after = route.distance(nxt) if isinstance(nxt, str) else math.inf
+        out.append(
+            _stop_state_lesson(
+                final,
+                int(key),
+                int(recorded.get("moves", 0.0)),
+                recorded,
+                "stop_here" if here < SUCCESS_DISTANCE else "go_on",
+                "stop_here" if after < SUCCESS_DISTANCE else "go_on" if math.isfinite(after) else None,
+            )
+        )
+    return out
 
 
 def _stop_state_lesson(
@@ -126,16 +157,21 @@ def _stop_states(state: EpisodeState) -> dict[str, dict[str, float]]:
         return {}
     out: dict[str, dict[str, float]] = {}
     for key, value in raw.items():
-        if (
-            isinstance(value, dict)
-            and value
-            and all(
-                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                for v in value.values()
-            )
-        ):
-            out[str(key)] = {str(k)[:40]: float(v) for k, v in list(value.items())[:MAX_STATE]}
+        numbers = _numbers(value)
+        if numbers:
+            out[str(key)] = numbers
     return out
+
+
+def _numbers(value: object) -> dict[str, float]:
+    """A recorded stop state: names to finite numbers, at most MAX_STATE; {} for anything else."""
+    if not isinstance(value, dict) or not value:
+        return {}
+    if not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value.values()
+    ):
+        return {}
+    return {str(k)[:40]: float(v) for k, v in list(value.items())[:MAX_STATE]}
 
 
 def _option_lessons(step: StepRecord, route: _Route, here: float) -> list[Lesson]:

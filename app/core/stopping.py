@@ -28,6 +28,9 @@ STATE_SCALES: dict[str, float] = {"moves": 4.0, "words": 12.0, "final_sim": 0.15
 # from the states where it already walked on).
 STATE_POLICY_KEY = "stop_states"
 NEXT_POLICY_KEY = "stop_next"
+# Where a simulator that looked past the stop (app/sim/runner.py) leaves, by step index, the stop state the policy
+# had at each place beyond it, the place ("at") and where it walked on to ("next"), for reflection to judge.
+BEYOND_POLICY_KEY = "stop_beyond"
 
 
 # What the built-in policy knows at a place when it decides whether to stop (all of it its own computation, no

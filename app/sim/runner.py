@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from app.core.agent import NavigationAgent
-from app.core.episode import AgentConfig, ReflectionInput
+from app.core.builtin_policy import BuiltinPolicy
+from app.core.episode import AgentConfig, EpisodeState, ReflectionInput
+from app.core.judging import MAX_BEYOND
 from app.core.metrics import EpisodeMetrics, OutcomeEvaluator, summarize
 from app.core.retrieval import MAX_SHOTS
+from app.core.stopping import BEYOND_POLICY_KEY, STATE_POLICY_KEY
 from app.sim.world import Episode, NavigationWorld
 
 
@@ -50,11 +53,16 @@ class EpisodeRunner:
         config: AgentConfig,
         *,
         experience_filter: Callable[[Episode], Callable[[Any], bool]] | None = None,
+        look_past_stop: int = 0,
     ) -> None:
         self.world = world
         self.agent = agent
         self.config = config
         self.experience_filter = experience_filter
+        # Places to walk on to past the stop before reflecting (built-in policy only): a simulator can, a robot
+        # cannot; the episode's trajectory and metrics stay those of its stop (docs/self-evolution.md).
+        self.look_past_stop = min(max(look_past_stop, 0), MAX_BEYOND)
+        self._walker: NavigationAgent | None = None
 
     async def run_episode(self, episode: Episode) -> EpisodeReport:
         world, agent = self.world, self.agent
@@ -72,9 +80,11 @@ class EpisodeRunner:
         here = episode.start
         step_ms: list[float] = []
         policy_ms: list[float] = []
+        before = state
         for index in range(self.config.max_steps):
             obs = world.observe(episode.scan, here, heading)
             t0 = time.perf_counter()
+            before = state
             result = await agent.step(state, obs, index)
             step_ms.append((time.perf_counter() - t0) * 1000.0)
             policy_ms.append(result.timing.total_ms)
@@ -89,6 +99,11 @@ class EpisodeRunner:
         trajectory = state.trajectory()
         metrics = evaluate_episode(world, episode, trajectory).as_dict()
         exp_id = None
+        if self.config.reflection and self.look_past_stop and state.steps:
+            last = state.steps[-1]
+            if last.decision.action.type == "stop" and self.config.policy == "builtin":
+                beyond = await self._past_stop(episode, before, last.step_index, last.viewpoint_id, heading)
+                state.policy_state[BEYOND_POLICY_KEY] = beyond
         if self.config.reflection:
             exp = await agent.reflect(
                 ReflectionInput(
@@ -119,6 +134,43 @@ class EpisodeRunner:
             policy_ms=policy_ms,
             experience_id=exp_id,
         )
+
+    async def _past_stop(
+        self, episode: Episode, before: EpisodeState, index: int, here: str, heading: float
+    ) -> dict[str, dict[str, Any]]:
+        """Walk on from the place the episode stopped at (from the state before that step, with a policy that
+        does not stop), recording at each place beyond it the policy's stop state and where it went next."""
+        walker = self._walking_agent()
+        state: EpisodeState = before
+        beyond: dict[str, dict[str, Any]] = {}
+        last = min(index + self.look_past_stop, self.config.max_steps - 1)
+        for step in range(index, last + 1):
+            obs = self.world.observe(episode.scan, here, heading)
+            result = await walker.step(state, obs, step)
+            state, action = result.state, result.decision.action
+            if action.type != "move" or action.viewpoint_id is None:
+                break
+            if step > index:
+                recorded = state.policy_state.get(STATE_POLICY_KEY, {}).get(str(step))
+                beyond[str(step)] = {"state": recorded, "at": here, "next": action.viewpoint_id}
+            heading = self.world.heading_after_move(episode.scan, here, action.viewpoint_id)
+            here = action.viewpoint_id
+        return beyond
+
+    def _walking_agent(self) -> NavigationAgent:
+        """The runner's agent with a built-in policy that walks on (BuiltinParams.walk_on)."""
+        if self._walker is None:
+            policy = self.agent.policies["builtin"]
+            assert isinstance(policy, BuiltinPolicy)
+            walking = BuiltinPolicy(policy.embedder, replace(policy.params, walk_on=True))
+            self._walker = NavigationAgent(
+                retriever=self.agent.retriever,
+                policies={**self.agent.policies, "builtin": walking},
+                landmarks=self.agent.landmarks,
+                corrector=self.agent.corrector,
+                describer=self.agent.describer,
+            )
+        return self._walker
 
     async def run(
         self, episodes: Sequence[Episode], *, progress: Callable[[EpisodeReport], None] | None = None

@@ -221,6 +221,25 @@ def test_the_whole_stop_state_the_policy_records_is_judged() -> None:
     assert len(judged[1].state) == MAX_STATE  # more than a judgment holds: the first MAX_STATE kept
 
 
+def test_places_a_simulator_walked_on_to_past_the_stop_are_judged_and_malformed_ones_skipped() -> None:
+    steps = [make.step(0, "a", "b", candidates=[HALL]), make.step(1, "b", None, candidates=[HALL])]
+    s = {"moves": 2.0, "words": 17.0, "final_sim": 0.3}
+    beyond = {
+        "2": {"state": s, "at": "c", "next": "d"},  # c is 3 m short; d is the destination
+        "3": {"state": {**s, "moves": 3.0}, "at": "d", "next": "c"},
+        "4": {"state": {"moves": "many"}, "at": "c", "next": "d"},  # not numbers
+        "5": {"state": s, "at": "nowhere", "next": "d"},  # off the graph
+        "x": {"state": s, "at": "c", "next": "d"},  # not a step
+        "6": "c",
+    }
+    state = make.episode_state(INSTRUCTION, steps=steps, policy_state={"stop_beyond": beyond})
+    judged = [ls for ls in judge_steps(state, GRAPH, ["a", "b", "c", "d"]) if ls.kind == "stop_state"]
+    assert [(j.step_index, j.moves, j.verdict, j.next_verdict) for j in judged] == [
+        (2, 2, "go_on", "stop_here"),
+        (3, 3, "stop_here", "go_on"),
+    ]
+
+
 def test_feedback_judges_the_last_stop_state_weakly() -> None:
     steps = [make.step(0, "a", "b", candidates=[HALL]), make.step(1, "b", None)]
     recorded = {"1": {"moves": 1.0, "words": 17.0, "final_sim": 0.5}}

@@ -191,3 +191,37 @@ async def test_max_steps_bounds_the_episode(embedder, world, episodes) -> None:
     )
     assert report.steps <= 2 and len(report.trajectory) <= 3
     assert report.trajectory[0] == episodes[0].start
+
+
+def test_looking_past_the_stop_judges_the_places_beyond_it_and_leaves_the_episode_as_it_was(
+    embedder, world, episodes
+) -> None:
+    """A fill may walk on past each stop (the simulator can; a robot cannot): reflection then judges the stop
+    states of the places beyond it, while the episode's trajectory and metrics are those of its stop."""
+
+    def run(look: int) -> tuple[list[EpisodeReport], list]:
+        agent = _agent(embedder)
+        kept: list = []
+        add = agent.retriever.add
+        agent.retriever.add = lambda exps: (kept.extend(exps), add(exps))[1]  # type: ignore[method-assign]
+        runner = EpisodeRunner(world, agent, AgentConfig(reflection=True, shots=2), look_past_stop=look)
+        return asyncio.run(runner.run(episodes)), kept
+
+    plain, plain_exps = run(0)
+    looked, looked_exps = run(2)
+    assert [r.trajectory for r in looked] == [r.trajectory for r in plain]
+    assert [r.metrics for r in looked] == [r.metrics for r in plain]
+    beyond_any = False
+    for report, exp in zip(looked, looked_exps, strict=True):
+        last = report.steps - 1
+        judged = [ls for ls in exp.lessons if ls.kind == "stop_state"]
+        beyond = [ls for ls in judged if ls.step_index > last]
+        plain_judged = [
+            ls for ls in next(e for e in plain_exps if e.id == exp.id).lessons if ls.kind == "stop_state"
+        ]
+        assert judged[: len(plain_judged)] == plain_judged  # the episode's own steps judged as before
+        assert [ls.step_index for ls in beyond] == list(range(last + 1, last + 1 + len(beyond)))
+        assert len(beyond) <= 2 and all(ls.next_verdict is not None for ls in beyond)
+        assert all(ls.state["moves"] > judged[len(plain_judged) - 1].state["moves"] for ls in beyond)
+        beyond_any |= bool(beyond)
+    assert beyond_any
