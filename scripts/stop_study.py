@@ -542,3 +542,32 @@ def cmd_cost(learn: str, sizes: list[int]) -> None:
 
 if __name__ == "__main__" and sys.argv[1] == "cost":
     cmd_cost(sys.argv[2], [int(a) for a in sys.argv[3:]])
+
+
+def cmd_past(learn: str, test: str, extras: list[int]) -> None:
+    """The trees fitted on learn rows kept only up to where the policy's own rule stopped (as a closed-loop
+    fill's judged states are) plus `extra` places past it (what --look-past-stop adds); SR on test."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    zl, zt = np.load(learn), np.load(test)
+    xl, yl, el, dl = zl["x"], zl["y"], zl["e"], zl["d"]
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    target = yl - next_labels(yl, el)
+    own = yt[first_stop(dt.astype(bool), et)]
+    stops = first_stop(dl.astype(bool), el)
+    step = np.zeros(len(el), dtype=int)  # each row's index within its episode
+    for i in range(1, len(el)):
+        step[i] = step[i - 1] + 1 if el[i] == el[i - 1] else 0
+    for extra in extras:
+        keep = step <= step[stops][el] + extra
+        model = HistGradientBoostingRegressor(
+            max_iter=150, learning_rate=0.05, max_leaf_nodes=8, min_samples_leaf=200, random_state=0
+        ).fit(xl[keep], target[keep])
+        stop = (model.predict(xt) >= 0.0) & (xt[:, 0] >= 2)
+        print(
+            f"rows to the own rule's stop + {extra} ({int(keep.sum())}): {_paired(yt[first_stop(stop, et)], own)}"
+        )
+
+
+if __name__ == "__main__" and sys.argv[1] == "past":
+    cmd_past(sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]])
