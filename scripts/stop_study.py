@@ -323,39 +323,6 @@ if __name__ == "__main__" and sys.argv[1] == "sizes":
     cmd_sizes(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), [int(a) for a in sys.argv[6:]])
 
 
-def cmd_radius(learn: str, test: str, sizes: list[int]) -> None:
-    """The shipped rule (app/core/stopping.py: fixed scales, 256 nearest, decided only where the farthest of them
-    lies within a squared scaled distance R, else the policy's own rule), by learn episodes, for R 0.5 and none."""
-    from app.core.stopping import STATE_SCALES
-
-    zl, zt = np.load(learn), np.load(test)
-    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
-    cols = [FEATURES.index(c) for c in STATE_SCALES]
-    scale = np.array(list(STATE_SCALES.values()))
-    k = 256
-    for n in sizes:
-        keep = zl["e"] < n
-        a = zl["x"][keep][:, cols] / scale
-        yl, yn = zl["y"][keep], next_labels(zl["y"][keep], zl["e"][keep])
-        b = xt[:, cols] / scale
-        here, ahead, far = np.empty(len(b)), np.empty(len(b)), np.empty(len(b))
-        an, bn = (a * a).sum(1), (b * b).sum(1)
-        for s in range(0, len(b), 256):
-            d = an[None, :] - 2 * b[s : s + 256] @ a.T + bn[s : s + 256, None]
-            idx = np.argpartition(d, k - 1, axis=1)[:, :k]
-            here[s : s + 256], ahead[s : s + 256] = yl[idx].mean(1), yn[idx].mean(1)
-            far[s : s + 256] = np.take_along_axis(d, idx, 1).max(1)
-        out = []
-        for radius in (0.5, np.inf):
-            ok = (far <= radius) & (xt[:, 0] >= 2)
-            out.append(f"R {radius}: SR {sr(np.where(ok, here >= ahead, dt.astype(bool)), yt, et):.2f}")
-        print(f"{n} episodes: " + "; ".join(out), flush=True)
-
-
-if __name__ == "__main__" and sys.argv[1] == "radius":
-    cmd_radius(sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]])
-
-
 def _here_probs(zl: Any, xt: np.ndarray, n: int, k: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For every test row, over the k learn rows (first n learn episodes) nearest it in the shipped scaled
     state: P(the place was the goal), P(the next place was), and the farthest one's squared distance."""
@@ -375,6 +342,24 @@ def _here_probs(zl: Any, xt: np.ndarray, n: int, k: int = 256) -> tuple[np.ndarr
         here[s : s + 256], ahead[s : s + 256] = yl[idx].mean(1), yn[idx].mean(1)
         far[s : s + 256] = np.take_along_axis(d, idx, 1).max(1)
     return here, ahead, far
+
+
+def cmd_radius(learn: str, test: str, sizes: list[int]) -> None:
+    """Session 11's rule (fixed scales, 256 nearest, decided only where the farthest of them lies within a
+    squared scaled distance R, else the policy's own rule), by learn episodes, for R 0.5 and none."""
+    zl, zt = np.load(learn), np.load(test)
+    xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
+    for n in sizes:
+        here, ahead, far = _here_probs(zl, xt, n)
+        out = []
+        for radius in (0.5, np.inf):
+            ok = (far <= radius) & (xt[:, 0] >= 2)
+            out.append(f"R {radius}: SR {sr(np.where(ok, here >= ahead, dt.astype(bool)), yt, et):.2f}")
+        print(f"{n} episodes: " + "; ".join(out), flush=True)
+
+
+if __name__ == "__main__" and sys.argv[1] == "radius":
+    cmd_radius(sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]])
 
 
 def cmd_back(learn: str, test: str, n: int, margins: list[float], max_moves: int = 14) -> None:
