@@ -101,8 +101,11 @@ class EpisodeRunner:
         exp_id = None
         if self.config.reflection and self.look_past_stop and state.steps:
             last = state.steps[-1]
-            if last.decision.action.type == "stop" and self.config.policy == "builtin":
-                beyond = await self._past_stop(episode, before, last.step_index, last.viewpoint_id, heading)
+            walker = self._walking_agent()
+            if last.decision.action.type == "stop" and self.config.policy == "builtin" and walker is not None:
+                beyond = await self._past_stop(
+                    walker, episode, before, last.step_index, last.viewpoint_id, heading
+                )
                 state.policy_state[BEYOND_POLICY_KEY] = beyond
         if self.config.reflection:
             exp = await agent.reflect(
@@ -136,11 +139,16 @@ class EpisodeRunner:
         )
 
     async def _past_stop(
-        self, episode: Episode, before: EpisodeState, index: int, here: str, heading: float
+        self,
+        walker: NavigationAgent,
+        episode: Episode,
+        before: EpisodeState,
+        index: int,
+        here: str,
+        heading: float,
     ) -> dict[str, dict[str, Any]]:
         """Walk on from the place the episode stopped at (from the state before that step, with a policy that
         does not stop), recording at each place beyond it the policy's stop state and where it went next."""
-        walker = self._walking_agent()
         state: EpisodeState = before
         beyond: dict[str, dict[str, Any]] = {}
         last = min(index + self.look_past_stop, self.config.max_steps - 1)
@@ -157,11 +165,13 @@ class EpisodeRunner:
             here = action.viewpoint_id
         return beyond
 
-    def _walking_agent(self) -> NavigationAgent:
-        """The runner's agent with a built-in policy that walks on (BuiltinParams.walk_on)."""
+    def _walking_agent(self) -> NavigationAgent | None:
+        """The runner's agent with a built-in policy that walks on (BuiltinParams.walk_on); None where the
+        agent's built-in policy is some other kind (nothing to walk on with)."""
         if self._walker is None:
-            policy = self.agent.policies["builtin"]
-            assert isinstance(policy, BuiltinPolicy)
+            policy = self.agent.policies.get("builtin")
+            if not isinstance(policy, BuiltinPolicy):
+                return None
             walking = BuiltinPolicy(policy.embedder, replace(policy.params, walk_on=True))
             self._walker = NavigationAgent(
                 retriever=self.agent.retriever,
