@@ -26,7 +26,7 @@ from app.core.builtin_policy import BuiltinParams, BuiltinPolicy, _Scored
 from app.core.decision import Decision
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext
-from app.core.stopping import STOP_FEATURES
+from app.core.stopping import STOP_FEATURES, stop_regressor
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.worlds import open_world
 from bench.harness import load_embedder
@@ -439,8 +439,6 @@ def _paired(a: np.ndarray, b: np.ndarray) -> str:
 def cmd_gb(learn: str, test: str, colset: str, n: int, leaves: list[int]) -> None:
     """A learned look-ahead: gradient-boosted trees (scikit-learn) regress 'here was the goal' minus 'the next
     place was' on the learn rows of the first n episodes; stop (from the 2nd move) where the prediction >= 0."""
-    from sklearn.ensemble import HistGradientBoostingRegressor
-
     zl, zt = np.load(learn), np.load(test)
     keep = zl["e"] < n
     xl, yl, el = zl["x"][keep], zl["y"][keep], zl["e"][keep]
@@ -448,9 +446,7 @@ def cmd_gb(learn: str, test: str, colset: str, n: int, leaves: list[int]) -> Non
     cols = list(range(len(FEATURES))) if colset == "all" else [FEATURES.index(c) for c in colset.split("+")]
     own = yt[first_stop(dt.astype(bool), et)]
     for leaf in leaves:
-        model = HistGradientBoostingRegressor(
-            max_iter=150, learning_rate=0.05, max_leaf_nodes=8, min_samples_leaf=leaf, random_state=0
-        ).fit(xl[:, cols], yl - next_labels(yl, el))
+        model = stop_regressor(leaf).fit(xl[:, cols], yl - next_labels(yl, el))
         stop = (model.predict(xt[:, cols]) >= 0.0) & (xt[:, 0] >= 2)
         print(f"{colset} n={n} leaf={leaf}: {_paired(yt[first_stop(stop, et)], own)}", flush=True)
 
@@ -532,8 +528,6 @@ if __name__ == "__main__" and sys.argv[1] == "cost":
 def cmd_past(learn: str, test: str, extras: list[int]) -> None:
     """The trees fitted on learn rows kept only up to where the policy's own rule stopped (as a closed-loop
     fill's judged states are) plus `extra` places past it (what --look-past-stop adds); SR on test."""
-    from sklearn.ensemble import HistGradientBoostingRegressor
-
     zl, zt = np.load(learn), np.load(test)
     xl, yl, el, dl = zl["x"], zl["y"], zl["e"], zl["d"]
     xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
@@ -545,9 +539,7 @@ def cmd_past(learn: str, test: str, extras: list[int]) -> None:
         step[i] = step[i - 1] + 1 if el[i] == el[i - 1] else 0
     for extra in extras:
         keep = step <= step[stops][el] + extra
-        model = HistGradientBoostingRegressor(
-            max_iter=150, learning_rate=0.05, max_leaf_nodes=8, min_samples_leaf=200, random_state=0
-        ).fit(xl[keep], target[keep])
+        model = stop_regressor().fit(xl[keep], target[keep])
         stop = (model.predict(xt) >= 0.0) & (xt[:, 0] >= 2)
         print(
             f"rows to the own rule's stop + {extra} ({int(keep.sum())}): {_paired(yt[first_stop(stop, et)], own)}"

@@ -76,8 +76,7 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
                     step.step_index,
                     moves,
                     recorded,
-                    "stop_here" if here < SUCCESS_DISTANCE else "go_on",
-                    "stop_here" if after < SUCCESS_DISTANCE else "go_on" if math.isfinite(after) else None,
+                    *_place_verdicts(here, after),
                 )
             )
         if step.decision.action.type == "move":
@@ -108,11 +107,21 @@ def _beyond_lessons(state: EpisodeState, route: _Route, final: str) -> list[Less
                 int(key),
                 int(recorded.get("moves", 0.0)),
                 recorded,
-                "stop_here" if here < SUCCESS_DISTANCE else "go_on",
-                "stop_here" if after < SUCCESS_DISTANCE else "go_on" if math.isfinite(after) else None,
+                *_place_verdicts(here, after),
             )
         )
     return out
+
+
+def _place_verdicts(
+    here: float, after: float
+) -> tuple[Literal["stop_here", "go_on"], Literal["stop_here", "go_on"] | None]:
+    """A stop-state judgment's verdicts from the goal distances of its place and of the next one (None where the
+    next place is not known or off the graph)."""
+    verdict: Literal["stop_here", "go_on"] = "stop_here" if here < SUCCESS_DISTANCE else "go_on"
+    if not math.isfinite(after):
+        return verdict, None
+    return verdict, "stop_here" if after < SUCCESS_DISTANCE else "go_on"
 
 
 def _stop_state_lesson(

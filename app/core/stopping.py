@@ -109,6 +109,20 @@ class StopEstimate:
         return self.advantage >= 0.0
 
 
+def stop_regressor(min_samples_leaf: int = 200) -> Any:
+    """The trees the stop model is fitted with (chosen on r2r:train by building; scripts/stop_study.py gb): 150
+    rounds of 8 leaves, at least `min_samples_leaf` judgments a leaf, seed 0."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    return HistGradientBoostingRegressor(
+        max_iter=150,
+        learning_rate=0.05,
+        max_leaf_nodes=8,
+        min_samples_leaf=min_samples_leaf,
+        random_state=0,
+    )
+
+
 class StopModel:
     """A one-step look-ahead learned from judged stop states: gradient-boosted trees (scikit-learn) regress
     "this place was the destination" minus "the next place was" on the state, each judgment weighted by its
@@ -124,8 +138,6 @@ class StopModel:
     def fit(cls, lessons: Sequence[Lesson], min_rows: int) -> StopModel | None:
         """The model of the stop-state judgments among `lessons` whose next place was judged; None with fewer
         than `min_rows` (a small store's model is worse than the policy's own rule: docs/self-evolution.md)."""
-        from sklearn.ensemble import HistGradientBoostingRegressor
-
         judged = [
             ls
             for ls in lessons
@@ -138,9 +150,7 @@ class StopModel:
         x[:, unknown] = 0.0
         here = np.array([ls.verdict == "stop_here" for ls in judged], dtype=float)
         nxt = np.array([ls.next_verdict == "stop_here" for ls in judged], dtype=float)
-        regressor = HistGradientBoostingRegressor(
-            max_iter=150, learning_rate=0.05, max_leaf_nodes=8, min_samples_leaf=200, random_state=0
-        )
+        regressor = stop_regressor()
         regressor.fit(x, here - nxt, sample_weight=np.array([ls.trust for ls in judged], dtype=float))
         return cls(regressor, len(judged), unknown)
 
