@@ -278,6 +278,54 @@ def verify_cmd(
     typer.echo(f"all metrics of {len(report['episodes'])} episodes and the summary recomputed identically")
 
 
+@bench_app.command("merge")
+def merge_cmd(
+    shards: Annotated[list[Path], typer.Argument(help="the shards' report.json files (or their folders)")],
+    out: Annotated[Path, typer.Option(help="folder for the merged report.json, summary.md and plots")] = Path(
+        "bench-out/merged"
+    ),
+) -> None:
+    """Merge the shards of one sample (the same run at several --offset/--limit) into one report, with their
+    experiences.jsonl concatenated where they wrote one (a fill's)."""
+    from bench.plots import PlotsUnavailable, write_plots
+    from bench.report import markdown
+    from bench.shards import ShardError, merge, merge_experiences
+
+    try:
+        report = merge(shards)
+    except (ShardError, ValueError, OSError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="SHARDS") from exc
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        report["plots"] = write_plots(report, out)
+    except PlotsUnavailable as exc:
+        report["plots"], report["plots_skipped"] = [], str(exc)
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "summary.md").write_text(markdown(report))
+    fills = merge_experiences(shards, out / "experiences.jsonl")
+    s = report["summary"]
+    typer.echo(
+        f"merged {len(shards)} shards, {s['episodes']} episodes: SR {s['sr']:.2f} OSR {s['osr']:.2f} "
+        f"SPL {s['spl']:.2f} into {out}" + (f" (and the experiences of {fills})" if fills else "")
+    )
+
+
+@bench_app.command("fig4")
+def fig4_cmd(
+    reports: Annotated[list[Path], typer.Argument(help="frozen runs' report.json files (or their folders)")],
+    out: Annotated[Path, typer.Option(help="folder for fig4.md and fig4.png")] = Path("bench-out/fig4"),
+) -> None:
+    """Fig. 4 from finished frozen runs at several store sizes (--store-from … --store-size N, reflection off):
+    their metrics, each one's SR paired against the smallest store's, and the plot."""
+    from bench.paper import entries_figure
+
+    try:
+        path = entries_figure(reports, out)
+    except (ValueError, OSError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="REPORTS") from exc
+    typer.echo(path.read_text())
+
+
 @bench_app.command("perf")
 def perf_cmd(
     out: Annotated[Path, typer.Option(help="folder for perf.json and perf.md")] = Path("bench-out/perf"),

@@ -35,7 +35,7 @@ from app.sim.worlds import open_world
 from bench.config import BenchConfig, LLMEndpoint
 from bench.fake_llm import FakeLLMServer
 from bench.harness import load_embedder, run_bench, set_torch_threads, write_experiences
-from bench.report import METRICS_HEADER, PAPER_GPT4O, metrics_row, summary, write_outputs
+from bench.report import METRICS_HEADER, PAPER_GPT4O, load_report, metrics_row, paired, summary, write_outputs
 
 ENTRIES = (0, 100, 1000, 10000)
 SHOTS = (0, 2, 5)
@@ -153,6 +153,43 @@ def plot_entries(rows: Sequence[tuple[str, dict[str, Any]]], path: Path, title: 
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def entries_figure(paths: Sequence[Path], out: Path) -> Path:
+    """Fig. 4 from finished frozen runs (report.json files or folders, e.g. `sevln bench merge`'s of sharded
+    runs at several `--store-size`s): OUT/fig4.md (each run's metrics, and its SR paired against the smallest
+    store's over the episodes both ran) and OUT/fig4.png; returns the Markdown's path. The runs must be of one
+    dataset and episode sample, reflection off (a store that grows during a run has no one size)."""
+    if not paths:
+        raise ValueError("name at least one report")
+    reports = sorted((load_report(p) for p in paths), key=lambda r: int(r["summary"]["experiences_start"]))
+    first = reports[0]
+    for report in reports:
+        if report["config"]["reflection"]:
+            raise ValueError(f"{report['label']}: reflection was on, so the store grew during the run")
+        if report["config"]["dataset"] != first["config"]["dataset"] or {
+            e["id"] for e in report["episodes"]
+        } != {e["id"] for e in first["episodes"]}:
+            raise ValueError(f"{report['label']}: not the same episodes as {first['label']}")
+    rows = [(f"{r['summary']['experiences_start']:,} entries", r["summary"]) for r in reports]
+    doc = table(f"Fig. 4: experience entries in the frozen store ({first['config']['dataset']})", rows)
+    doc += [
+        f"| entries | SR paired against {first['summary']['experiences_start']:,} | gained / lost | commit |"
+    ]
+    doc += ["|---|---|---|---|"]
+    for report in reports:
+        pair = paired(first, report)
+        assert pair is not None  # the same episodes, checked above
+        doc.append(
+            f"| {report['summary']['experiences_start']:,} | {pair['sr_delta']:+.2f} ± {pair['sr_delta_se']:.2f} | "
+            f"{pair['gained']} / {pair['lost']} | {report['host'].get('git_commit') or '–'} |"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    plot_entries(rows, out / "fig4.png", f"{first['config']['dataset']}, {len(first['episodes']):,} episodes")
+    doc += ["", "![Fig. 4](fig4.png)", ""]
+    path = out / "fig4.md"
+    path.write_text("\n".join(doc))
+    return path
 
 
 async def run_paper(opts: PaperOptions) -> Path:

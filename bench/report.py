@@ -363,14 +363,50 @@ COMPARE_ROWS: tuple[tuple[str, str, bool], ...] = (
 )
 
 
+def paired(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any] | None:
+    """SR of B against A over the episodes both ran (matched by episode id), or None when they share none: the
+    mean difference and its standard error in points, the episodes B gained (success only in B) and lost, and
+    how many trajectories are identical. Pairing removes the episodes' own difficulty from the comparison, so
+    its standard error is far smaller than the two SRs' own."""
+    in_a = {e["id"]: e for e in a["episodes"]}
+    shared = [(in_a[e["id"]], e) for e in b["episodes"] if e["id"] in in_a]
+    if not shared:
+        return None
+    diffs = [eb["metrics"]["sr"] - ea["metrics"]["sr"] for ea, eb in shared]
+    n = len(diffs)
+    se = statistics.stdev(diffs) / math.sqrt(n) if n > 1 else math.nan
+    return {
+        "episodes": n,
+        "sr_delta": 100.0 * statistics.fmean(diffs),
+        "sr_delta_se": 100.0 * se,
+        "gained": sum(d > 0 for d in diffs),
+        "lost": sum(d < 0 for d in diffs),
+        "identical_trajectories": sum(ea["trajectory"] == eb["trajectory"] for ea, eb in shared),
+    }
+
+
 def compare(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, str, str, str]]:
-    """Rows (name, A, B, B − A) over the summaries, p50 step latency, and differing config switches."""
+    """Rows (name, A, B, B − A) over the summaries, the paired SR over shared episodes, p50 step latency, and
+    differing config switches."""
     rows: list[tuple[str, str, str, str]] = []
     sa, sb = a["summary"], b["summary"]
     for key, name, _higher_better in COMPARE_ROWS:
         va, vb = sa.get(key), sb.get(key)
         delta = f"{vb - va:+.2f}" if isinstance(va, int | float) and isinstance(vb, int | float) else ""
         rows.append((name, _fmt(va), _fmt(vb), delta))
+    pair = paired(a, b)
+    if pair is not None:
+        n = pair["episodes"]
+        rows.append(
+            (
+                f"SR paired over {n} shared episodes",
+                "",
+                "",
+                f"{pair['sr_delta']:+.2f} ± {pair['sr_delta_se']:.2f}",
+            )
+        )
+        rows.append(("episodes B gained / lost", "", "", f"{pair['gained']} / {pair['lost']}"))
+        rows.append(("identical trajectories", "", "", f"{pair['identical_trajectories']} of {n}"))
     for key in ("step_wall", "step_http", "step_service", "step_policy", "step_llm", "retrieval"):
         va, vb = a["latency_ms"][key]["p50"], b["latency_ms"][key]["p50"]
         rows.append((f"{key} p50 (ms)", _fmt(va), _fmt(vb), f"{vb - va:+.2f}"))
