@@ -293,16 +293,18 @@ def merge_cmd(
 
     try:
         report = merge(shards)
+        out.mkdir(parents=True, exist_ok=True)
+        fills = merge_experiences(
+            [Path(m["report"]) for m in report["merged_from"]], out / "experiences.jsonl"
+        )
     except (ShardError, ValueError, OSError) as exc:
         raise typer.BadParameter(str(exc), param_hint="SHARDS") from exc
-    out.mkdir(parents=True, exist_ok=True)
     try:
         report["plots"] = write_plots(report, out)
     except PlotsUnavailable as exc:
         report["plots"], report["plots_skipped"] = [], str(exc)
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "summary.md").write_text(markdown(report))
-    fills = merge_experiences(shards, out / "experiences.jsonl")
     s = report["summary"]
     typer.echo(
         f"merged {len(shards)} shards, {s['episodes']} episodes: SR {s['sr']:.2f} OSR {s['osr']:.2f} "

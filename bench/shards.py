@@ -108,16 +108,17 @@ def merge(paths: Sequence[Path]) -> dict[str, Any]:
     return merged
 
 
-def merge_experiences(paths: Sequence[Path], out: Path) -> int:
-    """The shards' experiences.jsonl (a fill's), concatenated in the order of their offsets into `out`; returns
-    how many shards had one (0: nothing written)."""
-    folders = sorted(
-        (p if p.is_dir() else p.parent for p in paths),
-        key=lambda f: int(load_report(f)["config"]["offset"]),
-    )
+def merge_experiences(shards: Sequence[Path], out: Path) -> int:
+    """The shards' experiences.jsonl (a fill's), concatenated in the given order (the merged report's
+    `merged_from`, by offset) into `out`; returns how many were written (0: no shard wrote one). Raises
+    ShardError where only some shards have one: their concatenation would be a store with a hole."""
+    folders = [p if p.is_dir() else p.parent for p in shards]
     files = [f / "experiences.jsonl" for f in folders if (f / "experiences.jsonl").exists()]
     if not files:
         return 0
+    if len(files) < len(folders):
+        missing = next(f for f in folders if not (f / "experiences.jsonl").exists())
+        raise ShardError(f"{missing} has no experiences.jsonl while other shards have one")
     with out.open("wb") as sink:
         for file in files:
             with file.open("rb") as source:

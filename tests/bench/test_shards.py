@@ -168,3 +168,16 @@ def test_fig4_from_frozen_runs_at_two_store_sizes(
         entries_figure([frozen_runs["whole"], fill], tmp_path / "fig2")
     with pytest.raises(ValueError, match="not the same episodes"):
         entries_figure([frozen_runs["whole"], frozen_runs["a"]], tmp_path / "fig3")
+
+
+def test_merge_refuses_a_fill_whose_shards_did_not_all_write_their_experiences(
+    world: SyntheticWorld, embedder: Any, tmp_path: Path
+) -> None:
+    cfg = BenchConfig(limit=2, mode="in-process", shuffle=True, seed=2)
+    a = _write(run_in_process(cfg, world, embedder), tmp_path / "a")
+    b = _write(run_in_process(cfg.model_copy(update={"offset": 2}), world, embedder), tmp_path / "b")
+    (b / "experiences.jsonl").unlink()
+    result = CliRunner().invoke(bench_app, ["merge", str(a), str(b), "--out", str(tmp_path / "m")])
+    said = " ".join(result.output.replace("│", " ").split())  # rich wraps the sentence inside a box
+    assert result.exit_code == 2 and "has no experiences.jsonl while other shards have one" in said
+    assert not (tmp_path / "m" / "report.json").exists()
