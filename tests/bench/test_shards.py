@@ -29,6 +29,16 @@ def _write(result: BenchResult, folder: Path) -> Path:
     return folder
 
 
+def _fill_shards(
+    world: SyntheticWorld, embedder: Any, root: Path, size: int, seed: int
+) -> tuple[Path, Path]:
+    """Two fill shards of `size` episodes each (reflection on) of one shuffled sample, with their experiences."""
+    cfg = BenchConfig(limit=size, mode="in-process", shuffle=True, seed=seed)
+    a = _write(run_in_process(cfg, world, embedder), root / "a")
+    b = _write(run_in_process(cfg.model_copy(update={"offset": size}), world, embedder), root / "b")
+    return a, b
+
+
 @pytest.fixture(scope="module")
 def frozen_runs(
     world: SyntheticWorld, embedder: Any, tmp_path_factory: pytest.TempPathFactory
@@ -93,9 +103,7 @@ def test_merge_refuses_what_is_not_one_samples_shards(frozen_runs: dict[str, Pat
 def test_the_cli_merges_fill_shards_with_their_experiences(
     world: SyntheticWorld, embedder: Any, tmp_path: Path
 ) -> None:
-    cfg = BenchConfig(limit=3, mode="in-process", shuffle=True, seed=1)
-    a = _write(run_in_process(cfg, world, embedder), tmp_path / "a")
-    b = _write(run_in_process(cfg.model_copy(update={"offset": 3}), world, embedder), tmp_path / "b")
+    a, b = _fill_shards(world, embedder, tmp_path, 3, seed=1)
     result = CliRunner().invoke(bench_app, ["merge", str(a), str(b), "--out", str(tmp_path / "m")])
     assert result.exit_code == 0, result.output
     merged = json.loads((tmp_path / "m" / "report.json").read_text())
@@ -173,9 +181,7 @@ def test_fig4_from_frozen_runs_at_two_store_sizes(
 def test_merge_refuses_a_fill_whose_shards_did_not_all_write_their_experiences(
     world: SyntheticWorld, embedder: Any, tmp_path: Path
 ) -> None:
-    cfg = BenchConfig(limit=2, mode="in-process", shuffle=True, seed=2)
-    a = _write(run_in_process(cfg, world, embedder), tmp_path / "a")
-    b = _write(run_in_process(cfg.model_copy(update={"offset": 2}), world, embedder), tmp_path / "b")
+    a, b = _fill_shards(world, embedder, tmp_path, 2, seed=2)
     (b / "experiences.jsonl").unlink()
     result = CliRunner().invoke(bench_app, ["merge", str(a), str(b), "--out", str(tmp_path / "m")])
     said = " ".join(result.output.replace("│", " ").split())  # rich wraps the sentence inside a box
