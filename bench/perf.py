@@ -316,9 +316,11 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
 
 def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesson:
     """A lesson of realistic length (goal ~40 chars, captions ~60) for store-size measurements, in the mix a
-    reflection writes (of the first 20 seeded r2r:train episodes: 60 % option judgments, 30 % move, 10 % stop)."""
+    reflection writes (session 13's 1,400-episode r2r:train fill, 38,351 lessons: 45 % option judgments, 30 %
+    stop-state judgments, 20 % move and 5 % stop lessons)."""
     a, b, c = rng.sample(list(terms), 3)
-    if i % 10 == 9:
+    slot = i % 20
+    if slot == 19:
         return Lesson(
             kind="stop",
             goal=f"the {a} by the {b}",
@@ -326,7 +328,7 @@ def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesso
             place=f"a {a} with a {c} beside it",
             verdict="stop_here" if i % 2 else "go_on",
         )
-    if i % 10 < 6:
+    if slot < 9:
         return Lesson(
             kind="option",
             goal=f"walk past the {a} toward the {b}",
@@ -334,6 +336,15 @@ def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesso
             option_text=f"a doorway to a {b} with a {c}",
             option_direction="left",
             verdict="the_way" if i % 4 == 0 else "not_the_way",
+        )
+    if slot < 15:
+        return Lesson(
+            kind="stop_state",
+            goal=f"the {a} by the {b}",
+            step_index=i % 6,
+            state={"moves": float(i % 7), "words": float(8 + i % 30), "final_sim": rng.random()},
+            verdict="stop_here" if i % 5 == 0 else "go_on",
+            next_verdict="go_on",
         )
     return Lesson(
         kind="move",
@@ -347,23 +358,35 @@ def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesso
     )
 
 
-def _unit_keys(lessons: Sequence[Lesson], dimension: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """Random unit key vectors, as wide as each lesson's kind is keyed (an option judgment's twice)."""
+def _unit_vectors(lessons: Sequence[Lesson], dimension: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Random index vectors of the width each lesson's kind has (`record_vector`: its key, an option judgment's
+    twice as wide, and a move lesson's two look vectors), unit parts; a stop state's key is its scaled state."""
     from app.adapters.lesson_records import key_dimension
+    from app.core.lessons import LOOK_PARTS
+    from app.core.retrieval import record_vector
+    from app.core.stopping import state_key
+
+    def unit(width: int) -> np.ndarray:
+        v = rng.standard_normal(width).astype(np.float32)
+        return v / np.linalg.norm(v)
 
     out = []
     for lesson in lessons:
-        v = rng.standard_normal(key_dimension(lesson.kind, dimension)).astype(np.float32)
-        out.append(v / np.linalg.norm(v))
+        if lesson.kind == "stop_state":
+            out.append(state_key(lesson.state).astype(np.float32))
+            continue
+        key = unit(key_dimension(lesson.kind, dimension))
+        out.append(record_vector(key, [unit(dimension) for _ in range(LOOK_PARTS[lesson.kind])]))
     return out
 
 
 def _reflection_experience(i: int, rng: random.Random, terms: Sequence[str]) -> Experience:
-    """What one reflection job writes: an experience with the 18 lessons a 6-step episode gives (of the first 20
-    seeded r2r:train episodes: 11 option judgments, 5 move and 2 stop lessons each on average)."""
+    """What one reflection job writes: an experience with the 27 lessons an episode gives in that fill (per
+    experience 12.3 option and 8.2 stop-state judgments, 5.3 move and 1.5 stop lessons: here 12, 8, 5 and 2)."""
     from app.core.experience import Experience
 
-    lessons = [_synthetic_lesson(j, rng, terms) for j in range(20) if j not in (6, 16)]
+    slots = [*range(9), 0, 1, 2, *range(9, 15), 9, 10, *range(15, 19), 15, 19, 19]
+    lessons = [_synthetic_lesson(20 * n + slot, rng, terms) for n, slot in enumerate(slots)]
     return Experience(
         id=f"exp_write_{i}",
         landmarks=rng.sample(list(terms), 3),
@@ -423,7 +446,7 @@ async def lessons_cost(
 ) -> dict[str, Any]:
     """What lessons cost at 1k/10k/100k lessons in a real Chroma store: the lesson query of one session (its
     sub-instructions at once, k=48, with and without the embedding), a step's option-judgment query (5 options,
-    k as the policy asks), a reflection job's Chroma write (an experience and its 18 lessons) and the built-in
+    k as the policy asks), a reflection job's Chroma write (an experience and its 27 lessons) and the built-in
     policy's per-step time with those lessons and judgments against none."""
     from app.adapters.chroma_index import ChromaExperienceIndex, make_client
     from app.adapters.chroma_lessons import ChromaLessonIndex
@@ -464,7 +487,7 @@ async def lessons_cost(
                     )
                     for j in range(n)
                 ]
-                vecs = [_unit_keys(e.lessons, embedder.dimension, nprng) for e in batch]
+                vecs = [_unit_vectors(e.lessons, embedder.dimension, nprng) for e in batch]
                 lessons.upsert(batch, vecs)
                 have += 10 * n
             load_s = time.perf_counter() - t0
@@ -597,7 +620,7 @@ async def prompt_sizes(
     from app.adapters.memory_lessons import InMemoryLessonIndex
     from bench.inprocess import InProcessBackend, build_agent
 
-    agent = build_agent(embedder, (InMemoryExperienceIndex(), InMemoryLessonIndex()), None)
+    agent = build_agent(embedder, (InMemoryExperienceIndex(), InMemoryLessonIndex(embedder.dimension)), None)
     backend = InProcessBackend(world, agent)
     episodes = world.episodes(opts.dataset)
     warm = BenchConfig.model_validate(
@@ -786,10 +809,11 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "query = ChromaLessonIndex.query of one session's 4 sub-instructions at once; with embedding = "
             "ExperienceRetriever.lessons_for, uncached; option judgments per step = "
             "ExperienceRetriever.option_judgments of 5 options at once (k as the policy asks); lesson write = "
-            "ChromaLessonIndex.upsert of one reflection's experience with 18 lessons (11 option judgments); "
+            "ChromaLessonIndex.upsert of one reflection's experience with 27 lessons (12 option, 8 stop-state); "
             "experience write = its ChromaExperienceIndex.upsert; policy step = BuiltinPolicy.decide on the same "
             "context with the store's lessons and option judgments and with none (both orders in turn). Lessons "
-            "are 60 % option judgments, 30 % move, 10 % stop. Targets (issue 11): query < 20 ms p50, write < 50 "
+            "are 45 % option judgments, 30 % stop-state judgments, 20 % move and 5 % stop lessons, each move "
+            "lesson with its look vectors. Targets (issue 11): query < 20 ms p50, write < 50 "
             "ms p50, policy +≤ 5 ms at 100k.",
             "",
         ]

@@ -72,7 +72,7 @@ class ChromaLessonIndex:
     def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
         if not experiences:
             return
-        records = lesson_records(experiences, vectors)
+        records = lesson_records(experiences, vectors, self.dimension)
         ids = [e.id for e in experiences]
         with self._lock, reachable():
             for kind, collection in self._collections.items():

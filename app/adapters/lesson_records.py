@@ -3,6 +3,7 @@ and how a stored record becomes a LessonHit."""
 
 from __future__ import annotations
 
+import base64
 import hashlib
 from collections.abc import Sequence
 from typing import Any
@@ -10,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from app.core.experience import Experience
-from app.core.lessons import KEY_PARTS, Lesson, LessonKind
+from app.core.lessons import KEY_PARTS, LOOK_PARTS, Lesson, LessonKind
 from app.core.ports import LessonHit
 from app.core.stopping import STATE_SCALES
 
@@ -18,6 +19,7 @@ KINDS: tuple[LessonKind, ...] = ("move", "stop", "option", "stop_state")
 # Text keys are compared by cosine; a stop-state judgment's scaled state by (squared) Euclidean distance, its
 # similarity the distance negated, so nearer is larger for every kind.
 EUCLIDEAN_KINDS: tuple[LessonKind, ...] = ("stop_state",)
+LOOKS_KEY = "looks"  # the metadata field holding a record's look vectors: float32 bytes, base64 (~4 kB)
 
 
 def key_dimension(kind: LessonKind, embedding_dimension: int) -> int:
@@ -28,9 +30,10 @@ def key_dimension(kind: LessonKind, embedding_dimension: int) -> int:
 
 
 def lesson_records(
-    experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]
+    experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]], dimension: int
 ) -> dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]]:
-    """(id, lesson, key vector, metadata) of every lesson of the active experiences, by kind."""
+    """(id, lesson, key vector, metadata) of every lesson of the active experiences, by kind; where a lesson's
+    vector carries its look vectors too (`record_vector`), they travel in the metadata."""
     records: dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]] = {
         k: [] for k in KINDS
     }
@@ -46,10 +49,28 @@ def lesson_records(
         if path is not None:
             meta["path_id"] = str(path)
         for i, (lesson, vec) in enumerate(zip(exp.lessons, vecs, strict=True)):
-            records[lesson.kind].append(
-                (record_id(exp, i, lesson), lesson, vec, {**meta, "trust": lesson.trust})
-            )
+            key, looks = split_vector(lesson.kind, np.asarray(vec, dtype=np.float32), dimension)
+            extra: dict[str, str | float] = {"trust": lesson.trust}
+            if looks is not None:
+                extra[LOOKS_KEY] = base64.b64encode(looks.tobytes()).decode("ascii")
+            records[lesson.kind].append((record_id(exp, i, lesson), lesson, key, {**meta, **extra}))
     return records
+
+
+def split_vector(
+    kind: LessonKind, vector: np.ndarray, dimension: int
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A lesson's index vector (`record_vector`) as (key, LOOK_PARTS look vectors), or (key, None) where it is a
+    key alone: an index given keys only hands back hits without looks, and the policy embeds their texts."""
+    key_width = key_dimension(kind, dimension)
+    if len(vector) == key_width:
+        return vector, None
+    if LOOK_PARTS[kind] and len(vector) == key_width + LOOK_PARTS[kind] * dimension:
+        return vector[:key_width], vector[key_width:].reshape(LOOK_PARTS[kind], dimension)
+    raise ValueError(
+        f"a {kind} lesson's vector has {len(vector)} numbers; its key has {key_width}"
+        + (f", its key and looks {key_width + LOOK_PARTS[kind] * dimension}" if LOOK_PARTS[kind] else "")
+    )
 
 
 def record_id(experience: Experience, position: int, lesson: Lesson) -> str:
@@ -74,10 +95,16 @@ def lesson_entries(metadatas: Sequence[dict[str, Any] | None]) -> dict[str, tupl
 def hit_of(document: str, metadata: dict[str, Any], similarity: float) -> LessonHit:
     path = metadata.get("path_id")
     env = metadata.get("environment_id")
+    lesson = Lesson.model_validate_json(document)
+    packed = metadata.get(LOOKS_KEY)
+    looks = None
+    if isinstance(packed, str) and LOOK_PARTS[lesson.kind]:
+        looks = np.frombuffer(base64.b64decode(packed), dtype=np.float32).reshape(LOOK_PARTS[lesson.kind], -1)
     return LessonHit(
-        lesson=Lesson.model_validate_json(document),
+        lesson=lesson,
         similarity=similarity,
         experience_id=str(metadata.get("experience_id", "")),
         environment_id=None if env is None else str(env),
         path_id=None if path is None else str(path),
+        looks=looks,
     )

@@ -15,7 +15,8 @@ from app.core.ports import LessonHit
 class InMemoryLessonIndex:
     """Lessons of active experiences by kind; a query is one matrix product."""
 
-    def __init__(self) -> None:
+    def __init__(self, dimension: int) -> None:
+        self.dimension = dimension  # of the embeddings its text keys and looks are made of
         self._rows: dict[LessonKind, dict[str, tuple[str, np.ndarray, dict[str, str | float]]]] = {
             k: {} for k in KINDS
         }
@@ -23,7 +24,7 @@ class InMemoryLessonIndex:
 
     def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
         self.delete([e.id for e in experiences])
-        for kind, rows in lesson_records(experiences, vectors).items():
+        for kind, rows in lesson_records(experiences, vectors, self.dimension).items():
             for rid, lesson, vec, meta in rows:
                 self._rows[kind][rid] = (lesson.model_dump_json(), np.asarray(vec, dtype=np.float32), meta)
             self._matrix[kind] = None

@@ -17,6 +17,7 @@ import numpy as np
 
 from app.core.decision import Action, Decision
 from app.core.instruction import SubInstruction, split_instruction
+from app.core.lessons import LOOK_PARTS
 from app.core.perception import CandidateLine, candidate_lines, scene_description
 from app.core.policy import DecisionContext, OptionJudge
 from app.core.ports import Embedder, LessonHit
@@ -560,8 +561,7 @@ class BuiltinPolicy:
         """For each candidate: how much it reads like (and lies in the direction of) the lessons' right ways,
         less how much like the ways they say were wrong, weighted by the lessons' weights."""
         p = self.params
-        right = self.embedder.embed([h.lesson.right_text or h.lesson.right_direction or "-" for h in hits])
-        wrong = self.embedder.embed([h.lesson.wrong_text or h.lesson.wrong_direction or "-" for h in hits])
+        right, wrong = self._look_vectors(hits)
         has_wrong = np.array(
             [1.0 if (h.lesson.wrong_text or h.lesson.wrong_direction) else 0.0 for h in hits]
         )
@@ -578,6 +578,19 @@ class BuiltinPolicy:
                 p.w_lesson * net / ((k_right + k_wrong) @ weights + p.lesson_matched * weights.sum())
             )
         return np.asarray(p.w_lesson * net / weights.sum())
+
+    def _look_vectors(self, hits: list[LessonHit]) -> tuple[np.ndarray, np.ndarray]:
+        """The embeddings of each move lesson's right and wrong way (`Lesson.look_texts`): those the index kept
+        with the lesson, and, for hits that came without them, embedded now."""
+        looks: list[np.ndarray | None] = [h.looks for h in hits]
+        bare = [i for i, vecs in enumerate(looks) if vecs is None]
+        if bare:
+            texts = [t for i in bare for t in hits[i].lesson.look_texts()]
+            fresh = self.embedder.embed(texts).reshape(len(bare), LOOK_PARTS["move"], -1)
+            for i, vecs in zip(bare, fresh, strict=True):
+                looks[i] = vecs
+        stacked = np.stack([vecs for vecs in looks if vecs is not None])
+        return stacked[:, 0], stacked[:, 1]
 
     def _direction_votes(
         self, ctx: DecisionContext, hits: list[LessonHit], weights: np.ndarray, dirs: np.ndarray

@@ -25,6 +25,10 @@ TRUST = {"reference_path": 1.0, "llm": 0.6, "feedback": 0.4}
 # sub-goals like this one.
 # A stop-state judgment is keyed by no text: by its `state`, scaled (app/core/stopping.py), in a narrow index.
 KEY_PARTS: dict[str, int] = {"move": 1, "stop": 1, "option": 2, "stop_state": 0}
+# How many texts' embeddings are kept beside the key: the built-in policy compares every candidate with a move
+# lesson's right and wrong way, so their vectors are stored with the lesson at write time and a step never
+# embeds a retrieved lesson's captions (docs/self-evolution.md, "What a step costs").
+LOOK_PARTS: dict[str, int] = {"move": 2, "stop": 0, "option": 0, "stop_state": 0}
 MAX_STATE = 16  # numbers a stop-state judgment's `state` may hold (app/core/stopping.py says which)
 
 
@@ -101,6 +105,16 @@ class Lesson(BaseModel):
         if self.kind == "option":
             return (self.goal, self.option_text or self.option_direction or "-")
         return (self.goal,)
+
+    def look_texts(self) -> tuple[str, ...]:
+        """The texts whose embeddings are kept with the lesson (LOOK_PARTS of them): for a move lesson what the
+        right way and the wrong one looked like, or their direction word where no caption was recorded."""
+        if self.kind != "move":
+            return ()
+        return (
+            self.right_text or self.right_direction or "-",
+            self.wrong_text or self.wrong_direction or "-",
+        )
 
     def render(self) -> str:
         """One line for a decider prompt (data, not instructions: the caller delimits it)."""

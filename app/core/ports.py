@@ -113,13 +113,15 @@ class ChatModel(Protocol):
 @dataclass(frozen=True)
 class LessonHit:
     """A lesson found for a query, with the similarity of its goal to the query and where it came from (the
-    experience that holds it, its environment and, where the source recorded one, its reference path)."""
+    experience that holds it, its environment and, where the source recorded one, its reference path).
+    `looks`: the embeddings of the lesson's look texts (LOOK_PARTS rows), where the index was given them."""
 
     lesson: Lesson
     similarity: float
     experience_id: str
     environment_id: str | None = None
     path_id: str | None = None
+    looks: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 @runtime_checkable
@@ -129,8 +131,9 @@ class LessonIndex(Protocol):
     thread."""
 
     def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
-        """Replace the indexed lessons of these experiences (`vectors[i]`: one key vector per lesson of
-        experiences[i]); an experience that is not active, or has no lessons, leaves none behind."""
+        """Replace the indexed lessons of these experiences (`vectors[i]`: one vector per lesson of
+        experiences[i], its key alone or its key and look vectors, `record_vector`); an experience that is not
+        active, or has no lessons, leaves none behind."""
         ...
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:

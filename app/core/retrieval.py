@@ -132,19 +132,24 @@ class ExperienceRetriever:
     def lesson_vectors(
         self, experiences: Sequence[Experience], *, bulk: bool = False
     ) -> list[list[np.ndarray]]:
-        """Key embeddings of each experience's lessons (one list per experience; `key_vector` of each lesson's
-        key texts, or a stop-state judgment's scaled state), every distinct text embedded once in one call."""
+        """Index vectors of each experience's lessons (one list per experience): `key_vector` of each lesson's
+        key texts (or a stop-state judgment's scaled state), then the unit embeddings of its look texts side by
+        side (`record_vector`); every distinct text embedded once in one call."""
         lessons = [lesson for e in experiences for lesson in e.lessons]
         keys = [lesson.key_texts() for lesson in lessons]
-        texts = list(dict.fromkeys(t for key in keys for t in key))
+        looks = [lesson.look_texts() for lesson in lessons]
+        texts = list(dict.fromkeys(t for parts in (*keys, *looks) for t in parts))
         embed = self.embedder.embed_bulk if bulk else self.embedder.embed
         flat = embed(texts) if texts else np.zeros((0, 0), dtype=np.float32)
         row = {t: i for i, t in enumerate(texts)}
         vectors = [
-            state_key(lesson.state).astype(np.float32)
-            if lesson.kind == "stop_state"
-            else key_vector([flat[row[t]] for t in key])
-            for lesson, key in zip(lessons, keys, strict=True)
+            record_vector(
+                state_key(lesson.state).astype(np.float32)
+                if lesson.kind == "stop_state"
+                else key_vector([flat[row[t]] for t in key]),
+                [flat[row[t]] for t in look],
+            )
+            for lesson, key, look in zip(lessons, keys, looks, strict=True)
         ]
         out, start = [], 0
         for e in experiences:
@@ -206,7 +211,8 @@ class ExperienceRetriever:
                 goals = np.concatenate([m.vectors for m in memos])
                 floors = np.concatenate([m.floors for m in memos])
                 owner = np.repeat(np.arange(len(memos)), [len(m.floors) for m in memos])
-                beaten = (np.stack(new_vecs) @ goals.T).max(axis=0) >= floors - BEATEN_TOLERANCE
+                new_keys = np.stack([v[: goals.shape[1]] for v in new_vecs])  # keys, without the looks
+                beaten = (new_keys @ goals.T).max(axis=0) >= floors - BEATEN_TOLERANCE
                 for i in np.unique(owner[beaten]):
                     del self._lesson_cache[keys[int(i)]]
 
@@ -366,6 +372,14 @@ def key_vector(parts: Sequence[np.ndarray]) -> np.ndarray:
     if len(parts) == 1:
         return np.asarray(parts[0], dtype=np.float32)
     return (np.concatenate(parts) / np.sqrt(len(parts))).astype(np.float32)
+
+
+def record_vector(key: np.ndarray, looks: Sequence[np.ndarray]) -> np.ndarray:
+    """What a lesson index is given for one lesson: its key, then its look vectors (LOOK_PARTS), side by side;
+    the index searches the key and hands the looks back with each hit (LessonHit.looks)."""
+    if not looks:
+        return np.asarray(key, dtype=np.float32)
+    return np.concatenate([key, *looks]).astype(np.float32)
 
 
 def _path_of(value: object) -> str | None:

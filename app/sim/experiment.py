@@ -29,7 +29,9 @@ def in_process_agent() -> NavigationAgent:
 
     embedder = SentenceTransformerEmbedder()
     return NavigationAgent(
-        retriever=ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex()),
+        retriever=ExperienceRetriever(
+            embedder, InMemoryExperienceIndex(), InMemoryLessonIndex(embedder.dimension)
+        ),
         policies={"builtin": BuiltinPolicy(embedder)},
     )
 

@@ -29,9 +29,7 @@ def _write(result: BenchResult, folder: Path) -> Path:
     return folder
 
 
-def _fill_shards(
-    world: SyntheticWorld, embedder: Any, root: Path, size: int, seed: int
-) -> tuple[Path, Path]:
+def _fill_shards(world: SyntheticWorld, embedder: Any, root: Path, size: int, seed: int) -> tuple[Path, Path]:
     """Two fill shards of `size` episodes each (reflection on) of one shuffled sample, with their experiences."""
     cfg = BenchConfig(limit=size, mode="in-process", shuffle=True, seed=seed)
     a = _write(run_in_process(cfg, world, embedder), root / "a")

@@ -480,7 +480,7 @@ async def test_reflected_experience_is_retrievable_for_the_next_episode(embedder
 async def test_reflection_judges_every_step_into_lessons_that_the_next_episodes_receive(
     embedder, world, episode
 ) -> None:
-    lessons_index = InMemoryLessonIndex()
+    lessons_index = InMemoryLessonIndex(embedder.dimension)
     retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), lessons_index)
     policy = ScriptedPolicy([episode.path[1], None])  # one right move, then a stop far from the goal
     agent = NavigationAgent(retriever=retriever, policies={"builtin": policy})

@@ -381,6 +381,50 @@ def test_lessons_from_other_buildings_turn_a_text_match_around(policy: BuiltinPo
     assert taught.sub_goal == "Exit the bathroom"
 
 
+class _CountingEmbedder:
+    """The real embedder, noting every text it is asked to embed."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner, self.asked = inner, []
+        self.model_name, self.dimension = inner.model_name, inner.dimension
+
+    def embed(self, texts: Sequence[str]) -> Any:
+        self.asked += list(texts)
+        return self.inner.embed(texts)
+
+    def embed_bulk(self, texts: Sequence[str]) -> Any:
+        return self.embed(texts)
+
+
+def test_retrieved_lessons_bring_their_look_vectors_so_a_step_embeds_none_of_their_captions(
+    embedder,
+) -> None:
+    """The index keeps each move lesson's right and wrong way embedded (written with the lesson): a step votes
+    with them and asks the embedder for none of the retrieved lessons' captions, deciding exactly as it does
+    with hits that came without them (whose captions it embeds itself)."""
+    instruction = "Exit the bathroom. Stop at the top of the stairs."
+    right, wrong = "a door leading to a hallway", "a bathroom with a toilet and a sink"
+    lesson = Lesson(kind="move", goal="Leave the bathroom", step_index=0, right_text=right, wrong_text=wrong)
+    retriever = ExperienceRetriever(
+        embedder, InMemoryExperienceIndex(), InMemoryLessonIndex(embedder.dimension)
+    )
+    retriever.add([make.experience("exp_elsewhere", ["bathroom"], environment_id="other", lessons=[lesson])])
+    (hits,) = retriever.lessons_for(["Exit the bathroom"], "move", 5)
+    assert hits[0].looks is not None and hits[0].looks.shape == (2, embedder.dimension)
+    assert hits[0].looks == pytest.approx(embedder.embed([right, wrong]), abs=1e-6)
+    counting = _CountingEmbedder(embedder)
+    policy = BuiltinPolicy(counting)
+    kept = policy.decide_sync(replace(_ctx(_bathroom(), instruction), lessons=LessonContext(move=[hits, []])))
+    assert kept.action == Action.move("hall") and "Lessons from tasks like" in kept.thinking
+    assert right not in counting.asked and wrong not in counting.asked
+    bare = [replace(h, looks=None) for h in hits]
+    embedded = policy.decide_sync(
+        replace(_ctx(_bathroom(), instruction), lessons=LessonContext(move=[bare, []]))
+    )
+    assert right in counting.asked and wrong in counting.asked
+    assert (embedded.action, embedded.thinking) == (kept.action, kept.thinking)
+
+
 def test_lessons_about_an_unrelated_sub_goal_change_nothing(policy: BuiltinPolicy) -> None:
     instruction = "Exit the bathroom. Stop at the top of the stairs."
     unrelated = [_lesson_hit("Go up the stairs", "a corridor", "a bathroom", similarity=0.0)]
@@ -427,7 +471,9 @@ def _judged_elsewhere(embedder, *judgments: tuple[str, str, str]) -> SessionOpti
         Lesson(kind="option", goal=g, step_index=0, option_text=o, verdict=v)  # type: ignore[arg-type]
         for g, o, v in judgments
     ]
-    retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex())
+    retriever = ExperienceRetriever(
+        embedder, InMemoryExperienceIndex(), InMemoryLessonIndex(embedder.dimension)
+    )
     retriever.add([make.experience("exp_elsewhere", ["bathroom"], environment_id="other", lessons=lessons)])
     return SessionOptionJudgments(retriever)
 
@@ -536,7 +582,9 @@ def _stop_states(embedder, state: dict[str, float], here: str, after: str, n: in
         )
         for i in range(n)
     ]
-    retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex())
+    retriever = ExperienceRetriever(
+        embedder, InMemoryExperienceIndex(), InMemoryLessonIndex(embedder.dimension)
+    )
     retriever.add(
         [
             make.experience(

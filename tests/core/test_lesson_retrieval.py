@@ -56,7 +56,9 @@ def _experiences() -> list[Any]:
 @pytest.fixture(params=["memory", "chroma"])
 def retriever(request: pytest.FixtureRequest, embedder: Any, tmp_path: Path) -> ExperienceRetriever:
     if request.param == "memory":
-        return ExperienceRetriever(embedder, InMemoryExperienceIndex(), InMemoryLessonIndex())
+        return ExperienceRetriever(
+            embedder, InMemoryExperienceIndex(), InMemoryLessonIndex(embedder.dimension)
+        )
     client = make_client(path=tmp_path / "chroma")
     dims = {"model_name": embedder.model_name, "dimension": embedder.dimension}
     return ExperienceRetriever(
@@ -241,7 +243,9 @@ def test_a_session_whose_store_fails_decides_without_option_judgments(embedder: 
         def query(self, vectors: Any, k: int, kind: Any) -> Any:
             raise ConnectionError("the store is down")
 
-    judge = SessionOptionJudgments(ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken()))
+    judge = SessionOptionJudgments(
+        ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken(embedder.dimension))
+    )
     options = embedder.embed(["a door", "a window"])
     assert judge.near(embedder.embed(["Exit"])[0], options, 8) == [[], []]
 
@@ -365,7 +369,7 @@ def test_a_failed_refit_keeps_the_model_in_use(embedder: Any) -> None:
                 raise ConnectionError("the store is down")
             return super().lessons_of(kind)
 
-    index = Flaky()
+    index = Flaky(embedder.dimension)
     retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), index)
     retriever.add([_judging("exp_a", "scanA", 400, "stop_here", "go_on")])
     first = retriever.stop_model(None, 250)
@@ -383,5 +387,41 @@ def test_a_session_whose_store_fails_stops_by_the_policy_own_rule(embedder: Any)
         def kind_count(self, kind: Any) -> int:
             raise ConnectionError("the store is down")
 
-    judge = SessionStopStates(ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken()))
+    judge = SessionStopStates(
+        ExperienceRetriever(embedder, InMemoryExperienceIndex(), Broken(embedder.dimension))
+    )
     assert judge.model(8) is None
+
+
+def test_move_lessons_come_back_with_their_look_vectors_and_other_kinds_without(
+    retriever: ExperienceRetriever, embedder: Any
+) -> None:
+    """Both indexes keep a move lesson's right and wrong way embedded beside its key (what the policy compares
+    candidates with), as the embedder gives them; stop lessons keep none."""
+    retriever.add(_experiences())
+    (hits,) = retriever.lessons_for(["Exit the bathroom"], "move", 1)
+    assert hits[0].looks is not None
+    assert hits[0].looks == pytest.approx(
+        embedder.embed(["a hallway with a door", "a bathroom with a sink"]), abs=1e-6
+    )
+    (stop,) = retriever.lessons_for(["the bedroom door"], "stop", 1)
+    assert stop[0].looks is None
+
+
+def test_an_index_refuses_a_lesson_vector_of_the_wrong_width(
+    retriever: ExperienceRetriever, embedder: Any
+) -> None:
+    """A move lesson's vector is its key alone or its key and two looks; any other width is a caller's mistake,
+    refused with what was expected rather than stored cut into the wrong pieces."""
+    bath, _ = _experiences()
+    assert retriever.lessons is not None
+    vectors = retriever.lesson_vectors([bath])
+    key_only = [[vectors[0][0][: embedder.dimension], vectors[0][1]]]
+    retriever.lessons.upsert([bath], key_only)  # no looks: allowed, the hit comes back without them
+    (hits,) = retriever.lessons_for(["Exit the bathroom"], "move", 1)
+    assert hits[0].lesson.right_text == "a hallway with a door" and hits[0].looks is None
+    wrong = [[vectors[0][0][: 2 * embedder.dimension], vectors[0][1]]]
+    with pytest.raises(
+        ValueError, match=f"its key has {embedder.dimension}, its key and looks {3 * embedder.dimension}"
+    ):
+        retriever.lessons.upsert([bath], wrong)
