@@ -91,12 +91,14 @@ def build_llm(settings: Settings) -> ChatModel | None:
 
 def build_agent(retriever: ExperienceRetriever, embedder: Embedder, llm: ChatModel | None) -> NavigationAgent:
     """The episode loop with the built-in policy, and the LLM decider when an LLM is configured."""
-    policies: dict[str, Policy] = {"builtin": BuiltinPolicy(embedder)}
+    builtin = BuiltinPolicy(embedder)
+    policies: dict[str, Policy] = {"builtin": builtin}
     if llm is not None:
         from app.core.decider import MultiStepDecider
         from app.core.prompting import PromptGenerator
 
-        policies["llm"] = MultiStepDecider(llm, PromptGenerator())
+        # The built-in policy's stop model reads the store's stop-state judgments for the LLM too (a hint).
+        policies["llm"] = MultiStepDecider(llm, PromptGenerator(), advisor=builtin)
     return NavigationAgent(
         retriever=retriever,
         policies=policies,

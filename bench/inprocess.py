@@ -173,12 +173,13 @@ def build_agent(
 
     types = builtin_param_types()
     params = BuiltinParams(**{k: types[k](v) for k, v in builtin_params.items()}) if builtin_params else None
-    policies: dict[str, Policy] = {"builtin": BuiltinPolicy(embedder, params)}
+    builtin = BuiltinPolicy(embedder, params)
+    policies: dict[str, Policy] = {"builtin": builtin}
     if llm is not None:
         from app.core.decider import MultiStepDecider
         from app.core.prompting import PromptGenerator
 
-        policies["llm"] = MultiStepDecider(llm, PromptGenerator())
+        policies["llm"] = MultiStepDecider(llm, PromptGenerator(), advisor=builtin)
     return BenchAgent(
         retriever=ExperienceRetriever(embedder, *indexes),
         policies=policies,

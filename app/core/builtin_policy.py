@@ -78,6 +78,10 @@ class BuiltinParams:
     walk_on: bool = False
 
 
+# Where `stop_advice` keeps the distances of the options it saw, to add the chosen one's to the way walked.
+ADVICE_DISTANCES_KEY = "advice_distances"
+
+
 def _odds(learned: StopEstimate, moves: int) -> str:
     return (
         f"learnt from {learned.rows} judged past situations, after {moves} moves this place is "
@@ -195,6 +199,26 @@ class BuiltinPolicy:
                 ctx.policy_state[NEXT_POLICY_KEY] = {str(ctx.step_index): scored[0].line.viewpoint_id}
             return self._stop(ctx, view, progress, stop_reason, final_sim, notes)
         return self._move(ctx, view, progress, scored, notes)
+
+    def stop_advice(self, ctx: DecisionContext) -> str | None:
+        """What the stop model makes of this place, as one sentence for the LLM decider's prompt (StopAdvisor),
+        where the store holds enough judged stop states; None otherwise. Keeps, in the session's policy state,
+        what `decide_sync` keeps for its own stops: the sub-instruction followed, the way walked, and this step's
+        stop state, which reflection judges, so an LLM session writes stop-state judgments too."""
+        view = self._look(ctx)
+        progress = self._progress(ctx, view)
+        state = ctx.policy_state
+        last = ctx.map.decisions[-1].action if ctx.map.decisions else None
+        offered = state.pop(ADVICE_DISTANCES_KEY, {})
+        if last is not None and last.type == "move" and isinstance(offered, dict):
+            state["walked"] = _number(state.get("walked")) + _number(offered.get(str(last.viewpoint_id)))
+        state[ADVICE_DISTANCES_KEY] = {ln.viewpoint_id: float(ln.distance or 0.0) for ln in view.lines}
+        state["sub_index"], state["sub_started"] = progress.index, progress.started
+        learned = self._stop_estimate(ctx, view, progress)
+        if learned is None:
+            return None
+        better = "stopping here" if learned.stop else "walking on"
+        return f"The store's judged stops favour {better}: {_odds(learned, progress.moves)}."
 
     def _stop_estimate(self, ctx: DecisionContext, view: _View, progress: _Progress) -> StopEstimate | None:
         """Record this step's stop state in the session (reflection judges it), and, where the store holds

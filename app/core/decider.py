@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import asyncio
 import json
 import re
 import time
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from app.core.decision import Action, Decision, TokenUsage
-from app.core.policy import DecisionContext
+from app.core.policy import DecisionContext, StopAdvisor
 from app.core.ports import ChatMessage, ChatModel, LLMError, LLMTimeout, as_completion
 from app.core.prompting import PromptGenerator
 from app.core.prompts import (
@@ -160,9 +161,11 @@ class MultiStepDecider:
         repair_rounds: int = 1,
         max_tokens: int = 256,
         temperature: float = 0.0,
+        advisor: StopAdvisor | None = None,
     ) -> None:
         self.llm = llm
         self.generator = generator
+        self.advisor = advisor  # the stop model's odds, a line of each step's prompt (the built-in policy's)
         self.repair_rounds = max(repair_rounds, 0)
         self.max_tokens = max_tokens
         self.temperature = temperature
@@ -173,7 +176,10 @@ class MultiStepDecider:
         letters = list(options)
         schema = decision_schema(letters, cot=ctx.cot)
         max_tokens = self.max_tokens if ctx.cot else min(self.max_tokens, _NO_COT_MAX_TOKENS)
-        messages = self.generator.build(ctx, images=self.llm.supports_vision)
+        advice = None
+        if self.advisor is not None and ctx.lessons.stop_states is not None:
+            advice = await asyncio.to_thread(self.advisor.stop_advice, ctx)
+        messages = self.generator.build(ctx, images=self.llm.supports_vision, advice=advice)
         llm_ms = 0.0
         usage = TokenUsage()
         problem = ""

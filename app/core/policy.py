@@ -62,6 +62,13 @@ class DecisionContext:
     lessons: LessonContext = field(default_factory=LessonContext)
 
 
+class StopAdvisor(Protocol):
+    """Says, for another policy's prompt, what the model of the store's stop-state judgments makes of this
+    place (None where it has nothing to say), and records the step's stop state so reflection can judge it."""
+
+    def stop_advice(self, ctx: DecisionContext) -> str | None: ...
+
+
 @runtime_checkable
 class Policy(Protocol):
     """Chooses <T, P, A> for one step."""

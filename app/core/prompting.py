@@ -16,7 +16,7 @@ from app.core.lessons import clip
 from app.core.perception import candidate_lines
 from app.core.policy import DecisionContext
 from app.core.ports import ChatMessage, ImagePart
-from app.core.prompts import DECISION_FIXED, DECISION_STEP, STOP_LETTER, option_letter, s_r
+from app.core.prompts import DECISION_FIXED, DECISION_STEP, STOP_ADVICE, STOP_LETTER, option_letter, s_r
 from app.core.topological_map import view_label
 
 # How the current step's trajectory entry ends (the decision follows).
@@ -89,16 +89,23 @@ class PromptGenerator:
         return {o.letter: o.viewpoint_id for o in self.options(ctx)}
 
     # -- messages -------------------------------------------------------------------------------------------
-    def build(self, ctx: DecisionContext, *, images: bool | None = None) -> list[ChatMessage]:
-        """[system = S_R, user = fixed (experience, instruction) + trajectory + per-step part]."""
+    def build(
+        self, ctx: DecisionContext, *, images: bool | None = None, advice: str | None = None
+    ) -> list[ChatMessage]:
+        """[system = S_R, user = fixed (experience, instruction) + trajectory + per-step part]; `advice`: what
+        the stop model says here (StopAdvisor), a line of the per-step part."""
         opts = self.options(ctx)
         use_images = self.include_images if images is None else images
         parts, image_note = self._images(ctx, opts) if use_images else ([], "")
-        fixed, trajectory, step = self.parts(ctx, opts, image_note)
+        fixed, trajectory, step = self.parts(ctx, opts, image_note, advice)
         return [ChatMessage("system", s_r(ctx.cot)), ChatMessage("user", fixed + trajectory + step, parts)]
 
     def parts(
-        self, ctx: DecisionContext, opts: Sequence[Option] | None = None, image_note: str = ""
+        self,
+        ctx: DecisionContext,
+        opts: Sequence[Option] | None = None,
+        image_note: str = "",
+        advice: str | None = None,
     ) -> tuple[str, str, str]:
         """The user message in its three parts: (fixed for the session, append-only trajectory, this step's)."""
         opts = self.options(ctx) if opts is None else opts
@@ -118,6 +125,7 @@ class PromptGenerator:
             budget=self._budget(ctx),
             frontier=ctx.map.encode_frontier(exclude={o.viewpoint_id for o in opts if o.viewpoint_id}),
             planning=ctx.map.last_planning() or "none yet: this is the first step.",
+            advice=STOP_ADVICE.substitute(advice=advice) if advice else "",
             images=image_note,
             options="\n".join(f"{o.letter}. {o.text}" for o in opts),
         )

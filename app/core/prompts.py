@@ -113,19 +113,22 @@ Trajectory (oldest first; an entry never changes once written):
 )
 
 # What changes at every step: the rest of Ψ(M_t) (frontier, previous planning), the budget and the options. It
-# follows the trajectory entries, whose last one holds the current place's observation.
+# follows the trajectory entries, whose last one holds the current place's observation. $advice is empty, or
+# STOP_ADVICE: what the model of the store's judged stop states makes of this place (computed, not quoted text).
 DECISION_STEP = Template(
     """
 
 Step $step of at most $max_steps: $budget
 Seen but not visited, besides the options: $frontier
 Previous planning: $planning
-$images
+$advice$images
 Action options (step $step):
 $options
 
 Answer with the JSON object only."""
 )
+
+STOP_ADVICE = Template("Learnt stop odds (a hint from past episodes, not an order): $advice\n")
 
 # Sent after an unusable answer, once per repair round.
 REPAIR_USER = Template(

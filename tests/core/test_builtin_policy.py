@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from collections.abc import Sequence
@@ -13,6 +14,7 @@ import pytest
 from app.adapters.memory_index import InMemoryExperienceIndex
 from app.adapters.memory_lessons import InMemoryLessonIndex
 from app.core.builtin_policy import BuiltinPolicy
+from app.core.decider import MultiStepDecider
 from app.core.decision import Action, Decision
 from app.core.experience import Experience, RevisedDecision
 from app.core.instruction import split_instruction
@@ -22,10 +24,12 @@ from app.core.observation import Observation
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext, LessonContext, Policy
 from app.core.ports import LessonHit
+from app.core.prompting import PromptGenerator
 from app.core.retrieval import ExperienceRetriever, SessionOptionJudgments, SessionStopStates
 from app.core.stopping import STOP_FEATURES
 from app.core.topological_map import VerbalTopologicalMap
 from tests import factories as make
+from tests.scripted_llm import ScriptedLLM
 
 BLUE = "a doorway into the blue room"
 GREEN = "a doorway into the green room"
@@ -633,3 +637,50 @@ def test_too_few_judged_stop_states_leave_the_policy_own_rule(policy, embedder) 
     ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
     dec = policy.decide_sync(ctx)
     assert dec.action == Action.stop() and f"walked {moves} moves" in dec.thinking
+
+
+# -- the stop model for the LLM decider: a hint in the per-step part of its prompt --------------------------------
+
+
+async def test_the_llm_decider_reads_the_stop_model_as_a_hint_in_the_per_step_part_of_its_prompt(
+    policy, embedder
+) -> None:
+    moves = policy.params.max_moves
+    rows = policy.params.stop_model_min_rows
+    judge = _stop_states(embedder, _state_at(policy, moves), "go_on", "stop_here", rows)
+    answer = json.dumps({"thinking": "Here.", "planning": "Stop.", "action": "A"})
+    llm = ScriptedLLM([answer, answer])
+    ctx = replace(_ctx(_hall(), prev=_corridor(moves)), lessons=LessonContext(stop_states=judge))
+    await MultiStepDecider(llm, PromptGenerator(), advisor=policy).decide(ctx)
+    user = llm.calls[0]["messages"][1].text
+    assert (
+        "Learnt stop odds (a hint from past episodes, not an order): The store's judged stops favour walking "
+        f"on: learnt from {rows} judged past situations, after {moves} moves this place is 100 points less "
+        "likely the destination than the next one.\n"
+    ) in user
+    fixed, trajectory, _step = PromptGenerator().parts(ctx)
+    assert user.startswith(fixed + trajectory)  # per-step: what a server's prefix cache reuses is unchanged
+    recorded = ctx.policy_state["stop_states"][str(moves)]  # reflection judges an LLM session's places too
+    assert list(recorded) == list(STOP_FEATURES) and recorded["moves"] == float(moves)
+    plain = _ctx(_hall(), prev=_corridor(moves))  # no stop-state judgments in the session: no hint, no change
+    await MultiStepDecider(llm, PromptGenerator(), advisor=policy).decide(plain)
+    expected = PromptGenerator().build(_ctx(_hall(), prev=_corridor(moves)))[1].text
+    assert llm.calls[1]["messages"][1].text == expected and "Learnt stop odds" not in expected
+
+
+def test_the_stop_advisor_keeps_the_way_walked_as_the_built_in_policy_does(policy, embedder) -> None:
+    """The stop state's `walked` is the length of the moves made: the advisor adds the distance of the option
+    the LLM chose, from the options it saw at the step before."""
+    judge = _stop_states(embedder, _state_at(policy, 1), "go_on", "stop_here", 10)  # too few: no advice
+    entry, first = _previous()
+    ctx = replace(_ctx(entry), lessons=LessonContext(stop_states=judge))
+    assert policy.stop_advice(ctx) is None and "walked" not in ctx.policy_state
+    state = ctx.policy_state
+    later = replace(
+        _ctx(_hall(), prev=[(entry, first)]),
+        step_index=1,
+        policy_state=state,
+        lessons=LessonContext(stop_states=judge),
+    )
+    assert policy.stop_advice(later) is None
+    assert state["walked"] == 2.0 and state["stop_states"]["1"]["walked"] == 2.0
