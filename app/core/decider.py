@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import asyncio
 import json
+import logging
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -24,6 +25,8 @@ from app.core.prompts import (
     landmark_schema,
     render_landmark_user,
 )
+
+log = logging.getLogger(__name__)
 
 NOT_REQUESTED_THINKING = "Not requested: chain of thought is off for this session."
 NOT_REQUESTED_PLANNING = "Not requested: chain of thought is off for this session."
@@ -178,7 +181,10 @@ class MultiStepDecider:
         max_tokens = self.max_tokens if ctx.cot else min(self.max_tokens, _NO_COT_MAX_TOKENS)
         advice = None
         if self.advisor is not None and ctx.lessons.stop_states is not None:
-            advice = await asyncio.to_thread(self.advisor.stop_advice, ctx)
+            try:
+                advice = await asyncio.to_thread(self.advisor.stop_advice, ctx)
+            except Exception as exc:  # noqa: BLE001 - a hint never costs the step: decide without it
+                log.warning("stop advice failed at step %s, deciding without it: %s", ctx.step_index, exc)
         messages = self.generator.build(ctx, images=self.llm.supports_vision, advice=advice)
         llm_ms = 0.0
         usage = TokenUsage()

@@ -684,3 +684,16 @@ def test_the_stop_advisor_keeps_the_way_walked_as_the_built_in_policy_does(polic
     )
     assert policy.stop_advice(later) is None
     assert state["walked"] == 2.0 and state["stop_states"]["1"]["walked"] == 2.0
+
+
+async def test_a_failing_stop_advisor_costs_the_llm_step_nothing_but_the_hint(policy, embedder) -> None:
+    class Broken:
+        def stop_advice(self, ctx: DecisionContext) -> str | None:
+            raise ConnectionError("the embedder's worker died")
+
+    judge = _stop_states(embedder, _state_at(policy, 2), "go_on", "stop_here", 10)
+    llm = ScriptedLLM([json.dumps({"thinking": "Here.", "planning": "Stop.", "action": "A"})])
+    ctx = replace(_ctx(_hall(), prev=_corridor(2)), lessons=LessonContext(stop_states=judge))
+    decision = await MultiStepDecider(llm, PromptGenerator(), advisor=Broken()).decide(ctx)
+    assert decision.action == Action.stop() and not decision.fallback
+    assert "Learnt stop odds" not in llm.calls[0]["messages"][1].text
