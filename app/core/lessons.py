@@ -27,7 +27,7 @@ TRUST = {"reference_path": 1.0, "llm": 0.6, "feedback": 0.4}
 KEY_PARTS: dict[str, int] = {"move": 1, "stop": 1, "option": 2, "stop_state": 0}
 # How many texts' embeddings are kept beside the key: the built-in policy compares every candidate with a move
 # lesson's right and wrong way, so their vectors are stored with the lesson at write time and a step never
-# embeds a retrieved lesson's captions (docs/self-evolution.md, "What a step costs").
+# embeds a retrieved lesson's captions (docs/self-evolution.md, "Where they live").
 LOOK_PARTS: dict[str, int] = {"move": 2, "stop": 0, "option": 0, "stop_state": 0}
 MAX_STATE = 16  # numbers a stop-state judgment's `state` may hold (app/core/stopping.py says which)
 
