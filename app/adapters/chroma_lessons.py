@@ -35,7 +35,9 @@ from app.core.lessons import LessonKind
 from app.core.ports import LessonHit
 
 COLLECTION_PREFIX = "sevln-lessons-"
-FETCHED_RECORDS = 50_000  # lessons kept in memory once fetched (~1 kB each): the ones steps keep asking for
+# Lessons kept in memory once fetched, the ones steps keep asking for: ~1 kB each, a move lesson ~4 kB with its
+# look vectors (about 80 MB when full, in a fill's mix of kinds).
+FETCHED_RECORDS = 50_000
 
 
 def lesson_collection_name(kind: LessonKind, model_name: str, fleet: str = DEFAULT_FLEET) -> str:
