@@ -520,7 +520,7 @@ async def lessons_cost(
                 experiences.upsert([exp.retrieval_view()], exp_vec)
                 write_index_ms.append((time.perf_counter() - t1) * 1000.0)
                 t1 = time.perf_counter()
-                lessons.upsert([exp], vectors)
+                lessons.upsert([exp], vectors, fresh=True)  # a reflection job's write: a new experience
                 write_ms.append((time.perf_counter() - t1) * 1000.0)
             lessons.delete([f"exp_write_{size * 100 + j}" for j in range(30)])
             agent = build_agent(embedder, (experiences, lessons), None)

@@ -71,14 +71,24 @@ class ChromaLessonIndex:
             },
         )
 
-    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
+    def upsert(
+        self,
+        experiences: Sequence[Experience],
+        vectors: Sequence[Sequence[np.ndarray]],
+        *,
+        fresh: bool = False,
+    ) -> None:
+        """Delete the experiences' lessons by experience id, then add the new ones; `fresh` skips the deletes (a
+        Chroma call per kind, ~4 ms each at 100k lessons: a fifth of a reflection's write). Adding an id that
+        is there already is ignored by Chroma, and an id stands for one lesson (`record_id`)."""
         if not experiences:
             return
         records = lesson_records(experiences, vectors, self.dimension)
         ids = [e.id for e in experiences]
         with self._lock, reachable():
             for kind, collection in self._collections.items():
-                collection.delete(where={"experience_id": {"$in": ids}})
+                if not fresh:
+                    collection.delete(where={"experience_id": {"$in": ids}})
                 rows = records[kind]
                 for start in range(0, len(rows), self._batch):
                     chunk = rows[start : start + self._batch]

@@ -22,8 +22,15 @@ class InMemoryLessonIndex:
         }
         self._matrix: dict[LessonKind, tuple[list[str], np.ndarray] | None] = {k: None for k in KINDS}
 
-    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
-        self.delete([e.id for e in experiences])
+    def upsert(
+        self,
+        experiences: Sequence[Experience],
+        vectors: Sequence[Sequence[np.ndarray]],
+        *,
+        fresh: bool = False,
+    ) -> None:
+        if not fresh:
+            self.delete([e.id for e in experiences])
         for kind, rows in lesson_records(experiences, vectors, self.dimension).items():
             for rid, lesson, vec, meta in rows:
                 self._rows[kind][rid] = (lesson.model_dump_json(), np.asarray(vec, dtype=np.float32), meta)

@@ -130,10 +130,17 @@ class LessonIndex(Protocol):
     texts (`Lesson.key_texts`, side by side), one collection per lesson kind. Blocking: call it from a worker
     thread."""
 
-    def upsert(self, experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]]) -> None:
+    def upsert(
+        self,
+        experiences: Sequence[Experience],
+        vectors: Sequence[Sequence[np.ndarray]],
+        *,
+        fresh: bool = False,
+    ) -> None:
         """Replace the indexed lessons of these experiences (`vectors[i]`: one vector per lesson of
         experiences[i], its key alone or its key and look vectors, `record_vector`); an experience that is not
-        active, or has no lessons, leaves none behind."""
+        active, or has no lessons, leaves none behind. `fresh`: the caller knows none of them has lessons
+        indexed (just created), so nothing is looked for to remove; writing the same lessons twice keeps one."""
         ...
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:

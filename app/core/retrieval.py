@@ -157,11 +157,12 @@ class ExperienceRetriever:
             start += len(e.lessons)
         return out
 
-    def add(self, experiences: Sequence[Experience]) -> None:
-        """Embed and upsert experiences and their lessons (same id replaces, so re-adding never duplicates)."""
+    def add(self, experiences: Sequence[Experience], *, fresh: bool = False) -> None:
+        """Embed and upsert experiences and their lessons (same id replaces, so re-adding never duplicates;
+        `fresh`: they were just created, LessonIndex.upsert)."""
         if not experiences:
             return
-        self.write(experiences, self.vectors(experiences), self.lesson_vectors(experiences))
+        self.write(experiences, self.vectors(experiences), self.lesson_vectors(experiences), fresh=fresh)
 
     def write(
         self,
@@ -170,13 +171,15 @@ class ExperienceRetriever:
         lesson_vectors: Sequence[Sequence[np.ndarray]],
         *,
         forget: bool = True,
+        fresh: bool = False,
     ) -> None:
         """Upsert experiences (their retrieval view) and their lessons with vectors computed already, and forget
         the remembered lesson queries. A caller that knows the experiences are new (so no lesson is removed)
-        passes `forget=False` and then forgets only what they change (`forget_lessons_beaten`). Blocking."""
+        passes `forget=False` and then forgets only what they change (`forget_lessons_beaten`), and `fresh`
+        if none was ever indexed (LessonIndex.upsert). Blocking."""
         self.index.upsert([e.retrieval_view() for e in experiences], keys)
         if self.lessons is not None:
-            self.lessons.upsert(list(experiences), lesson_vectors)
+            self.lessons.upsert(list(experiences), lesson_vectors, fresh=fresh)
         if forget:
             self.forget_lessons()
 

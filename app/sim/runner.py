@@ -121,7 +121,7 @@ class EpisodeRunner:
             )
             if exp is not None:
                 exp.metadata["episode_id"] = episode.id
-                agent.retriever.add([exp])
+                agent.retriever.add([exp], fresh=True)  # a reflection's experience is new
                 exp_id = exp.id
         return EpisodeReport(
             id=episode.id,

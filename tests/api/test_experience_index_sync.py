@@ -126,3 +126,27 @@ async def test_option_judgments_posted_with_an_experience_are_indexed_and_rebuil
     await experiences.reindex()
     assert (await experiences.divergence()).consistent
     assert len(retriever.option_judgments(goal, embedder.embed(["a lamp"]), 2)[0]) == 2
+
+
+async def test_only_a_just_created_experience_is_written_fresh_and_an_edit_replaces_its_lessons(
+    client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    lessons = resources_of(client).retriever.lessons
+    real = lessons.upsert
+    seen: list[tuple[list[str], bool]] = []
+
+    def upsert(experiences: Any, vectors: Any, *, fresh: bool = False) -> None:
+        seen.append(([e.id for e in experiences], fresh))
+        real(experiences, vectors, fresh=fresh)
+
+    monkeypatch.setattr(lessons, "upsert", upsert)
+    lesson = {"kind": "move", "goal": "Walk past the sofa", "step_index": 0, "right_text": "a sofa"}
+    made = await client.post("/v1/experiences", json={**BODY, "id": "exp_new", "lessons": [lesson]})
+    assert made.status_code == 201, made.text
+    assert seen == [(["exp_new"], True)]
+    edited = [{**lesson, "right_text": "a grey sofa"}, {**lesson, "goal": "Stop at the lamp"}]
+    patched = await client.patch("/v1/experiences/exp_new", json={"lessons": edited, "version": 1})
+    assert patched.status_code == 200, patched.text
+    assert seen[1:] == [(["exp_new"], False)]
+    assert lessons.count() == 2  # the edit's two lessons, not the first one beside them
+    assert (await resources_of(client).experiences.divergence()).consistent

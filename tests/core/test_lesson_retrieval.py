@@ -98,6 +98,24 @@ def test_replacing_an_experience_replaces_its_lessons_and_quarantine_removes_the
     assert retriever.lessons_for(["Exit the bathroom"], "move", 5) == [[]]
 
 
+def test_a_fresh_write_adds_without_looking_for_old_lessons_and_a_repeat_keeps_one_copy(
+    retriever: ExperienceRetriever,
+) -> None:
+    bath, stairs = _experiences()
+    retriever.add([bath, stairs], fresh=True)
+    assert retriever.lessons is not None and retriever.lessons.count() == 3
+    retriever.add([bath], fresh=True)  # a retried reflection write: the same ids, kept once
+    assert retriever.lessons.count() == 3
+    # A fresh write does not remove: a caller that passes it for an experience already indexed otherwise
+    # would leave the old lessons behind, which is why only a just-created experience is written fresh.
+    retriever.add(
+        [bath.model_copy(update={"lessons": [_move("Exit the bathroom", "a corridor")]})], fresh=True
+    )
+    assert retriever.lessons.count() == 4
+    retriever.add([bath.model_copy(update={"lessons": [_move("Exit the bathroom", "a corridor")]})])
+    assert retriever.lessons.count() == 2
+
+
 def test_an_exclusion_drops_lessons_of_that_building_or_path_before_the_cut(
     retriever: ExperienceRetriever,
 ) -> None:

@@ -143,11 +143,13 @@ class ExperienceService:
         *,
         fleet: str = DEFAULT_FLEET,
         bulk: bool = False,
+        fresh: bool = False,
     ) -> None:
         """Upsert experiences (their retrieval view) and their lessons into the vector indexes, embedding first
         unless `embedded` is given (blocking work off the loop), INDEX_PIECE at a time: the index's lock is
         held for one small write at once, so a robot's retrieval never waits for a whole import batch.
-        `bulk` (an import) writes BULK_INDEX_PIECE at a time from the paced bulk lane."""
+        `bulk` (an import) writes BULK_INDEX_PIECE at a time from the paced bulk lane; `fresh`: the caller just
+        created them, so no lesson of theirs is indexed (LessonIndex.upsert)."""
         if not experiences:
             return
         exps = list(experiences)
@@ -159,7 +161,8 @@ class ExperienceService:
                 else await self.embed(exps, bulk=bulk)
             )
             piece_size = BULK_INDEX_PIECE if bulk else INDEX_PIECE
-            write = functools.partial(retriever.write, forget=False)  # forgotten once, after the last piece
+            # Forgotten once, after the last piece.
+            write = functools.partial(retriever.write, forget=False, fresh=fresh)
             try:
                 for start in range(0, len(exps), piece_size):
                     end = start + piece_size
@@ -268,7 +271,10 @@ class ExperienceService:
         absent = sorted(i for i in targets if i not in versions)
         if mine:
             vectors = embedded.subset(list(mine)) if embedded is not None else None
-            await self.index_upsert(list(mine.values()), vectors, fleet=fleet, bulk=bulk)
+            # What the caller just created (version 1) has no lessons indexed: a mark left by an earlier failed
+            # write of the same id is handled as `loaded` first (the catch-up above), never here.
+            fresh = all(e.version == 1 for e in mine.values())
+            await self.index_upsert(list(mine.values()), vectors, fleet=fleet, bulk=bulk, fresh=fresh)
         if loaded:
             await self.index_upsert(loaded, fleet=fleet, bulk=bulk)
         if absent:
