@@ -341,6 +341,13 @@ def perf_cmd(
     lesson_sizes: Annotated[
         str, typer.Option(help="lesson store sizes for the lesson cost figure")
     ] = "1000,10000,100000",
+    lesson_store: Annotated[
+        Path | None,
+        typer.Option(
+            help="a fill's experiences.jsonl: measure the lessons' cost on it (its own lessons) instead of "
+            "synthetic stores of --lesson-sizes"
+        ),
+    ] = None,
     llm_delay_ms: Annotated[float, typer.Option(min=0, help="fake LLM answer delay")] = 500.0,
     prompt_episodes: Annotated[int, typer.Option(min=1)] = 10,
     overhead_episodes: Annotated[int, typer.Option(min=1, help="episodes for HTTP vs in-process")] = 30,
@@ -361,12 +368,27 @@ def perf_cmd(
         episodes_per_robot=episodes_per_robot,
         retrieval_sizes=[int(x) for x in retrieval_sizes.split(",") if x.strip()],
         lesson_sizes=[int(x) for x in lesson_sizes.split(",") if x.strip()],
+        lesson_store=lesson_store,
         llm_delay_ms=llm_delay_ms,
         prompt_episodes=prompt_episodes,
         overhead_episodes=overhead_episodes,
         torch_threads=torch_threads,
         parts={p.strip() for p in only.split(",") if p.strip()},
     )
+    if lesson_store is not None:  # refused before the other parts run, with a sentence
+        from bench.harness import read_experiences
+        from bench.perf import REAL_WRITES
+
+        try:
+            held = len(read_experiences(lesson_store))
+        except (ValueError, OSError) as exc:
+            raise typer.BadParameter(str(exc), param_hint="--lesson-store") from exc
+        if held <= REAL_WRITES:
+            raise typer.BadParameter(
+                f"{lesson_store} holds {held} experiences; a store to measure needs more than the {REAL_WRITES} "
+                "written as reflections",
+                param_hint="--lesson-store",
+            )
     with exit_on_data_problems():
         world = open_world(dataset, data_dir)
     result = asyncio.run(run_perf(opts, world=world, log=Console(stderr=True).print))

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from app.core.agent import LESSON_SHOTS
+from app.core.builtin_policy import BuiltinParams
 from app.core.decision import Action, Decision
 from app.core.experience import Experience
 from app.core.lessons import Lesson
@@ -28,7 +30,7 @@ from app.sim.world import Episode, NavigationWorld
 from app.sim.worlds import open_world
 from bench.config import BenchConfig
 from bench.distribution import distribution
-from bench.harness import load_embedder, open_backend, play, set_torch_threads
+from bench.harness import load_embedder, open_backend, play, read_experiences, set_torch_threads
 from bench.records import EpisodeRecord
 
 PROMPT_STEPS = (1, 5, 10, 15)
@@ -50,9 +52,16 @@ class PerfOptions:
     torch_threads: int = 1
     lesson_sizes: list[int] = field(default_factory=lambda: [1000, 10000, 100000])
     lesson_episodes: int = 20
+    lesson_store: Path | None = (
+        None  # a fill's experiences.jsonl to measure the lessons' cost on, not synthetic
+    )
     parts: set[str] = field(
         default_factory=lambda: {"throughput", "llm", "retrieval", "prompt", "overhead", "lessons"}
     )
+
+
+# Experiences of a measured store written one at a time as reflection jobs write them (the rest is loaded).
+REAL_WRITES = 30
 
 
 def _pool(world: NavigationWorld, dataset: str, n: int) -> list[Episode]:
@@ -410,7 +419,6 @@ class LessonTimer:
         self.hits_mean: list[float] = []
 
     async def decide(self, ctx: DecisionContext) -> Decision:
-        from app.core.agent import LESSON_SHOTS
         from app.core.instruction import split_instruction
         from app.core.policy import LessonContext
         from app.core.retrieval import SessionOptionJudgments
@@ -447,24 +455,19 @@ async def lessons_cost(
     """What lessons cost at 1k/10k/100k lessons in a real Chroma store: the lesson query of one session (its
     sub-instructions at once, k=48, with and without the embedding), a step's option-judgment query (5 options,
     k as the policy asks), a reflection job's Chroma write (an experience and its 27 lessons) and the built-in
-    policy's per-step time with those lessons and judgments against none."""
+    policy's per-step time with those lessons and judgments against none. With `opts.lesson_store` (a fill's
+    experiences.jsonl) the store is that one instead, its real lessons embedded as the service would (all but
+    its last REAL_WRITES experiences, which are then written one at a time as reflection jobs write them)."""
     from app.adapters.chroma_index import ChromaExperienceIndex, make_client
     from app.adapters.chroma_lessons import ChromaLessonIndex
-    from app.core.agent import LESSON_SHOTS
-    from app.core.builtin_policy import BuiltinParams
     from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
     from app.core.retrieval import ExperienceRetriever
-    from bench.inprocess import InProcessBackend, build_agent
 
-    option_k = BuiltinParams().option_shots
     terms = sorted({t for t in (*ROOMS, *OBJECTS, *STRUCTURES) if t})
     rng = random.Random(0)
     nprng = np.random.default_rng(0)
     rows: dict[str, Any] = {}
     episodes = world.episodes(opts.dataset)[: opts.lesson_episodes]
-    cfg = BenchConfig.model_validate(
-        {"dataset": opts.dataset, "data_dir": opts.data_dir, "mode": "in-process", "reflection": False}
-    )
     with tempfile.TemporaryDirectory(prefix="sevln-perf-lessons-") as tmp:
         client = make_client(path=Path(tmp))
         experiences = ChromaExperienceIndex(
@@ -472,8 +475,25 @@ async def lessons_cost(
         )
         lessons = ChromaLessonIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
         retriever = ExperienceRetriever(embedder, experiences, lessons=lessons)
+        costs = _LessonCosts(opts, world, retriever, (experiences, lessons), episodes, log)
+        if opts.lesson_store is not None:
+            stored = read_experiences(opts.lesson_store)
+            if len(stored) <= REAL_WRITES:
+                raise ValueError(
+                    f"{opts.lesson_store} holds {len(stored)} experiences; a store to measure needs more than "
+                    f"the {REAL_WRITES} written as reflections"
+                )
+            load, writes = stored[:-REAL_WRITES], stored[-REAL_WRITES:]
+            t0 = time.perf_counter()
+            for start in range(0, len(load), 100):
+                retriever.add(load[start : start + 100], fresh=True)
+                log(f"lesson store: {min(start + 100, len(load))} of {len(load)} experiences indexed")
+            rows["store"] = {
+                "experiences": len(load),
+                **await costs.measure(round(time.perf_counter() - t0, 1), writes, f"store of {len(load)}"),
+            }
         have = 0
-        for size in sorted(set(opts.lesson_sizes)):
+        for size in [] if opts.lesson_store is not None else sorted(set(opts.lesson_sizes)):
             t0 = time.perf_counter()
             while have < size:  # bulk load: experiences of 10 lessons, random unit keys
                 n = min(500, (size - have + 9) // 10)
@@ -488,75 +508,112 @@ async def lessons_cost(
                     for j in range(n)
                 ]
                 vecs = [_unit_vectors(e.lessons, embedder.dimension, nprng) for e in batch]
-                lessons.upsert(batch, vecs)
+                lessons.upsert(batch, vecs, fresh=True)
                 have += 10 * n
-            load_s = time.perf_counter() - t0
-            count = lessons.count()
-            query_ms, fresh_ms, write_ms, write_index_ms, option_ms = [], [], [], [], []
-            for j in range(50):
-                q = nprng.standard_normal((4, embedder.dimension)).astype(np.float32)
-                q /= np.linalg.norm(q, axis=1, keepdims=True)
-                t1 = time.perf_counter()
-                got = lessons.query(q, LESSON_SHOTS, "move")
-                query_ms.append((time.perf_counter() - t1) * 1000.0)
-                assert len(got) == 4 and all(len(h) == LESSON_SHOTS for h in got)
-                goals = [f"walk past the {t} number {size}-{j}" for t in rng.sample(terms, 4)]
-                t1 = time.perf_counter()
-                retriever.lessons_for(goals, "move", LESSON_SHOTS)
-                fresh_ms.append((time.perf_counter() - t1) * 1000.0)
-                options = nprng.standard_normal((5, embedder.dimension)).astype(
-                    np.float32
-                )  # a step's options
-                options /= np.linalg.norm(options, axis=1, keepdims=True)
-                t1 = time.perf_counter()
-                judged = retriever.option_judgments(q[0], options, option_k)
-                option_ms.append((time.perf_counter() - t1) * 1000.0)
-                assert len(judged) == 5
-            for j in range(30):
-                exp = _reflection_experience(size * 100 + j, rng, terms)
-                vectors = retriever.lesson_vectors([exp])
-                exp_vec = retriever.vectors([exp])
-                t1 = time.perf_counter()
-                experiences.upsert([exp.retrieval_view()], exp_vec)
-                write_index_ms.append((time.perf_counter() - t1) * 1000.0)
-                t1 = time.perf_counter()
-                lessons.upsert([exp], vectors, fresh=True)  # a reflection job's write: a new experience
-                write_ms.append((time.perf_counter() - t1) * 1000.0)
-            lessons.delete([f"exp_write_{size * 100 + j}" for j in range(30)])
-            agent = build_agent(embedder, (experiences, lessons), None)
-            timer = LessonTimer(agent.policies["builtin"], retriever)
-            agent.policies["builtin"] = timer  # type: ignore[assignment]
-            _records, error = await play(InProcessBackend(world, agent), episodes, cfg, first_index=0)
-            if error:
-                raise RuntimeError(error)
-            with_p50 = distribution(timer.with_ms)["p50"]
-            without_p50 = distribution(timer.without_ms)["p50"]
-            rows[str(size)] = {
-                "lessons": count,
-                "load_s": round(load_s, 1),
-                "query_ms": distribution(query_ms),
-                "lessons_for_uncached_ms": distribution(fresh_ms),
-                "option_judgments_per_step_ms": distribution(option_ms),
-                "reflection_lesson_write_ms": distribution(write_ms),
-                "reflection_experience_write_ms": distribution(write_index_ms),
-                "policy_step_with_lessons_ms": distribution(timer.with_ms),
-                "policy_step_without_lessons_ms": distribution(timer.without_ms),
-                "policy_step_p50_delta_ms": round(with_p50 - without_p50, 2),
-                "lesson_hits_per_step_mean": round(statistics.fmean(timer.hits_mean), 1),
-                "steps": len(timer.with_ms),
-            }
-            log(
-                f"lessons at {count}: query p50 {rows[str(size)]['query_ms']['p50']} ms, write p50 "
-                f"{rows[str(size)]['reflection_lesson_write_ms']['p50']} ms, policy step +"
-                f"{rows[str(size)]['policy_step_p50_delta_ms']} ms"
-            )
+            writes = [_reflection_experience(size * 100 + j, rng, terms) for j in range(REAL_WRITES)]
+            rows[str(size)] = await costs.measure(round(time.perf_counter() - t0, 1), writes, f"at {size}")
     return {
         "store": "Chroma PersistentClient (hnsw, cosine) via app.adapters.chroma_lessons, one collection per kind",
+        "lesson_store": None if opts.lesson_store is None else str(opts.lesson_store),
         "k": LESSON_SHOTS,
-        "option_k": option_k,
+        "option_k": BuiltinParams().option_shots,
         "episodes": len(episodes),
         "sizes": rows,
     }
+
+
+class _LessonCosts:
+    """The measurements of `lessons_cost` on a loaded store: queries, reflection writes (removed again after),
+    and the policy's steps with and without the store's lessons."""
+
+    def __init__(
+        self,
+        opts: PerfOptions,
+        world: NavigationWorld,
+        retriever: Any,
+        indexes: tuple[Any, Any],
+        episodes: Sequence[Episode],
+        log: Log,
+    ) -> None:
+        from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
+
+        self.opts, self.world, self.retriever, self.episodes, self.log = opts, world, retriever, episodes, log
+        self.experiences, self.lessons = indexes
+        self.terms = sorted({t for t in (*ROOMS, *OBJECTS, *STRUCTURES) if t})
+        self.rng, self.nprng = random.Random(1), np.random.default_rng(1)  # queries, apart from the load's
+
+    async def measure(self, load_s: float, writes: Sequence[Experience], label: str) -> dict[str, Any]:
+        from bench.inprocess import InProcessBackend, build_agent
+
+        retriever, lessons, rng, nprng = self.retriever, self.lessons, self.rng, self.nprng
+        dimension = retriever.embedder.dimension
+        option_k = BuiltinParams().option_shots
+        count = lessons.count()
+        query_ms, fresh_ms, write_ms, write_index_ms, option_ms = [], [], [], [], []
+        for j in range(50):
+            q = nprng.standard_normal((4, dimension)).astype(np.float32)
+            q /= np.linalg.norm(q, axis=1, keepdims=True)
+            t1 = time.perf_counter()
+            got = lessons.query(q, LESSON_SHOTS, "move")
+            query_ms.append((time.perf_counter() - t1) * 1000.0)
+            assert len(got) == 4
+            goals = [f"walk past the {t} number {label}-{j}" for t in rng.sample(list(self.terms), 4)]
+            t1 = time.perf_counter()
+            retriever.lessons_for(goals, "move", LESSON_SHOTS)
+            fresh_ms.append((time.perf_counter() - t1) * 1000.0)
+            options = nprng.standard_normal((5, dimension)).astype(np.float32)  # a step's options
+            options /= np.linalg.norm(options, axis=1, keepdims=True)
+            t1 = time.perf_counter()
+            judged = retriever.option_judgments(q[0], options, option_k)
+            option_ms.append((time.perf_counter() - t1) * 1000.0)
+            assert len(judged) == 5
+        for exp in writes:  # what a reflection job writes: a new experience, so fresh
+            vectors = retriever.lesson_vectors([exp])
+            exp_vec = retriever.vectors([exp])
+            t1 = time.perf_counter()
+            self.experiences.upsert([exp.retrieval_view()], exp_vec)
+            write_index_ms.append((time.perf_counter() - t1) * 1000.0)
+            t1 = time.perf_counter()
+            lessons.upsert([exp], vectors, fresh=True)
+            write_ms.append((time.perf_counter() - t1) * 1000.0)
+        written = [e.id for e in writes]
+        lessons.delete(written)
+        self.experiences.delete(written)
+        cfg = BenchConfig.model_validate(
+            {
+                "dataset": self.opts.dataset,
+                "data_dir": self.opts.data_dir,
+                "mode": "in-process",
+                "reflection": False,
+            }
+        )
+        agent = build_agent(retriever.embedder, (self.experiences, lessons), None)
+        timer = LessonTimer(agent.policies["builtin"], retriever)
+        agent.policies["builtin"] = timer  # type: ignore[assignment]
+        _records, error = await play(InProcessBackend(self.world, agent), self.episodes, cfg, first_index=0)
+        if error:
+            raise RuntimeError(error)
+        with_p50 = distribution(timer.with_ms)["p50"]
+        without_p50 = distribution(timer.without_ms)["p50"]
+        row = {
+            "lessons": count,
+            "load_s": round(load_s, 1),
+            "query_ms": distribution(query_ms),
+            "lessons_for_uncached_ms": distribution(fresh_ms),
+            "option_judgments_per_step_ms": distribution(option_ms),
+            "reflection_lesson_write_ms": distribution(write_ms),
+            "reflection_experience_write_ms": distribution(write_index_ms),
+            "policy_step_with_lessons_ms": distribution(timer.with_ms),
+            "policy_step_without_lessons_ms": distribution(timer.without_ms),
+            "policy_step_p50_delta_ms": round(with_p50 - without_p50, 2),
+            "lesson_hits_per_step_mean": round(statistics.fmean(timer.hits_mean), 1),
+            "steps": len(timer.with_ms),
+        }
+        self.log(
+            f"lessons {label} ({count}): query p50 {row['query_ms']['p50']} ms, write p50 "
+            f"{row['reflection_lesson_write_ms']['p50']} ms, policy step +{row['policy_step_p50_delta_ms']} ms"
+        )
+        return row
 
 
 class PromptProbe:
@@ -794,10 +851,15 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "p50 with / without (ms) | Δ p50 (ms) |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for _size, row in sorted(ls["sizes"].items(), key=lambda kv: int(kv[0])):
+        for size, row in sorted(ls["sizes"].items(), key=lambda kv: int(kv[0]) if kv[0].isdigit() else -1):
             options = row.get("option_judgments_per_step_ms", {}).get("p50", float("nan"))
+            what = (
+                row["lessons"]
+                if size.isdigit()
+                else f"{row['lessons']} (real: {row['experiences']} experiences)"
+            )
             lines.append(
-                f"| {row['lessons']} | {row['load_s']:.1f} | {row['query_ms']['p50']:.2f} | "
+                f"| {what} | {row['load_s']:.1f} | {row['query_ms']['p50']:.2f} | "
                 f"{row['query_ms']['p99']:.2f} | {row['lessons_for_uncached_ms']['p50']:.2f} | {options:.2f} | "
                 f"{row['reflection_lesson_write_ms']['p50']:.2f} | {row['reflection_lesson_write_ms']['p99']:.2f} | "
                 f"{row['reflection_experience_write_ms']['p50']:.2f} | "
@@ -813,8 +875,9 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "experience write = its ChromaExperienceIndex.upsert; policy step = BuiltinPolicy.decide on the same "
             "context with the store's lessons and option judgments and with none (both orders in turn). Lessons "
             "are 45 % option judgments, 30 % stop-state judgments, 20 % move and 5 % stop lessons, each move "
-            "lesson with its look vectors. Targets (issue 11): query < 20 ms p50, write < 50 "
-            "ms p50, policy +≤ 5 ms at 100k.",
+            "lesson with its look vectors, random unit keys (the index's worst case: real keys cluster); a real "
+            f"store's row is a fill's experiences ({REAL_WRITES} of them written as reflections) with their own "
+            "lessons, embedded. Targets (issue 11): query < 20 ms p50, write < 50 ms p50, policy +≤ 5 ms at 100k.",
             "",
         ]
     ps = result.get("prompt_size")

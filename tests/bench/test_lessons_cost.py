@@ -5,13 +5,24 @@ from __future__ import annotations
 
 import asyncio
 import random
+import re
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from app.sim.synthetic import SyntheticWorld
-from bench.perf import PerfOptions, _reflection_experience, _synthetic_lesson, _unit_vectors, lessons_cost
+from bench.harness import write_experiences
+from bench.perf import (
+    REAL_WRITES,
+    PerfOptions,
+    _reflection_experience,
+    _synthetic_lesson,
+    _unit_vectors,
+    lessons_cost,
+    perf_markdown,
+)
 
 
 def test_synthetic_lessons_come_in_the_mix_a_fill_writes_and_with_vectors_of_their_kinds_width() -> None:
@@ -45,3 +56,38 @@ def test_the_lessons_figure_times_a_real_store_at_each_size(world: SyntheticWorl
         row["policy_step_with_lessons_ms"]["n"] == row["policy_step_without_lessons_ms"]["n"] == row["steps"]
     )
     assert row["lesson_hits_per_step_mean"] > 0  # the policy was given lessons to vote with
+
+
+def test_the_lessons_figure_measures_a_fills_own_store_writing_its_last_experiences_as_reflections(
+    world: SyntheticWorld, embedder: Any, tmp_path: Path
+) -> None:
+    rng = random.Random(3)
+    terms = ["kitchen", "sofa", "stairs", "door", "bedroom", "table"]
+    experiences = [_reflection_experience(i, rng, terms) for i in range(REAL_WRITES + 4)]
+    store = tmp_path / "experiences.jsonl"
+    write_experiences(store, experiences)
+    opts = PerfOptions(dataset="synthetic:test", lesson_store=store, lesson_sizes=[500], lesson_episodes=1)
+    result = asyncio.run(lessons_cost(opts, world, embedder, lambda _line: None))
+    assert list(result["sizes"]) == ["store"] and result["lesson_store"] == str(store)  # no synthetic sizes
+    row = result["sizes"]["store"]
+    assert row["experiences"] == 4 and row["lessons"] == sum(len(e.lessons) for e in experiences[:4])
+    assert row["reflection_lesson_write_ms"]["n"] == REAL_WRITES and row["steps"] > 0
+    assert "real: 4 experiences" in perf_markdown(
+        {"dataset": "synthetic:test", "cpu_count": 2, "lessons": result}
+    )
+
+
+def test_perf_refuses_a_lesson_store_it_cannot_measure_with_a_sentence(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from app.cli import cli
+
+    small = tmp_path / "small.jsonl"
+    rng = random.Random(0)
+    write_experiences(small, [_reflection_experience(i, rng, ["door", "sofa", "stairs"]) for i in range(3)])
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"not": "an experience"}\n')
+    for path, says in ((small, "holds 3 experiences"), (bad, "line 1 is not an experience")):
+        got = CliRunner().invoke(cli, ["bench", "perf", "--only", "lessons", "--lesson-store", str(path)])
+        text = re.sub(r"[\s│╭╮╰╯─]+", " ", got.output)  # the error box's borders and line breaks
+        assert got.exit_code == 2 and says in text, got.output
