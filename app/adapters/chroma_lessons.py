@@ -166,10 +166,13 @@ class ChromaLessonIndex:
     def entries(self) -> dict[str, tuple[int, int]]:
         """(lessons, experience version) by experience id, over all kinds (for `sevln reindex --check`)."""
         metas: list[dict[str, Any] | None] = []
+        kinds: list[LessonKind] = []
         with self._lock, reachable():
-            for collection in self._collections.values():
-                metas += list(collection.get(include=["metadatas"])["metadatas"] or [])
-        return lesson_entries(metas)
+            for kind, collection in self._collections.items():
+                got = list(collection.get(include=["metadatas"])["metadatas"] or [])
+                metas += got
+                kinds += [kind] * len(got)
+        return lesson_entries(metas, kinds)
 
     def clear(self) -> None:
         """Drop and recreate the collections (for a full reindex)."""
@@ -177,3 +180,4 @@ class ChromaLessonIndex:
             for kind in KINDS:
                 self.client.delete_collection(lesson_collection_name(kind, self.model_name, self.fleet))
             self._collections = {kind: self._open(kind) for kind in KINDS}
+            self._fetched.clear()  # a reindex may write the same lessons with more (their look vectors)

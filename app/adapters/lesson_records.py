@@ -80,15 +80,27 @@ def record_id(experience: Experience, position: int, lesson: Lesson) -> str:
     return f"{experience.id}:{position}:{hashlib.blake2b(where.encode(), digest_size=8).hexdigest()}"
 
 
-def lesson_entries(metadatas: Sequence[dict[str, Any] | None]) -> dict[str, tuple[int, int]]:
+# lesson_entries' version of an experience one of whose records lacks what this code writes (a move lesson's
+# look vectors, before eadfdd4): no SQL version matches it, so `sevln reindex --check` reports it, and a reindex
+# writes it anew.
+STALE_VERSION = -1
+
+
+def lesson_entries(
+    metadatas: Sequence[dict[str, Any] | None], kinds: Sequence[LessonKind] | None = None
+) -> dict[str, tuple[int, int]]:
     """(lessons, experience version) by experience id, from the metadata of indexed lesson records (version 0
-    for records written before they carried one): what `sevln reindex --check` compares with SQL."""
+    for records written before they carried one; STALE_VERSION where, `kinds` given, a record of a kind that
+    has look vectors came without them): what `sevln reindex --check` compares with SQL."""
     out: dict[str, tuple[int, int]] = {}
-    for meta in metadatas:
+    for i, meta in enumerate(metadatas):
         m = meta or {}
         eid = str(m.get("experience_id", ""))
-        count, _ = out.get(eid, (0, 0))
-        out[eid] = (count + 1, int(m.get("version", 0) or 0))
+        count, seen = out.get(eid, (0, 0))
+        stale = seen == STALE_VERSION or (
+            kinds is not None and LOOK_PARTS[kinds[i]] > 0 and LOOKS_KEY not in m
+        )
+        out[eid] = (count + 1, STALE_VERSION if stale else int(m.get("version", 0) or 0))
     return out
 
 

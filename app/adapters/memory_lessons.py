@@ -82,4 +82,5 @@ class InMemoryLessonIndex:
 
     def entries(self) -> dict[str, tuple[int, int]]:
         """(lessons, experience version) by experience id (for `sevln reindex --check`)."""
-        return lesson_entries([row[2] for rows in self._rows.values() for row in rows.values()])
+        rows = [(kind, row[2]) for kind, by_id in self._rows.items() for row in by_id.values()]
+        return lesson_entries([meta for _, meta in rows], [kind for kind, _ in rows])

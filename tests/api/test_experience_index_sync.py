@@ -150,3 +150,26 @@ async def test_only_a_just_created_experience_is_written_fresh_and_an_edit_repla
     assert seen[1:] == [(["exp_new"], False)]
     assert lessons.count() == 2  # the edit's two lessons, not the first one beside them
     assert (await resources_of(client).experiences.divergence()).consistent
+
+
+async def test_reindex_check_reports_move_lessons_indexed_without_their_look_vectors(
+    client: httpx.AsyncClient,
+) -> None:
+    """A store indexed before the look vectors were kept still answers, but `reindex --check` says which
+    experiences a reindex would write anew, and after it they carry them."""
+    lesson = {"kind": "move", "goal": "Walk past the sofa", "step_index": 0, "right_text": "a sofa"}
+    made = await client.post("/v1/experiences", json={**BODY, "id": "exp_old", "lessons": [lesson]})
+    assert made.status_code == 201, made.text
+    experiences = resources_of(client).experiences
+    retriever = resources_of(client).retriever
+    assert (await experiences.divergence()).consistent
+    exp = Experience.model_validate((await client.get("/v1/experiences/exp_old")).json())
+    keys_only = [[v[: retriever.embedder.dimension] for v in vs] for vs in retriever.lesson_vectors([exp])]
+    retriever.lessons.upsert([exp], keys_only)  # as an index written before eadfdd4 holds it
+    assert retriever.lessons_for(["Walk past the sofa"], "move", 1)[0][0].looks is None
+    found = await experiences.divergence()
+    assert found.lessons_differ == ["exp_old"] and not found.consistent
+    await experiences.reindex()
+    assert (await experiences.divergence()).consistent
+    retriever.forget_lessons()
+    assert retriever.lessons_for(["Walk past the sofa"], "move", 1)[0][0].looks is not None
