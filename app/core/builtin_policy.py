@@ -545,41 +545,36 @@ class BuiltinPolicy:
         self, judge: OptionJudge, view: _View, progress: _Progress, scored: list[_Scored], notes: list[str]
     ) -> None:
         """Judgments of options like each candidate under sub-goals like the current one vote: +1 where such an
-        option was the way, -1 where it was not; each counts by its trust and a softmax of its similarity.
-
-        A vote lies within ±w_option, so candidates are asked about best first, and once one's score plus
-        w_option is below the best score with its vote, neither it nor any after it can be chosen: they are not
-        looked up (each look-up is an index search, most of a step's cost with a large store). The choice is the
-        one voting on every candidate gives; only the scores shown for candidates not asked about lack a vote."""
+        option was the way, -1 where it was not; each counts by its trust and a softmax of its similarity."""
         p = self.params
         if p.w_option <= 0.0 or p.option_shots <= 0 or not scored:
             return
+        # A vote lies within ±w_option, so an option scoring more than 2 × w_option below the best cannot be
+        # chosen whatever its judgments say: it is not asked about (the decision is the same, the query smaller).
+        top = max(s.score for s in scored)
+        asked = [i for i, s in enumerate(scored) if s.score >= top - 2.0 * p.w_option]
         goal = self.embedder.embed([view.subs[progress.index].text])[0]
-        order = sorted(range(len(scored)), key=lambda i: (-scored[i].score, scored[i].line.viewpoint_id))
-        best = -math.inf
+        found = judge.near(goal, view.cand_vecs[asked], p.option_shots)  # `scored` is in view.lines' order
         voted: list[tuple[float, int, _Scored]] = []
-        for i in order:  # `scored` is in view.lines' order, as view.cand_vecs
-            s = scored[i]
-            if s.score + p.w_option * (1.0 + 1e-9) < best:  # (the margin: a vote rounded past ±w_option)
-                break
-            (all_hits,) = judge.near(goal, view.cand_vecs[i : i + 1], p.option_shots)
+        for s, all_hits in zip([scored[i] for i in asked], found, strict=True):
             hits = [h for h in all_hits if h.similarity >= p.option_floor]
-            if hits:
-                sims = np.array([h.similarity for h in hits])
-                weights = np.array([h.lesson.trust for h in hits]) * np.exp(
-                    p.option_sharpness * (sims - sims.max())
-                )
-                if weights.sum() > 0.0:
-                    verdicts = np.array([1.0 if h.lesson.verdict == "the_way" else -1.0 for h in hits])
-                    vote = p.w_option * float(weights @ verdicts / weights.sum())
-                    s.parts["options"] = vote
-                    s.score += vote
-                    voted.append((vote, len(hits), s))
-            best = max(best, s.score)
+            if not hits:
+                continue
+            sims = np.array([h.similarity for h in hits])
+            weights = np.array([h.lesson.trust for h in hits]) * np.exp(
+                p.option_sharpness * (sims - sims.max())
+            )
+            if weights.sum() <= 0.0:
+                continue
+            verdicts = np.array([1.0 if h.lesson.verdict == "the_way" else -1.0 for h in hits])
+            vote = p.w_option * float(weights @ verdicts / weights.sum())
+            s.parts["options"] = vote
+            s.score += vote
+            voted.append((vote, len(hits), s))
         if voted:
-            vote, n, top = max(voted, key=lambda v: v[0])
+            vote, n, best = max(voted, key=lambda v: v[0])
             notes.append(
-                f"The {n} judgments of options like {top.line.direction} '{top.line.text[:60]}' under tasks "
+                f"The {n} judgments of options like {best.line.direction} '{best.line.text[:60]}' under tasks "
                 f"like '{view.subs[progress.index].text[:60]}' say it {'was' if vote > 0 else 'was not'} the "
                 f"way (weight {vote:+.2f})."
             )

@@ -9,7 +9,6 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
-import numpy as np
 import pytest
 
 from app.adapters.memory_index import InMemoryExperienceIndex
@@ -514,10 +513,9 @@ def test_option_judgments_unlike_the_options_or_the_sub_goal_do_not_vote(
 def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_the_same(
     policy: BuiltinPolicy, embedder
 ) -> None:
-    """A vote lies within ±w_option, so options are looked up best first and one whose score plus w_option is
-    below the best score with its vote is not looked up (fewer index searches per step): here the way back,
-    where the agent has been, is not chosen although its judgments say it is the way; with a weight large enough
-    to matter it is asked about and wins."""
+    """A vote lies within ±w_option, so an option scoring more than 2 × w_option below the best is not looked up
+    (a smaller per-step query): here the way back, where the agent has been, is not chosen although its judgments
+    say it is the way; with a weight large enough to matter it is asked about and wins."""
     instruction = "Exit the bathroom. Stop at the top of the stairs."
     came_from = make.observation(
         "entry", description="a hallway", candidates=[make.candidate("bath", distance=2.0, text="a bathroom")]
@@ -536,13 +534,11 @@ def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_
         ("Exit the bathroom", "a hallway with a rug", "the_way"),
         ("Exit the bathroom", "a wooden door opening onto a corridor", "not_the_way"),
     )
-    captions = {c.viewpoint_id: c.text for c in bathroom.candidates}
-    caption_vecs = embedder.embed(list(captions.values()))
-    asked: list[str] = []
+    asked: list[int] = []
 
     class Counting:
         def near(self, goal: Any, options: Any, k: int) -> Any:
-            asked.extend(list(captions)[int(np.argmax(caption_vecs @ v))] for v in options)
+            asked.append(len(options))
             return judge.near(goal, options, k)
 
     ctx = replace(
@@ -550,12 +546,10 @@ def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_
         lessons=LessonContext(options=Counting()),
     )
     decision = policy.decide_sync(replace(ctx, policy_state={}))
-    assert "entry" not in asked and decision.action != Action.move("entry")
-    assert len(asked) == len(set(asked)) >= 1  # each at most once
-    asked.clear()
+    assert asked == [2] and decision.action != Action.move("entry")
     heavy = BuiltinPolicy(embedder, replace(policy.params, w_option=3.0))
     assert heavy.decide_sync(replace(ctx, policy_state={})).action == Action.move("entry")
-    assert "entry" in asked
+    assert asked == [2, 3]
 
 
 def _corridor(moves: int) -> list[tuple[Observation, Decision]]:
