@@ -32,7 +32,7 @@ from app.adapters.lesson_records import (
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
-from app.core.ports import LessonHit
+from app.core.ports import LessonHit, LessonVectors
 
 COLLECTION_PREFIX = "sevln-lessons-"
 # Lessons kept in memory once fetched, the ones steps keep asking for: ~1 kB each, a move lesson ~4 kB with its
@@ -72,11 +72,7 @@ class ChromaLessonIndex:
         )
 
     def upsert(
-        self,
-        experiences: Sequence[Experience],
-        vectors: Sequence[Sequence[np.ndarray]],
-        *,
-        fresh: bool = False,
+        self, experiences: Sequence[Experience], vectors: LessonVectors, *, fresh: bool = False
     ) -> None:
         """Delete the experiences' lessons by experience id, then add the new ones; `fresh` skips the deletes (a
         Chroma call per kind, ~4 ms each at 100k lessons: a fifth of a reflection's write). Adding an id that

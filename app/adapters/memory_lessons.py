@@ -9,7 +9,7 @@ import numpy as np
 from app.adapters.lesson_records import EUCLIDEAN_KINDS, KINDS, hit_of, lesson_entries, lesson_records
 from app.core.experience import Experience
 from app.core.lessons import LessonKind
-from app.core.ports import LessonHit
+from app.core.ports import LessonHit, LessonVectors
 
 
 class InMemoryLessonIndex:
@@ -23,11 +23,7 @@ class InMemoryLessonIndex:
         self._matrix: dict[LessonKind, tuple[list[str], np.ndarray] | None] = {k: None for k in KINDS}
 
     def upsert(
-        self,
-        experiences: Sequence[Experience],
-        vectors: Sequence[Sequence[np.ndarray]],
-        *,
-        fresh: bool = False,
+        self, experiences: Sequence[Experience], vectors: LessonVectors, *, fresh: bool = False
     ) -> None:
         if not fresh:
             self.delete([e.id for e in experiences])

@@ -124,6 +124,11 @@ class LessonHit:
     looks: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
+# Index vectors of experiences' lessons: per experience, one per lesson (`record_vector`: its key, or its key and
+# look vectors).
+LessonVectors = Sequence[Sequence[np.ndarray]]
+
+
 @runtime_checkable
 class LessonIndex(Protocol):
     """A vector index over the lessons of the *active* experiences, keyed by the embedding of each lesson's key
@@ -131,11 +136,7 @@ class LessonIndex(Protocol):
     thread."""
 
     def upsert(
-        self,
-        experiences: Sequence[Experience],
-        vectors: Sequence[Sequence[np.ndarray]],
-        *,
-        fresh: bool = False,
+        self, experiences: Sequence[Experience], vectors: LessonVectors, *, fresh: bool = False
     ) -> None:
         """Replace the indexed lessons of these experiences (`vectors[i]`: one vector per lesson of
         experiences[i], its key alone or its key and look vectors, `record_vector`); an experience that is not
