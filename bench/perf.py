@@ -52,9 +52,8 @@ class PerfOptions:
     torch_threads: int = 1
     lesson_sizes: list[int] = field(default_factory=lambda: [1000, 10000, 100000])
     lesson_episodes: int = 20
-    lesson_store: Path | None = (
-        None  # a fill's experiences.jsonl to measure the lessons' cost on, not synthetic
-    )
+    # A fill's experiences.jsonl to measure the lessons' cost on, instead of synthetic stores.
+    lesson_store: Path | None = None
     parts: set[str] = field(
         default_factory=lambda: {"throughput", "llm", "retrieval", "prompt", "overhead", "lessons"}
     )
@@ -875,7 +874,7 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "experience write = its ChromaExperienceIndex.upsert; policy step = BuiltinPolicy.decide on the same "
             "context with the store's lessons and option judgments and with none (both orders in turn). Lessons "
             "are 45 % option judgments, 30 % stop-state judgments, 20 % move and 5 % stop lessons, each move "
-            "lesson with its look vectors, random unit keys (the index's worst case: real keys cluster); a real "
+            "lesson with its look vectors, random unit keys and short texts (a real store differs in both); a real "
             f"store's row is a fill's experiences ({REAL_WRITES} of them written as reflections) with their own "
             "lessons, embedded. Targets (issue 11): query < 20 ms p50, write < 50 ms p50, policy +≤ 5 ms at 100k.",
             "",

@@ -75,7 +75,7 @@ class ChromaLessonIndex:
         self, experiences: Sequence[Experience], vectors: LessonVectors, *, fresh: bool = False
     ) -> None:
         """Delete the experiences' lessons by experience id, then add the new ones; `fresh` skips the deletes (a
-        Chroma call per kind, ~4 ms each at 100k lessons: a fifth of a reflection's write). Adding an id that
+        Chroma call per kind, 2–7 ms each at 100k lessons: about a quarter of a reflection's write). Adding an id that
         is there already is ignored by Chroma, and an id stands for one lesson (`record_id`)."""
         if not experiences:
             return

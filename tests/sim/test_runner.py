@@ -203,7 +203,7 @@ def test_looking_past_the_stop_judges_the_places_beyond_it_and_leaves_the_episod
         agent = _agent(embedder)
         kept: list = []
         add = agent.retriever.add
-        agent.retriever.add = lambda exps: (kept.extend(exps), add(exps))[1]  # type: ignore[method-assign]
+        agent.retriever.add = lambda exps, **kw: (kept.extend(exps), add(exps, **kw))[1]  # type: ignore[method-assign]
         runner = EpisodeRunner(world, agent, AgentConfig(reflection=True, shots=2), look_past_stop=look)
         return asyncio.run(runner.run(episodes)), kept
 

@@ -272,7 +272,7 @@ class ExperienceService:
         if mine:
             vectors = embedded.subset(list(mine)) if embedded is not None else None
             # What the caller just created (version 1) has no lessons indexed: a mark left by an earlier failed
-            # write of the same id is handled as `loaded` first (the catch-up above), never here.
+            # write of the same id is handled as `loaded` first (sync_index's catch-up), never here.
             fresh = all(e.version == 1 for e in mine.values())
             await self.index_upsert(list(mine.values()), vectors, fleet=fleet, bulk=bulk, fresh=fresh)
         if loaded:
