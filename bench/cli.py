@@ -376,19 +376,12 @@ def perf_cmd(
         parts={p.strip() for p in only.split(",") if p.strip()},
     )
     if lesson_store is not None:  # refused before the other parts run, with a sentence
-        from bench.harness import read_experiences
-        from bench.perf import REAL_WRITES
+        from bench.perf import split_lesson_store
 
         try:
-            held = len(read_experiences(lesson_store))
+            split_lesson_store(lesson_store)
         except (ValueError, OSError) as exc:
             raise typer.BadParameter(str(exc), param_hint="--lesson-store") from exc
-        if held <= REAL_WRITES:
-            raise typer.BadParameter(
-                f"{lesson_store} holds {held} experiences; a store to measure needs more than the {REAL_WRITES} "
-                "written as reflections",
-                param_hint="--lesson-store",
-            )
     with exit_on_data_problems():
         world = open_world(dataset, data_dir)
     result = asyncio.run(run_perf(opts, world=world, log=Console(stderr=True).print))

@@ -63,6 +63,18 @@ class PerfOptions:
 REAL_WRITES = 30
 
 
+def split_lesson_store(path: Path) -> tuple[list[Experience], list[Experience]]:
+    """A fill's experiences as (those to load, the last REAL_WRITES to write as reflections); ValueError with a
+    sentence where the file is not experiences or holds too few."""
+    stored = read_experiences(path)
+    if len(stored) <= REAL_WRITES:
+        raise ValueError(
+            f"{path} holds {len(stored)} experiences; a store to measure needs more than the {REAL_WRITES} "
+            "written as reflections"
+        )
+    return stored[:-REAL_WRITES], stored[-REAL_WRITES:]
+
+
 def _pool(world: NavigationWorld, dataset: str, n: int) -> list[Episode]:
     """n episodes (the split's first ones, repeated if the split is shorter)."""
     episodes = world.episodes(dataset)
@@ -459,10 +471,8 @@ async def lessons_cost(
     its last REAL_WRITES experiences, which are then written one at a time as reflection jobs write them)."""
     from app.adapters.chroma_index import ChromaExperienceIndex, make_client
     from app.adapters.chroma_lessons import ChromaLessonIndex
-    from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
     from app.core.retrieval import ExperienceRetriever
 
-    terms = sorted({t for t in (*ROOMS, *OBJECTS, *STRUCTURES) if t})
     rng = random.Random(0)
     nprng = np.random.default_rng(0)
     rows: dict[str, Any] = {}
@@ -475,14 +485,9 @@ async def lessons_cost(
         lessons = ChromaLessonIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
         retriever = ExperienceRetriever(embedder, experiences, lessons=lessons)
         costs = _LessonCosts(opts, world, retriever, (experiences, lessons), episodes, log)
+        terms = costs.terms
         if opts.lesson_store is not None:
-            stored = read_experiences(opts.lesson_store)
-            if len(stored) <= REAL_WRITES:
-                raise ValueError(
-                    f"{opts.lesson_store} holds {len(stored)} experiences; a store to measure needs more than "
-                    f"the {REAL_WRITES} written as reflections"
-                )
-            load, writes = stored[:-REAL_WRITES], stored[-REAL_WRITES:]
+            load, writes = split_lesson_store(opts.lesson_store)
             t0 = time.perf_counter()
             for start in range(0, len(load), 100):
                 retriever.add(load[start : start + 100], fresh=True)
@@ -547,7 +552,7 @@ class _LessonCosts:
         retriever, lessons, rng, nprng = self.retriever, self.lessons, self.rng, self.nprng
         dimension = retriever.embedder.dimension
         option_k = BuiltinParams().option_shots
-        count = lessons.count()
+        count, moves = lessons.count(), lessons.kind_count("move")
         query_ms, fresh_ms, write_ms, write_index_ms, option_ms = [], [], [], [], []
         for j in range(50):
             q = nprng.standard_normal((4, dimension)).astype(np.float32)
@@ -555,7 +560,7 @@ class _LessonCosts:
             t1 = time.perf_counter()
             got = lessons.query(q, LESSON_SHOTS, "move")
             query_ms.append((time.perf_counter() - t1) * 1000.0)
-            assert len(got) == 4
+            assert len(got) == 4 and all(len(h) == min(LESSON_SHOTS, moves) for h in got)
             goals = [f"walk past the {t} number {label}-{j}" for t in rng.sample(list(self.terms), 4)]
             t1 = time.perf_counter()
             retriever.lessons_for(goals, "move", LESSON_SHOTS)
