@@ -553,6 +553,8 @@ class BuiltinPolicy:
         # chosen whatever its judgments say: it is not asked about (the decision is the same, the query smaller).
         top = max(s.score for s in scored)
         asked = [i for i, s in enumerate(scored) if s.score >= top - 2.0 * p.w_option]
+        if len(asked) < 2:  # only the best can win: its vote would change its score, never the choice
+            return
         goal = self.embedder.embed([view.subs[progress.index].text])[0]
         found = judge.near(goal, view.cand_vecs[asked], p.option_shots)  # `scored` is in view.lines' order
         voted: list[tuple[float, int, _Scored]] = []

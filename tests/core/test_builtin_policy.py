@@ -552,6 +552,34 @@ def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_
     assert asked == [2, 3]
 
 
+def test_a_step_where_only_the_best_option_can_win_asks_for_no_judgments(
+    policy: BuiltinPolicy, embedder
+) -> None:
+    """With every other option more than 2 × w_option behind the best, no vote can change the choice: the step
+    asks the store nothing and moves where it would without judgments; with the default weight it asks."""
+    instruction = "Exit the bathroom. Stop at the top of the stairs."
+    judge = _judged_elsewhere(
+        embedder,
+        ("Exit the bathroom", "a bathroom with a sink and a mirror", "not_the_way"),
+        ("Exit the bathroom", "a wooden door opening onto a corridor", "the_way"),
+    )
+    asked: list[int] = []
+
+    class Counting:
+        def near(self, goal: Any, options: Any, k: int) -> Any:
+            asked.append(len(options))
+            return judge.near(goal, options, k)
+
+    ctx = replace(_ctx(_bathroom(), instruction), lessons=LessonContext(options=Counting()))
+    light = BuiltinPolicy(embedder, replace(policy.params, w_option=1e-4))
+    alone = light.decide_sync(replace(ctx, lessons=LessonContext(), policy_state={}))
+    decision = light.decide_sync(replace(ctx, policy_state={}))
+    assert asked == [] and decision.action == alone.action == Action.move("sink")
+    assert "judgments of options" not in decision.thinking
+    policy.decide_sync(replace(ctx, policy_state={}))
+    assert asked == [2]
+
+
 def _corridor(moves: int) -> list[tuple[Observation, Decision]]:
     return [
         (
