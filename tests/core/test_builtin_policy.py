@@ -6,7 +6,7 @@ import json
 import math
 import re
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import pytest
@@ -510,6 +510,18 @@ def test_option_judgments_unlike_the_options_or_the_sub_goal_do_not_vote(
     assert decision.action == Action.move("sink") and "judgments of options" not in decision.thinking
 
 
+@dataclass
+class _CountingJudge:
+    """An OptionJudge that records how many options each step asks about, then asks `judge`."""
+
+    judge: SessionOptionJudgments
+    asked: list[int]
+
+    def near(self, goal: Any, options: Any, k: int) -> Any:
+        self.asked.append(len(options))
+        return self.judge.near(goal, options, k)
+
+
 def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_the_same(
     policy: BuiltinPolicy, embedder
 ) -> None:
@@ -535,15 +547,11 @@ def test_options_too_far_behind_to_win_are_not_asked_about_and_the_choice_stays_
         ("Exit the bathroom", "a wooden door opening onto a corridor", "not_the_way"),
     )
     asked: list[int] = []
-
-    class Counting:
-        def near(self, goal: Any, options: Any, k: int) -> Any:
-            asked.append(len(options))
-            return judge.near(goal, options, k)
+    counting = _CountingJudge(judge, asked)
 
     ctx = replace(
         _ctx(bathroom, instruction, prev=[(came_from, make.decision(0, "entry", "bath"))]),
-        lessons=LessonContext(options=Counting()),
+        lessons=LessonContext(options=counting),
     )
     decision = policy.decide_sync(replace(ctx, policy_state={}))
     assert asked == [2] and decision.action != Action.move("entry")
@@ -564,13 +572,9 @@ def test_a_step_where_only_the_best_option_can_win_asks_for_no_judgments(
         ("Exit the bathroom", "a wooden door opening onto a corridor", "the_way"),
     )
     asked: list[int] = []
+    counting = _CountingJudge(judge, asked)
 
-    class Counting:
-        def near(self, goal: Any, options: Any, k: int) -> Any:
-            asked.append(len(options))
-            return judge.near(goal, options, k)
-
-    ctx = replace(_ctx(_bathroom(), instruction), lessons=LessonContext(options=Counting()))
+    ctx = replace(_ctx(_bathroom(), instruction), lessons=LessonContext(options=counting))
     light = BuiltinPolicy(embedder, replace(policy.params, w_option=1e-4))
     alone = light.decide_sync(replace(ctx, lessons=LessonContext(), policy_state={}))
     decision = light.decide_sync(replace(ctx, policy_state={}))
