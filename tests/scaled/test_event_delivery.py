@@ -154,11 +154,31 @@ class Stream:
         return [m["id"] for m in self.messages]
 
 
+class Reconnects:
+    """Reconnections asked of a follower, each taken once: a restart that comes while the follower is still
+    closing or reopening (a loaded machine takes seconds) makes it reconnect once more, never folds into the
+    last one."""
+
+    def __init__(self) -> None:
+        self.asked = 0
+        self.taken = 0
+        self.pending = asyncio.Event()
+
+    def ask(self) -> None:
+        self.asked += 1
+        self.pending.set()
+
+    def take(self) -> None:
+        self.taken += 1
+        if self.taken == self.asked:
+            self.pending.clear()
+
+
 async def _follow(
     base: str,
     stream: Stream,
     stop: asyncio.Event,
-    reconnect: asyncio.Event | None = None,
+    reconnect: Reconnects | None = None,
     *,
     session: bool = False,
 ) -> None:
@@ -178,16 +198,14 @@ async def _follow(
             async with websockets.connect(base + query, max_size=None) as ws:
                 waits = [asyncio.ensure_future(stop.wait())]
                 if reconnect is not None:
-                    waits.append(asyncio.ensure_future(reconnect.wait()))
+                    waits.append(asyncio.ensure_future(reconnect.pending.wait()))
                 try:
                     while True:
                         recv = asyncio.ensure_future(ws.recv())
                         done, _ = await asyncio.wait([recv, *waits], return_when=asyncio.FIRST_COMPLETED)
                         if recv not in done:
-                            if reconnect is not None and reconnect.is_set():
-                                # taken now, not after the close: a restart that comes while this connection
-                                # is still closing (a loaded machine) must make it reconnect once more
-                                reconnect.clear()
+                            if reconnect is not None and reconnect.pending.is_set():
+                                reconnect.take()
                             recv.cancel()
                             with contextlib.suppress(BaseException):
                                 await recv
@@ -202,7 +220,7 @@ async def _follow(
 async def test_five_redis_restarts_under_ten_robots_lose_and_repeat_no_event(stack: Stack) -> None:
     api_ws = [u.replace("http://", "ws://") for u in stack.apis]
     stop = asyncio.Event()
-    reconnect = asyncio.Event()
+    reconnect = Reconnects()
     globals_ = [Stream("all@api1"), Stream("all@api2"), Stream("all@api2, reconnecting")]
     followers = [
         asyncio.create_task(_follow(f"{api_ws[0]}/v1/events", globals_[0], stop)),
@@ -256,7 +274,7 @@ async def test_five_redis_restarts_under_ten_robots_lose_and_repeat_no_event(sta
                 await asyncio.sleep(DOWN_S)
                 await asyncio.to_thread(stack.redis.start)
                 outages.append((down, time.time()))
-                reconnect.set()  # the reconnecting dashboard drops and resumes with after_id
+                reconnect.ask()  # the reconnecting dashboard drops and resumes with after_id
                 await asyncio.sleep(UP_S)
             chaos_done.set()
 
@@ -284,6 +302,7 @@ async def test_five_redis_restarts_under_ten_robots_lose_and_repeat_no_event(sta
         while time.monotonic() < deadline and (
             any(len(s.messages) < len(stored) for s in globals_)
             or any(len(s.messages) < len(by_session[sid]) for sid, s in sessions.items())
+            or reconnect.taken < reconnect.asked
         ):
             await asyncio.sleep(0.2)
         await asyncio.sleep(1.5)  # long enough for a duplicate to show
@@ -297,6 +316,7 @@ async def test_five_redis_restarts_under_ten_robots_lose_and_repeat_no_event(sta
                 f"{stream.name}: missing {sorted(set(all_ids) - set(stream.ids))[:20]}, "
                 f"repeated {len(stream.ids) - len(set(stream.ids))}"
             )
+        assert (reconnect.asked, reconnect.taken) == (RESTARTS, RESTARTS)
         assert [s.connects for s in globals_] == [1, 1, RESTARTS + 1]  # only the reconnecting one came back
         assert all(s.connects == 1 for s in sessions.values())
         assert len(sessions) == len(jobs) >= ROBOTS
