@@ -571,6 +571,10 @@ class _LessonCosts:
             judged = retriever.option_judgments(q[0], options, option_k)
             option_ms.append((time.perf_counter() - t1) * 1000.0)
             assert len(judged) == 5
+        from app.adapters.lesson_records import KINDS
+
+        by_kind: dict[str, list[float]] = {kind: [] for kind in KINDS}
+        parts: list[str] = []
         for exp in writes:  # what a reflection job writes: a new experience, so fresh
             vectors = retriever.lesson_vectors([exp])
             exp_vec = retriever.vectors([exp])
@@ -580,7 +584,8 @@ class _LessonCosts:
             t1 = time.perf_counter()
             lessons.upsert([exp], vectors, fresh=True)
             write_ms.append((time.perf_counter() - t1) * 1000.0)
-        written = [e.id for e in writes]
+            parts += self._write_by_kind(exp, vectors[0], by_kind)
+        written = [e.id for e in writes] + parts
         lessons.delete(written)
         self.experiences.delete(written)
         cfg = BenchConfig.model_validate(
@@ -607,6 +612,7 @@ class _LessonCosts:
             "option_judgments_per_step_ms": distribution(option_ms),
             "reflection_lesson_write_ms": distribution(write_ms),
             "reflection_experience_write_ms": distribution(write_index_ms),
+            "reflection_lesson_write_by_kind_ms": {k: distribution(v) for k, v in by_kind.items() if v},
             "policy_step_with_lessons_ms": distribution(timer.with_ms),
             "policy_step_without_lessons_ms": distribution(timer.without_ms),
             "policy_step_p50_delta_ms": round(with_p50 - without_p50, 2),
@@ -618,6 +624,26 @@ class _LessonCosts:
             f"{row['reflection_lesson_write_ms']['p50']} ms, policy step +{row['policy_step_p50_delta_ms']} ms"
         )
         return row
+
+    def _write_by_kind(
+        self, exp: Experience, vectors: Sequence[np.ndarray], by_kind: dict[str, list[float]]
+    ) -> list[str]:
+        """Write the experience's lessons again, one kind at a time (each a copy of it holding only that kind's
+        lessons, so a call of its own), timing each: what one Chroma call costs with the records a reflection
+        gives it. Returns the copies' ids, to remove."""
+        ids = []
+        for kind, times in by_kind.items():
+            keep = [i for i, lesson in enumerate(exp.lessons) if lesson.kind == kind]
+            if not keep:
+                continue
+            part = exp.model_copy(
+                update={"id": f"{exp.id}-{kind}", "lessons": [exp.lessons[i] for i in keep]}
+            )
+            t1 = time.perf_counter()
+            self.lessons.upsert([part], [[vectors[i] for i in keep]], fresh=True)
+            times.append((time.perf_counter() - t1) * 1000.0)
+            ids.append(part.id)
+        return ids
 
 
 class PromptProbe:
@@ -870,6 +896,11 @@ def perf_markdown(result: dict[str, Any]) -> str:
                 f"{row['policy_step_with_lessons_ms']['p50']:.2f} / {row['policy_step_without_lessons_ms']['p50']:.2f}"
                 f" | {row['policy_step_p50_delta_ms']:+.2f} |"
             )
+        for size, row in ls["sizes"].items():
+            kinds = row.get("reflection_lesson_write_by_kind_ms") or {}
+            if kinds:
+                each = ", ".join(f"{kind} {d['p50']:.2f}" for kind, d in kinds.items())
+                lines.append(f"- {size}: the lesson write one kind per call, p50 (ms): {each}")
         lines += [
             "",
             "query = ChromaLessonIndex.query of one session's 4 sub-instructions at once; with embedding = "

@@ -51,6 +51,15 @@ def test_the_lessons_figure_times_a_real_store_at_each_size(world: SyntheticWorl
     row = result["sizes"]["500"]
     assert row["lessons"] == 500  # the writes timed were removed again
     assert row["reflection_lesson_write_ms"]["n"] == 30 and row["reflection_lesson_write_ms"]["p50"] > 0
+    # the same write one kind per Chroma call, each kind once per reflection (its copies removed again too)
+    by_kind = row["reflection_lesson_write_by_kind_ms"]
+    assert set(by_kind) == {"move", "stop", "option", "stop_state"}
+    assert all(d["n"] == 30 and d["p50"] > 0 for d in by_kind.values())
+    markdown = perf_markdown({"dataset": "synthetic:test", "cpu_count": 2, "lessons": result})
+    assert (
+        f"- 500: the lesson write one kind per call, p50 (ms): move {by_kind['move']['p50']:.2f}, "
+        in markdown
+    )
     assert row["query_ms"]["n"] == 50 and row["steps"] > 0
     assert (
         row["policy_step_with_lessons_ms"]["n"] == row["policy_step_without_lessons_ms"]["n"] == row["steps"]
