@@ -896,11 +896,16 @@ def perf_markdown(result: dict[str, Any]) -> str:
                 f"{row['policy_step_with_lessons_ms']['p50']:.2f} / {row['policy_step_without_lessons_ms']['p50']:.2f}"
                 f" | {row['policy_step_p50_delta_ms']:+.2f} |"
             )
-        for size, row in ls["sizes"].items():
-            kinds = row.get("reflection_lesson_write_by_kind_ms") or {}
-            if kinds:
-                each = ", ".join(f"{kind} {d['p50']:.2f}" for kind, d in kinds.items())
-                lines.append(f"- {size}: the lesson write one kind per call, p50 (ms): {each}")
+        by_kind = {
+            size: row["reflection_lesson_write_by_kind_ms"]
+            for size, row in ls["sizes"].items()
+            if row.get("reflection_lesson_write_by_kind_ms")
+        }
+        if by_kind:
+            lines.append("")
+        for size, kinds in by_kind.items():
+            each = ", ".join(f"{kind} {d['p50']:.2f}" for kind, d in kinds.items())
+            lines.append(f"- {size}: the lesson write one kind per call, p50 (ms): {each}")
         lines += [
             "",
             "query = ChromaLessonIndex.query of one session's 4 sub-instructions at once; with embedding = "
