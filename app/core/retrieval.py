@@ -44,6 +44,10 @@ REMEMBERED_KINDS = ("move", "stop")
 STOP_MODELS_KEPT = 64
 STOP_MODEL_TTL_S = 300.0
 STOP_MODEL_REFIT_GROWTH = 1.25
+# How long a read of the stop-state judgments' count is trusted while this retriever changes nothing: a count is
+# an index call at almost every step (6 ms p50 at 30k judgments in Chroma); a change through this retriever is
+# seen at once, one made by another process (the worker's reflections) within this, as for remembered queries.
+STOP_COUNT_TTL_S = LESSON_CACHE_TTL_S
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,8 @@ class ExperienceRetriever:
         self._stop_models: OrderedDict[tuple[object, ...], _FittedStopModel] = OrderedDict()
         self._stop_lock = threading.Lock()
         self._stop_fitting: set[tuple[object, ...]] = set()
+        self._changes = 0  # changes to the index made through this retriever
+        self._stop_count: tuple[int, int, float] | None = None  # (count, changes then, when read)
 
     def query_vector(self, landmarks: Sequence[str], instruction: str) -> np.ndarray:
         return self.embedder.embed([landmark_query_text(list(landmarks), instruction)])[0]
@@ -180,15 +186,21 @@ class ExperienceRetriever:
         self.index.upsert([e.retrieval_view() for e in experiences], keys)
         if self.lessons is not None:
             self.lessons.upsert(list(experiences), lesson_vectors, fresh=fresh)
+        self._changed()
         if forget:
             self.forget_lessons()
 
     # -- lessons ------------------------------------------------------------------------------------------
     def forget_lessons(self) -> None:
         """Drop remembered lesson queries (the lesson index changed)."""
+        self._changed()
         with self._cache_lock:
             self._generation += 1
             self._lesson_cache.clear()
+
+    def _changed(self) -> None:
+        with self._stop_lock:
+            self._changes += 1
 
     def forget_lessons_beaten(
         self, experiences: Sequence[Experience], lesson_vectors: Sequence[Sequence[np.ndarray]]
@@ -268,7 +280,7 @@ class ExperienceRetriever:
             # One model per building, not per path: leaving out the whole building is stricter than leaving out
             # the path (still leakage-free), and a fit per session would cost seconds at every session's start.
             exclude = Exclusion(environment_id=exclude.environment_id)
-        count = self.lessons.kind_count("stop_state")
+        count = self._stop_state_count()
         key = (None if exclude is None else exclude.environment_id, min_rows)
         with self._stop_lock:
             fitted = self._stop_models.get(key)
@@ -285,6 +297,20 @@ class ExperienceRetriever:
         model = self._fit_stop_model(exclude, min_rows, count)
         self._keep_stop_model(key, _FittedStopModel(model, count, time.monotonic()))
         return model
+
+    def _stop_state_count(self) -> int:
+        """The index's stop-state judgment count, asked again only once this retriever has changed the index or
+        the last answer is STOP_COUNT_TTL_S old (it decides only when a model is refitted)."""
+        assert self.lessons is not None
+        now = time.monotonic()
+        with self._stop_lock:
+            seen, changes = self._stop_count, self._changes
+        if seen is not None and seen[1] == changes and now - seen[2] < STOP_COUNT_TTL_S:
+            return seen[0]
+        count = self.lessons.kind_count("stop_state")
+        with self._stop_lock:
+            self._stop_count = (count, changes, now)
+        return count
 
     def _fit_stop_model(self, exclude: Exclusion | None, min_rows: int, count: int) -> StopModel | None:
         if self.lessons is None or count < min_rows:  # exclusion only removes judgments: no fetch needed

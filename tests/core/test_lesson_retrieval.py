@@ -378,6 +378,41 @@ def _next_model(retriever: ExperienceRetriever, current: object) -> StopModel | 
     raise AssertionError("the stop model was not refitted in 30 s")
 
 
+def test_the_stop_state_count_is_asked_again_only_after_a_change_or_once_it_is_old(
+    embedder: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A step asks for the stop model at almost every step; the index is asked for the judgments' count only
+    after a change through this retriever, or once the last count is STOP_COUNT_TTL_S old (another process's
+    writes)."""
+
+    class Counting(InMemoryLessonIndex):
+        counts = 0
+
+        def kind_count(self, kind: Any) -> int:
+            self.counts += kind == "stop_state"
+            return super().kind_count(kind)
+
+    index = Counting(embedder.dimension)
+    retriever = ExperienceRetriever(embedder, InMemoryExperienceIndex(), index)
+    retriever.add([_judging("exp_a", "scanA", 400, "stop_here", "go_on")])
+    first = retriever.stop_model(None, 250)
+    assert first is not None and all(retriever.stop_model(None, 250) is first for _ in range(5))
+    assert index.counts == 1  # six steps, one count
+    retriever.add(
+        [_judging("exp_b", "scanB", 200, "go_on", "stop_here")]
+    )  # through this retriever: seen at once
+    assert retriever.stop_model(None, 250) is first and index.counts == 2
+    refitted = _next_model(retriever, first)
+    assert refitted is not None and refitted.rows == 600
+    elsewhere = _judging("exp_c", "scanC", 400, "go_on", "stop_here")  # written by another process
+    index.upsert([elsewhere], retriever.lesson_vectors([elsewhere]), fresh=True)
+    counted = index.counts
+    assert retriever.stop_model(None, 250) is refitted and index.counts == counted  # the count is still young
+    monkeypatch.setattr(retrieval, "STOP_COUNT_TTL_S", 0.0)
+    latest = _next_model(retriever, refitted)
+    assert latest is not None and latest.rows == 1000 and index.counts > counted
+
+
 def test_a_failed_refit_keeps_the_model_in_use(embedder: Any) -> None:
     class Flaky(InMemoryLessonIndex):
         fail = False
