@@ -417,8 +417,9 @@ def _reflection_experience(i: int, rng: random.Random, terms: Sequence[str]) -> 
 
 
 class LessonTimer:
-    """Wraps the built-in policy: times each decision with the lessons a store answers for its instruction and
-    without any, on the same context (the lesson query is timed apart; a session's lessons are cached)."""
+    """Wraps the built-in policy: times each decision with what a store gives a session (its lessons, option
+    judgments and stop model) and without any, on the same context (the lesson query is timed apart; a
+    session's lessons are cached)."""
 
     name = "builtin"
 
@@ -432,12 +433,17 @@ class LessonTimer:
     async def decide(self, ctx: DecisionContext) -> Decision:
         from app.core.instruction import split_instruction
         from app.core.policy import LessonContext
-        from app.core.retrieval import SessionOptionJudgments
+        from app.core.retrieval import SessionOptionJudgments, SessionStopStates
 
         subs = split_instruction(ctx.instruction)
         move = self.retriever.lessons_for([s.text for s in subs], "move", LESSON_SHOTS)
         stop = self.retriever.lessons_for([subs[-1].target_text], "stop", LESSON_SHOTS)[0]
-        lessons = LessonContext(move=move, stop=stop, options=SessionOptionJudgments(self.retriever))
+        lessons = LessonContext(
+            move=move,
+            stop=stop,
+            options=SessionOptionJudgments(self.retriever),
+            stop_states=SessionStopStates(self.retriever),
+        )
         self.hits_mean.append(sum(len(h) for h in move) + len(stop))
         state = dict(ctx.policy_state)
         # Both orders in turn: the second run finds the policy's caption embeddings cached.
@@ -596,6 +602,8 @@ class _LessonCosts:
                 "reflection": False,
             }
         )
+        # The stop model is fitted once for a store (seconds at 30k judgments), before the first step that asks.
+        retriever.stop_model(None, BuiltinParams().stop_model_min_rows)
         agent = build_agent(retriever.embedder, (self.experiences, lessons), None)
         timer = LessonTimer(agent.policies["builtin"], retriever)
         agent.policies["builtin"] = timer  # type: ignore[assignment]
@@ -913,7 +921,9 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "ExperienceRetriever.option_judgments of 5 options at once (k as the policy asks); lesson write = "
             "ChromaLessonIndex.upsert of one reflection's experience with 27 lessons (12 option, 8 stop-state); "
             "experience write = its ChromaExperienceIndex.upsert; policy step = BuiltinPolicy.decide on the same "
-            "context with the store's lessons and option judgments and with none (both orders in turn). Lessons "
+            "context with the store's lessons, option judgments and stop model (fitted before the first step) "
+            "and with none (both orders in turn); the lesson write one kind per call = the same lessons written "
+            "again, each kind in a call of its own. Lessons "
             "are 45 % option judgments, 30 % stop-state judgments, 20 % move and 5 % stop lessons, each move "
             "lesson with its look vectors, random unit keys and short texts (a real store differs in both); a real "
             f"store's row is a fill's experiences ({REAL_WRITES} of them written as reflections) with their own "
