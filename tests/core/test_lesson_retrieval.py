@@ -398,9 +398,8 @@ def test_the_stop_state_count_is_asked_again_only_after_a_change_or_once_it_is_o
     first = retriever.stop_model(None, 250)
     assert first is not None and all(retriever.stop_model(None, 250) is first for _ in range(5))
     assert index.counts == 1  # six steps, one count
-    retriever.add(
-        [_judging("exp_b", "scanB", 200, "go_on", "stop_here")]
-    )  # through this retriever: seen at once
+    # a change through this retriever is seen at once
+    retriever.add([_judging("exp_b", "scanB", 200, "go_on", "stop_here")])
     assert retriever.stop_model(None, 250) is first and index.counts == 2
     refitted = _next_model(retriever, first)
     assert refitted is not None and refitted.rows == 600
