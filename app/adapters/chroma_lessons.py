@@ -2,11 +2,13 @@
 for an option judgment, its goal's and its option's side by side, twice as wide).
 
 Kinds get their own collections (`sevln-lessons-move-<model>`, `sevln-lessons-stop-<model>`,
-`sevln-lessons-option-<model>`) because a metadata filter turns Chroma's HNSW search into a scan, and their keys
-differ in width; the store holds tens of lessons per experience, so these collections are the large ones. A
-record's document is the lesson's JSON (a few hundred bytes: a vector store's write cost grows with what it
-holds), its metadata says which experience it belongs to, so an experience's lessons are replaced or removed
-together. Only lessons of `active` experiences are indexed.
+`sevln-lessons-option-<model>`, `sevln-lessons-stop_state-<model>`) because a metadata filter turns Chroma's HNSW
+search into a scan, and their keys differ in width; the store holds tens of lessons per experience, so these
+collections are the large ones. A record's document is the lesson's JSON (a few hundred bytes: a vector store's
+write cost grows with what it holds); the stop-state judgments, never searched by vector, are an experience's
+judgments together in few records (app/adapters/lesson_records.py). A record's metadata says which experience it
+belongs to, so an experience's lessons are replaced or removed together. Only lessons of `active` experiences are
+indexed.
 """
 
 from __future__ import annotations
@@ -24,10 +26,13 @@ from app.adapters.embedder import collection_safe
 from app.adapters.lesson_records import (
     EUCLIDEAN_KINDS,
     KINDS,
+    WHOLE_KINDS,
     hit_of,
+    hits_of,
     key_dimension,
     lesson_entries,
     lesson_records,
+    lessons_in,
 )
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
@@ -58,6 +63,8 @@ class ChromaLessonIndex:
         self._batch = int(getattr(client, "get_max_batch_size", lambda: 5000)())
         # The records already fetched, parsed, by id; bounded, the least recently used dropped first.
         self._fetched: LRUCache[str, LessonHit] = LRUCache(maxsize=FETCHED_RECORDS)
+        # How many lessons each record of a whole-read kind holds, by id (an id stands for one record's content).
+        self._held: dict[str, int] = {}
 
     def _open(self, kind: LessonKind) -> Any:
         return self.client.get_or_create_collection(
@@ -76,7 +83,7 @@ class ChromaLessonIndex:
     ) -> None:
         """Delete the experiences' lessons by experience id, then add the new ones; `fresh` skips the deletes (a
         Chroma call per kind, 2–7 ms each at 100k lessons: about a quarter of a reflection's write). Adding an id that
-        is there already is ignored by Chroma, and an id stands for one lesson (`record_id`)."""
+        is there already is ignored by Chroma, and an id stands for one record (`record_id`)."""
         if not experiences:
             return
         records = lesson_records(experiences, vectors, self.dimension)
@@ -91,7 +98,7 @@ class ChromaLessonIndex:
                     collection.add(
                         ids=[r[0] for r in chunk],
                         embeddings=np.asarray([r[2] for r in chunk], dtype=np.float32),
-                        documents=[r[1].model_dump_json() for r in chunk],
+                        documents=[r[1] for r in chunk],
                         metadatas=[r[3] for r in chunk],  # type: ignore[misc]
                     )
 
@@ -100,8 +107,9 @@ class ChromaLessonIndex:
         documents and metadata is most of a query's cost, and a session's steps ask for many of the same
         judgments (in closed loop this halves the policy's per-step time; docs/benchmarks.md). A record's id
         stands for one lesson (`record_id`), so what was fetched stays right."""
+        if kind in WHOLE_KINDS:
+            raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")
         queries = np.asarray(vectors, dtype=np.float32).reshape(-1, key_dimension(kind, self.dimension))
-        euclidean = kind in EUCLIDEAN_KINDS
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
         collection = self._collections[kind]
@@ -119,7 +127,7 @@ class ChromaLessonIndex:
                         known[rid] = self._fetched[rid] = hit_of(doc, dict(meta or {}), 0.0)
         return [
             [
-                replace(known[rid], similarity=-float(dist) if euclidean else 1.0 - float(dist))
+                replace(known[rid], similarity=1.0 - float(dist))
                 for rid, dist in zip(row, dists, strict=True)
                 if rid in known
             ]
@@ -134,15 +142,27 @@ class ChromaLessonIndex:
                 collection.delete(where={"experience_id": {"$in": list(experience_ids)}})
 
     def count(self) -> int:
-        with self._lock, reachable():
-            return sum(int(c.count()) for c in self._collections.values())
+        return sum(self.kind_count(kind) for kind in KINDS)
 
     def kind_count(self, kind: LessonKind) -> int:
+        """A searched kind's record count; a whole-read kind's lessons: its ids, and the lesson count of each id
+        not seen before (ids only, then the metadata of new ones: a few ms at 10,000 records)."""
         with self._lock, reachable():
-            return int(self._collections[kind].count())
+            collection = self._collections[kind]
+            if kind not in WHOLE_KINDS:
+                return int(collection.count())
+            ids = list(collection.get(include=[])["ids"])
+            new = [i for i in ids if i not in self._held]
+            for start in range(0, len(new), self._batch):
+                got = collection.get(ids=new[start : start + self._batch], include=["metadatas"])
+                for rid, meta in zip(got["ids"], got.get("metadatas") or [], strict=True):
+                    self._held[rid] = lessons_in(dict(meta or {}))
+            self._held = {i: self._held[i] for i in ids if i in self._held}
+            return sum(self._held.values())
 
     def lessons_of(self, kind: LessonKind) -> list[LessonHit]:
-        """Page through the kind's collection (documents and metadata, no embeddings)."""
+        """Page through the kind's collection (documents and metadata, no embeddings), every lesson of every
+        record."""
         out: list[LessonHit] = []
         collection = self._collections[kind]
         offset = 0
@@ -152,9 +172,10 @@ class ChromaLessonIndex:
                 offset += len(got["ids"])
                 docs, metas = got.get("documents") or [], got.get("metadatas") or []
                 out += [
-                    hit_of(doc, dict(meta or {}), 0.0)
+                    hit
                     for doc, meta in zip(docs, metas, strict=True)
                     if doc is not None
+                    for hit in hits_of(doc, dict(meta or {}))
                 ]
                 if len(got["ids"]) < self._batch:
                     return out
@@ -177,3 +198,4 @@ class ChromaLessonIndex:
                 self.client.delete_collection(lesson_collection_name(kind, self.model_name, self.fleet))
             self._collections = {kind: self._open(kind) for kind in KINDS}
             self._fetched.clear()  # a reindex may write the same lessons with more (their look vectors)
+            self._held.clear()

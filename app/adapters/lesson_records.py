@@ -1,10 +1,13 @@
-"""Lesson index records: what every LessonIndex stores per lesson (id, goal vector, which experience, where from)
-and how a stored record becomes a LessonHit."""
+"""Lesson index records: what every LessonIndex stores (id, key vector, which experience, where from) and how a
+stored record becomes LessonHits. A searched kind's record is one lesson; the stop-state judgments, which no step
+searches by vector (the stop model reads them all), are kept as few records as possible: an experience's
+judgments together, up to STOP_STATES_PER_RECORD a record (docs/self-evolution.md, "Where they live")."""
 
 from __future__ import annotations
 
 import base64
 import hashlib
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -16,10 +19,19 @@ from app.core.ports import LessonHit
 from app.core.stopping import STATE_SCALES
 
 KINDS: tuple[LessonKind, ...] = ("move", "stop", "option", "stop_state")
-# Text keys are compared by cosine; a stop-state judgment's scaled state by (squared) Euclidean distance, its
-# similarity the distance negated, so nearer is larger for every kind.
+# Text keys are compared by cosine; the stop-state collection was made in Chroma's l2 space (its keys are scaled
+# states) and stays so, so that stores made before keep opening; it is never searched.
 EUCLIDEAN_KINDS: tuple[LessonKind, ...] = ("stop_state",)
 LOOKS_KEY = "looks"  # the metadata field holding a record's look vectors: float32 bytes, base64 (~4 kB)
+# Kinds read whole, never searched by vector: their records each hold several lessons of one experience (a
+# Chroma add costs about as much per record as per call, so a reflection's eight judgments in one record save
+# most of that call), with how many in LESSONS_KEY.
+WHOLE_KINDS: tuple[LessonKind, ...] = ("stop_state",)
+LESSONS_KEY = "lessons"
+STOP_STATES_PER_RECORD = 16  # a record's document stays a few kB (a long document costs Chroma's writer more)
+# A record as an index stores it: id, document (a lesson's JSON; for a whole-read kind a JSON list of lessons),
+# key vector, metadata.
+Record = tuple[str, str, np.ndarray, dict[str, str | float]]
 
 
 def key_dimension(kind: LessonKind, embedding_dimension: int) -> int:
@@ -31,12 +43,11 @@ def key_dimension(kind: LessonKind, embedding_dimension: int) -> int:
 
 def lesson_records(
     experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]], dimension: int
-) -> dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]]:
-    """(id, lesson, key vector, metadata) of every lesson of the active experiences, by kind; where a lesson's
-    vector carries its look vectors too (`record_vector`), they travel in the metadata."""
-    records: dict[LessonKind, list[tuple[str, Lesson, np.ndarray, dict[str, str | float]]]] = {
-        k: [] for k in KINDS
-    }
+) -> dict[LessonKind, list[Record]]:
+    """The records of every lesson of the active experiences, by kind; where a lesson's vector carries its look
+    vectors too (`record_vector`), they travel in the metadata. A whole-read kind's lessons of one experience
+    share records (in order, STOP_STATES_PER_RECORD at most), keyed by the mean of their keys."""
+    records: dict[LessonKind, list[Record]] = {k: [] for k in KINDS}
     for exp, vecs in zip(experiences, vectors, strict=True):
         if exp.status != "active":
             continue
@@ -48,12 +59,25 @@ def lesson_records(
         path = exp.metadata.get("path_id")
         if path is not None:
             meta["path_id"] = str(path)
+        whole: dict[LessonKind, list[tuple[Lesson, np.ndarray]]] = {k: [] for k in WHOLE_KINDS}
         for i, (lesson, vec) in enumerate(zip(exp.lessons, vecs, strict=True)):
             key, looks = split_vector(lesson.kind, np.asarray(vec, dtype=np.float32), dimension)
+            if lesson.kind in whole:
+                whole[lesson.kind].append((lesson, key))
+                continue
             extra: dict[str, str | float] = {"trust": lesson.trust}
             if looks is not None:
                 extra[LOOKS_KEY] = base64.b64encode(looks.tobytes()).decode("ascii")
-            records[lesson.kind].append((record_id(exp, i, lesson), lesson, key, {**meta, **extra}))
+            records[lesson.kind].append(
+                (record_id(exp, i, lesson), lesson.model_dump_json(), key, {**meta, **extra})
+            )
+        for kind, judged in whole.items():
+            for start in range(0, len(judged), STOP_STATES_PER_RECORD):
+                part = judged[start : start + STOP_STATES_PER_RECORD]
+                document = "[" + ",".join(lesson.model_dump_json() for lesson, _ in part) + "]"
+                key = np.mean([k for _, k in part], axis=0).astype(np.float32)
+                rid = whole_record_id(exp, kind, start, document)
+                records[kind].append((rid, document, key, {**meta, LESSONS_KEY: len(part)}))
     return records
 
 
@@ -80,6 +104,19 @@ def record_id(experience: Experience, position: int, lesson: Lesson) -> str:
     return f"{experience.id}:{position}:{hashlib.blake2b(where.encode(), digest_size=8).hexdigest()}"
 
 
+def whole_record_id(experience: Experience, kind: LessonKind, start: int, document: str) -> str:
+    """The index id of the record of `experience`'s `kind` lessons from the `start`-th on, ending in a digest of
+    them and where they came from (as `record_id`: an id always stands for the same record)."""
+    where = f"{experience.environment_id}\n{experience.metadata.get('path_id')}\n{document}"
+    digest = hashlib.blake2b(where.encode(), digest_size=8).hexdigest()
+    return f"{experience.id}:{kind}{start}:{digest}"
+
+
+def lessons_in(metadata: dict[str, Any] | None) -> int:
+    """How many lessons a record holds (a record written before whole-read kinds were packed holds one)."""
+    return int((metadata or {}).get(LESSONS_KEY, 1) or 1)
+
+
 # lesson_entries' version of an experience one of whose records lacks what this code writes (a move lesson's
 # look vectors, before eadfdd4): no SQL version matches it, so `sevln reindex --check` reports it, and a reindex
 # writes it anew.
@@ -100,14 +137,26 @@ def lesson_entries(
         stale = seen == STALE_VERSION or (
             kinds is not None and LOOK_PARTS[kinds[i]] > 0 and LOOKS_KEY not in m
         )
-        out[eid] = (count + 1, STALE_VERSION if stale else int(m.get("version", 0) or 0))
+        out[eid] = (count + lessons_in(m), STALE_VERSION if stale else int(m.get("version", 0) or 0))
     return out
 
 
 def hit_of(document: str, metadata: dict[str, Any], similarity: float) -> LessonHit:
+    """The hit of a searched kind's record (one lesson)."""
+    return _hit(Lesson.model_validate_json(document), metadata, similarity)
+
+
+def hits_of(document: str, metadata: dict[str, Any]) -> list[LessonHit]:
+    """Every lesson a record holds, as hits of similarity 0: a whole-read kind's record holds a JSON list of
+    them; a record of one lesson (any other kind, or a judgment written before they were packed) holds it."""
+    if document.startswith("["):
+        return [_hit(Lesson.model_validate(raw), metadata, 0.0) for raw in json.loads(document)]
+    return [hit_of(document, metadata, 0.0)]
+
+
+def _hit(lesson: Lesson, metadata: dict[str, Any], similarity: float) -> LessonHit:
     path = metadata.get("path_id")
     env = metadata.get("environment_id")
-    lesson = Lesson.model_validate_json(document)
     packed = metadata.get(LOOKS_KEY)
     looks = None
     if isinstance(packed, str) and LOOK_PARTS[lesson.kind]:

@@ -6,7 +6,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from app.adapters.lesson_records import EUCLIDEAN_KINDS, KINDS, hit_of, lesson_entries, lesson_records
+from app.adapters.lesson_records import (
+    KINDS,
+    WHOLE_KINDS,
+    hit_of,
+    hits_of,
+    lesson_entries,
+    lesson_records,
+    lessons_in,
+)
 from app.core.experience import Experience
 from app.core.lessons import LessonKind
 from app.core.ports import LessonHit, LessonVectors
@@ -28,11 +36,13 @@ class InMemoryLessonIndex:
         if not fresh:
             self.delete([e.id for e in experiences])
         for kind, rows in lesson_records(experiences, vectors, self.dimension).items():
-            for rid, lesson, vec, meta in rows:
-                self._rows[kind][rid] = (lesson.model_dump_json(), np.asarray(vec, dtype=np.float32), meta)
+            for rid, document, vec, meta in rows:
+                self._rows[kind][rid] = (document, np.asarray(vec, dtype=np.float32), meta)
             self._matrix[kind] = None
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
+        if kind in WHOLE_KINDS:
+            raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")
         queries = np.asarray(vectors, dtype=np.float32)
         queries = queries.reshape(len(queries), -1) if queries.size else queries.reshape(0, 0)
         if k <= 0 or not self._rows[kind]:
@@ -43,10 +53,7 @@ class InMemoryLessonIndex:
             cached = (ids, np.stack([self._rows[kind][i][1] for i in ids]))
             self._matrix[kind] = cached
         ids, matrix = cached
-        if kind in EUCLIDEAN_KINDS:  # negated squared distance, as Chroma's l2 space gives
-            sims = -((queries[:, None, :] - matrix[None, :, :]) ** 2).sum(axis=-1)
-        else:
-            sims = queries @ matrix.T
+        sims = queries @ matrix.T
         out = []
         for row in sims:
             top = np.argsort(-row, kind="stable")[:k]
@@ -68,13 +75,13 @@ class InMemoryLessonIndex:
                 self._matrix[kind] = None
 
     def count(self) -> int:
-        return sum(len(rows) for rows in self._rows.values())
+        return sum(self.kind_count(kind) for kind in KINDS)
 
     def kind_count(self, kind: LessonKind) -> int:
-        return len(self._rows[kind])
+        return sum(lessons_in(meta) for _, _, meta in self._rows[kind].values())
 
     def lessons_of(self, kind: LessonKind) -> list[LessonHit]:
-        return [hit_of(doc, dict(meta), 0.0) for doc, _, meta in self._rows[kind].values()]
+        return [hit for doc, _, meta in self._rows[kind].values() for hit in hits_of(doc, dict(meta))]
 
     def entries(self) -> dict[str, tuple[int, int]]:
         """(lessons, experience version) by experience id (for `sevln reindex --check`)."""

@@ -145,7 +145,8 @@ class LessonIndex(Protocol):
         ...
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
-        """For each query vector, the top-k lessons of `kind` by cosine similarity of their key, best first."""
+        """For each query vector, the top-k lessons of `kind` by cosine similarity of their key, best first.
+        ValueError for the stop-state judgments: they are read whole (`lessons_of`), never searched."""
         ...
 
     def delete(self, experience_ids: Sequence[str]) -> None: ...
@@ -153,7 +154,8 @@ class LessonIndex(Protocol):
     def count(self) -> int: ...
 
     def kind_count(self, kind: LessonKind) -> int:
-        """How many lessons of `kind` are indexed (cheap: asked at every step)."""
+        """How many lessons of `kind` are indexed (a round trip or two: the retriever keeps the answer between
+        changes)."""
         ...
 
     def lessons_of(self, kind: LessonKind) -> list[LessonHit]:

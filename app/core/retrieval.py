@@ -186,9 +186,10 @@ class ExperienceRetriever:
         self.index.upsert([e.retrieval_view() for e in experiences], keys)
         if self.lessons is not None:
             self.lessons.upsert(list(experiences), lesson_vectors, fresh=fresh)
-        self._changed()
         if forget:
-            self.forget_lessons()
+            self.forget_lessons()  # counts the change too
+        else:
+            self._changed()
 
     # -- lessons ------------------------------------------------------------------------------------------
     def forget_lessons(self) -> None:

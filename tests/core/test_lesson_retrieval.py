@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from app.adapters.chroma_index import ChromaExperienceIndex, make_client
@@ -477,3 +478,59 @@ def test_an_index_refuses_a_lesson_vector_of_the_wrong_width(
         ValueError, match=f"its key has {embedder.dimension}, its key and looks {3 * embedder.dimension}"
     ):
         retriever.lessons.upsert([bath], wrong)
+
+
+def test_an_experience_stop_state_judgments_are_kept_together_and_read_whole(
+    retriever: ExperienceRetriever,
+) -> None:
+    """No step searches the stop-state judgments by vector (the stop model reads them all), so an experience's
+    judgments share records, 16 at most a record: one Chroma record for a reflection's eight instead of eight.
+    Counts, reads, the reindex check and removal see every judgment; a vector search of them is refused."""
+    from app.adapters.lesson_records import STOP_STATES_PER_RECORD
+
+    judged = [_state_judgment(float(m), "go_on", "stop_here") for m in range(STOP_STATES_PER_RECORD + 4)]
+    exp = make.experience(
+        "exp_judged",
+        ["door"],
+        environment_id="scanA",
+        metadata={"path_id": "7"},
+        lessons=[*judged, _stop("the red door", "a hall with a red door")],
+    )
+    retriever.add([exp, _judging("exp_other", "scanB", 3, "stop_here", "go_on")], fresh=True)
+    index = retriever.lessons
+    assert index is not None
+    assert index.kind_count("stop_state") == len(judged) + 3 and index.count() == len(judged) + 4
+    if isinstance(index, ChromaLessonIndex):  # 20 judgments in two records, 3 in one
+        assert index._collections["stop_state"].count() == 3
+    mine = sorted(
+        (h.lesson for h in index.lessons_of("stop_state") if h.experience_id == "exp_judged"),
+        key=lambda lesson: lesson.step_index,
+    )
+    assert mine == judged  # the whole judgments, in order, with where they came from
+    hit = next(h for h in index.lessons_of("stop_state") if h.experience_id == "exp_judged")
+    assert (hit.environment_id, hit.path_id, hit.similarity) == ("scanA", "7", 0.0)
+    assert index.entries()["exp_judged"] == (len(judged) + 1, exp.version)
+    with pytest.raises(ValueError, match="read whole"):
+        index.query(np.zeros((1, 3), dtype=np.float32), 5, "stop_state")
+    index.delete(["exp_judged"])
+    assert index.kind_count("stop_state") == 3 and index.count() == 3
+    retriever.add([exp])  # written again (not fresh): still one copy
+    retriever.add([exp])
+    assert index.kind_count("stop_state") == len(judged) + 3
+
+
+def test_stop_state_judgments_written_one_a_record_are_still_read(embedder: Any, tmp_path: Path) -> None:
+    """A store written before judgments were kept together holds one judgment a record, its document the
+    lesson's JSON and no lesson count: it is read, counted and checked as before, with no reindex needed."""
+    client = make_client(path=tmp_path / "chroma")
+    index = ChromaLessonIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
+    old = [_state_judgment(float(m), "stop_here", "go_on") for m in range(3)]
+    index._collections["stop_state"].add(
+        ids=[f"exp_old:{i}:digest{i}" for i in range(3)],
+        embeddings=np.zeros((3, 3), dtype=np.float32),
+        documents=[lesson.model_dump_json() for lesson in old],
+        metadatas=[{"experience_id": "exp_old", "version": 2, "trust": 1.0} for _ in range(3)],
+    )
+    assert index.kind_count("stop_state") == 3 and index.count() == 3
+    assert sorted((h.lesson for h in index.lessons_of("stop_state")), key=lambda x: x.step_index) == old
+    assert index.entries() == {"exp_old": (3, 2)}
