@@ -69,16 +69,24 @@ def lesson_records(
             if looks is not None:
                 extra[LOOKS_KEY] = base64.b64encode(looks.tobytes()).decode("ascii")
             records[lesson.kind].append(
-                (record_id(exp, i, lesson), lesson.model_dump_json(), key, {**meta, **extra})
+                (record_id(exp, i, lesson), lesson_document(lesson), key, {**meta, **extra})
             )
         for kind, judged in whole.items():
             for start in range(0, len(judged), STOP_STATES_PER_RECORD):
                 part = judged[start : start + STOP_STATES_PER_RECORD]
-                document = "[" + ",".join(lesson.model_dump_json() for lesson, _ in part) + "]"
+                document = "[" + ",".join(lesson_document(lesson) for lesson, _ in part) + "]"
                 key = np.mean([k for _, k in part], axis=0).astype(np.float32)
                 rid = whole_record_id(exp, kind, start, document)
                 records[kind].append((rid, document, key, {**meta, LESSONS_KEY: len(part)}))
     return records
+
+
+def lesson_document(lesson: Lesson) -> str:
+    """A lesson's JSON without its empty fields (an option judgment has no right or wrong way, a move lesson no
+    state): a third shorter in a reflection's mix, and what a Chroma record carries costs its writer per byte.
+    Reading it back gives the same lesson."""
+    empty = {name for name, value in lesson if value is None or value == "" or value == {}}
+    return lesson.model_dump_json(exclude=empty)
 
 
 def split_vector(

@@ -534,3 +534,18 @@ def test_stop_state_judgments_written_one_a_record_are_still_read(embedder: Any,
     assert index.kind_count("stop_state") == 3 and index.count() == 3
     assert sorted((h.lesson for h in index.lessons_of("stop_state")), key=lambda x: x.step_index) == old
     assert index.entries() == {"exp_old": (3, 2)}
+
+
+def test_a_lesson_record_carries_no_empty_field_and_reads_back_the_same_lesson() -> None:
+    from app.adapters.lesson_records import hit_of, lesson_document
+
+    for lesson in [
+        _move("Exit the bathroom", "a hallway with a door"),
+        _stop("the bedroom door", "a bedroom with a bed", "go_on"),
+        _state_judgment(3.0, "go_on", "stop_here"),
+        Lesson(kind="option", goal="turn left", step_index=1, option_text="a door", verdict="not_the_way"),
+    ]:
+        document = lesson_document(lesson)
+        assert '""' not in document and "null" not in document and "{}" not in document
+        assert len(document) < len(lesson.model_dump_json())
+        assert hit_of(document, {"experience_id": "e"}, 0.5).lesson == lesson
