@@ -258,7 +258,7 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
     `retriever` = ExperienceRetriever.retrieve_sync(k=2), i.e. a fresh (uncached) MiniLM embedding of a
     landmark query plus the index query.
     """
-    from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+    from app.adapters.chroma_index import BODY_KEY, ChromaExperienceIndex, make_client
     from app.core.experience import Experience
     from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
     from app.core.retrieval import ExperienceRetriever
@@ -285,9 +285,13 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
                 collection.add(
                     ids=[p[0] for p in pairs],
                     embeddings=vecs,
-                    documents=[p[1] for p in pairs],
-                    metadatas=[
-                        {"status": "active", "version": 1, "environment_id": f"scan{(have + j) % 90:02d}"}
+                    metadatas=[  # as ChromaExperienceIndex.upsert writes them: the body in the metadata
+                        {
+                            "status": "active",
+                            "version": 1,
+                            "environment_id": f"scan{(have + j) % 90:02d}",
+                            BODY_KEY: pairs[j][1],
+                        }
                         for j in range(n)
                     ],
                 )
@@ -306,7 +310,7 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
             for q in qs:
                 t1 = time.perf_counter()
                 raw = collection.query(
-                    query_embeddings=q.reshape(1, -1), n_results=2, include=["documents", "distances"]
+                    query_embeddings=q.reshape(1, -1), n_results=2, include=["metadatas", "distances"]
                 )
                 raw_ms.append((time.perf_counter() - t1) * 1000.0)
                 assert len(raw["ids"][0]) == 2

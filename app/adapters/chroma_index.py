@@ -1,7 +1,9 @@
 """Chroma-backed ExperienceIndex: our own embeddings (never Chroma's default ONNX model), cosine space.
 
-The collection is named after the embedding model so a model change never mixes vectors. Each record's document is
-the experience JSON, so a query returns whole experiences. Only `active` experiences are kept in the collection:
+The collection is named after the embedding model so a model change never mixes vectors. Each record carries the
+experience JSON (its retrieval view) in its metadata (`body`), so a query returns whole experiences; not as its
+document, which Chroma's local store full-text indexes at a cost no query here uses (a record written before keeps
+it there and is read from there). Only `active` experiences are kept in the collection:
 a quarantined or archived one is removed from it (SQL keeps it), so queries need no metadata filter, which in
 Chroma turns the HNSW search into a scan (368 ms instead of ~2 ms at 100k records, measured by `sevln bench perf`).
 """
@@ -23,6 +25,7 @@ from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import StoreUnavailable
 
 COLLECTION_PREFIX = "sevln-exp-"
+BODY_KEY = "body"  # the metadata field holding a record's experience JSON
 
 
 def collection_name(model_name: str, fleet: str = DEFAULT_FLEET) -> str:
@@ -109,8 +112,10 @@ class ChromaExperienceIndex:
                 self._collection.upsert(
                     ids=[experiences[i].id for i in rows],
                     embeddings=vecs[rows],
-                    documents=[experiences[i].model_dump_json() for i in rows],
-                    metadatas=[_metadata(experiences[i]) for i in rows],
+                    metadatas=[
+                        {**_metadata(experiences[i]), BODY_KEY: experiences[i].model_dump_json()}
+                        for i in rows
+                    ],
                 )
             for start in range(0, len(drop), batch):
                 self._collection.delete(ids=drop[start : start + batch])
@@ -123,14 +128,15 @@ class ChromaExperienceIndex:
             result = self._collection.query(
                 query_embeddings=query,
                 n_results=k,
-                include=["documents", "distances"],
+                include=["metadatas", "documents", "distances"],
             )
+        metas = (result.get("metadatas") or [[]])[0]
         docs = (result.get("documents") or [[]])[0]
         dists = (result.get("distances") or [[]])[0]
         return [
-            (Experience.model_validate_json(doc), 1.0 - float(dist))
-            for doc, dist in zip(docs, dists, strict=True)
-            if doc is not None
+            (Experience.model_validate_json(body), 1.0 - float(dist))
+            for meta, doc, dist in zip(metas, docs, dists, strict=True)
+            if (body := _body(meta, doc)) is not None
         ]
 
     def delete(self, ids: Sequence[str]) -> None:
@@ -162,6 +168,11 @@ class ChromaExperienceIndex:
         with self._lock, reachable():
             self.client.delete_collection(self.name)
             self._collection = self._open()
+
+
+def _body(metadata: Any, document: str | None) -> str | None:
+    body = (metadata or {}).get(BODY_KEY)
+    return body if isinstance(body, str) else document
 
 
 def _metadata(exp: Experience) -> dict[str, str | int]:

@@ -4,8 +4,10 @@ for an option judgment, its goal's and its option's side by side, twice as wide)
 Kinds get their own collections (`sevln-lessons-move-<model>`, `sevln-lessons-stop-<model>`,
 `sevln-lessons-option-<model>`, `sevln-lessons-stop_state-<model>`) because a metadata filter turns Chroma's HNSW
 search into a scan, and their keys differ in width; the store holds tens of lessons per experience, so these
-collections are the large ones. A record's document is the lesson's JSON (a few hundred bytes: a vector store's
-write cost grows with what it holds); the stop-state judgments, never searched by vector, are an experience's
+collections are the large ones. A record's body is the lesson's JSON (a few hundred bytes: a vector store's
+write cost grows with what it holds), kept in its metadata (`body`), not its document: Chroma's local store
+full-text indexes every document, which no query here reads, and that costs an add more than the same string as
+metadata (benchmarks.md, "Session 18"); the stop-state judgments, never searched by vector, are an experience's
 judgments together in few records (app/adapters/lesson_records.py). A record's metadata says which experience it
 belongs to, so an experience's lessons are replaced or removed together. Only lessons of `active` experiences are
 indexed.
@@ -24,6 +26,7 @@ from cachetools import LRUCache
 from app.adapters.chroma_index import fleet_collection, reachable
 from app.adapters.embedder import collection_safe
 from app.adapters.lesson_records import (
+    BODY_KEY,
     EUCLIDEAN_KINDS,
     KINDS,
     WHOLE_KINDS,
@@ -33,6 +36,7 @@ from app.adapters.lesson_records import (
     lesson_entries,
     lesson_records,
     lessons_in,
+    record_body,
 )
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
@@ -98,8 +102,7 @@ class ChromaLessonIndex:
                     collection.add(
                         ids=[r[0] for r in chunk],
                         embeddings=np.asarray([r[2] for r in chunk], dtype=np.float32),
-                        documents=[r[1] for r in chunk],
-                        metadatas=[r[3] for r in chunk],  # type: ignore[misc]
+                        metadatas=[{**r[3], BODY_KEY: r[1]} for r in chunk],  # type: ignore[misc]
                     )
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
@@ -123,8 +126,9 @@ class ChromaLessonIndex:
                 for rid, doc, meta in zip(
                     got["ids"], got.get("documents") or [], got.get("metadatas") or [], strict=True
                 ):
-                    if doc is not None:
-                        known[rid] = self._fetched[rid] = hit_of(doc, dict(meta or {}), 0.0)
+                    body = record_body(doc, meta)
+                    if body is not None:
+                        known[rid] = self._fetched[rid] = hit_of(body, dict(meta or {}), 0.0)
         return [
             [
                 replace(known[rid], similarity=1.0 - float(dist))
@@ -174,8 +178,8 @@ class ChromaLessonIndex:
                 out += [
                     hit
                     for doc, meta in zip(docs, metas, strict=True)
-                    if doc is not None
-                    for hit in hits_of(doc, dict(meta or {}))
+                    if (body := record_body(doc, meta)) is not None
+                    for hit in hits_of(body, dict(meta or {}))
                 ]
                 if len(got["ids"]) < self._batch:
                     return out

@@ -28,9 +28,13 @@ LOOKS_KEY = "looks"  # the metadata field holding a record's look vectors: float
 # most of that call), with how many in LESSONS_KEY.
 WHOLE_KINDS: tuple[LessonKind, ...] = ("stop_state",)
 LESSONS_KEY = "lessons"
-STOP_STATES_PER_RECORD = 16  # a record's document stays a few kB (a long document costs Chroma's writer more)
-# A record as an index stores it: id, document (a lesson's JSON; for a whole-read kind a JSON list of lessons),
-# key vector, metadata.
+# Where a Chroma record keeps its body (the lesson's JSON, a JSON list for a whole-read kind): metadata, not the
+# document, which Chroma full-text indexes at a cost no query here uses. Records written before keep it in the
+# document, and are read from there.
+BODY_KEY = "body"
+STOP_STATES_PER_RECORD = 16  # a record's body stays a few kB (what a record carries costs Chroma's writer)
+# A record as an index stores it: id, body (a lesson's JSON; for a whole-read kind a JSON list of lessons), key
+# vector, metadata.
 Record = tuple[str, str, np.ndarray, dict[str, str | float]]
 
 
@@ -69,19 +73,19 @@ def lesson_records(
             if looks is not None:
                 extra[LOOKS_KEY] = base64.b64encode(looks.tobytes()).decode("ascii")
             records[lesson.kind].append(
-                (record_id(exp, i, lesson), lesson_document(lesson), key, {**meta, **extra})
+                (record_id(exp, i, lesson), lesson_body(lesson), key, {**meta, **extra})
             )
         for kind, judged in whole.items():
             for start in range(0, len(judged), STOP_STATES_PER_RECORD):
                 part = judged[start : start + STOP_STATES_PER_RECORD]
-                document = "[" + ",".join(lesson_document(lesson) for lesson, _ in part) + "]"
+                body = "[" + ",".join(lesson_body(lesson) for lesson, _ in part) + "]"
                 key = np.mean([k for _, k in part], axis=0).astype(np.float32)
-                rid = whole_record_id(exp, kind, start, document)
-                records[kind].append((rid, document, key, {**meta, LESSONS_KEY: len(part)}))
+                rid = whole_record_id(exp, kind, start, body)
+                records[kind].append((rid, body, key, {**meta, LESSONS_KEY: len(part)}))
     return records
 
 
-def lesson_document(lesson: Lesson) -> str:
+def lesson_body(lesson: Lesson) -> str:
     """A lesson's JSON without its empty fields (an option judgment has no right or wrong way, a move lesson no
     state): a third shorter in a reflection's mix, and what a Chroma record carries costs its writer per byte.
     Reading it back gives the same lesson."""
@@ -112,12 +116,18 @@ def record_id(experience: Experience, position: int, lesson: Lesson) -> str:
     return f"{experience.id}:{position}:{hashlib.blake2b(where.encode(), digest_size=8).hexdigest()}"
 
 
-def whole_record_id(experience: Experience, kind: LessonKind, start: int, document: str) -> str:
+def whole_record_id(experience: Experience, kind: LessonKind, start: int, body: str) -> str:
     """The index id of the record of `experience`'s `kind` lessons from the `start`-th on, ending in a digest of
     them and where they came from (as `record_id`: an id always stands for the same record)."""
-    where = f"{experience.environment_id}\n{experience.metadata.get('path_id')}\n{document}"
+    where = f"{experience.environment_id}\n{experience.metadata.get('path_id')}\n{body}"
     digest = hashlib.blake2b(where.encode(), digest_size=8).hexdigest()
     return f"{experience.id}:{kind}{start}:{digest}"
+
+
+def record_body(document: str | None, metadata: Any) -> str | None:
+    """A stored record's body: its metadata's, or, for a record written before, its document."""
+    body = (metadata or {}).get(BODY_KEY)
+    return body if isinstance(body, str) else document
 
 
 def lessons_in(metadata: dict[str, Any] | None) -> int:
@@ -149,17 +159,17 @@ def lesson_entries(
     return out
 
 
-def hit_of(document: str, metadata: dict[str, Any], similarity: float) -> LessonHit:
+def hit_of(body: str, metadata: dict[str, Any], similarity: float) -> LessonHit:
     """The hit of a searched kind's record (one lesson)."""
-    return _hit(Lesson.model_validate_json(document), metadata, similarity)
+    return _hit(Lesson.model_validate_json(body), metadata, similarity)
 
 
-def hits_of(document: str, metadata: dict[str, Any]) -> list[LessonHit]:
+def hits_of(body: str, metadata: dict[str, Any]) -> list[LessonHit]:
     """Every lesson a record holds, as hits of similarity 0: a whole-read kind's record holds a JSON list of
     them; a record of one lesson (any other kind, or a judgment written before they were packed) holds it."""
-    if document.startswith("["):
-        return [_hit(Lesson.model_validate(raw), metadata, 0.0) for raw in json.loads(document)]
-    return [hit_of(document, metadata, 0.0)]
+    if body.startswith("["):
+        return [_hit(Lesson.model_validate(raw), metadata, 0.0) for raw in json.loads(body)]
+    return [hit_of(body, metadata, 0.0)]
 
 
 def _hit(lesson: Lesson, metadata: dict[str, Any], similarity: float) -> LessonHit:

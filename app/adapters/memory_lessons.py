@@ -36,8 +36,8 @@ class InMemoryLessonIndex:
         if not fresh:
             self.delete([e.id for e in experiences])
         for kind, rows in lesson_records(experiences, vectors, self.dimension).items():
-            for rid, document, vec, meta in rows:
-                self._rows[kind][rid] = (document, np.asarray(vec, dtype=np.float32), meta)
+            for rid, body, vec, meta in rows:
+                self._rows[kind][rid] = (body, np.asarray(vec, dtype=np.float32), meta)
             self._matrix[kind] = None
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:

@@ -105,3 +105,27 @@ def test_each_fleet_has_its_own_collections(tmp_path: Path, embedder: Any) -> No
         collection_name(embedder.model_name, "north") in names
         and collection_name(embedder.model_name) in names
     )
+
+
+def test_an_experience_record_keeps_its_body_out_of_the_full_text_index_and_old_records_still_read(
+    tmp_path: Path, embedder: Any
+) -> None:
+    """The experience JSON travels in the record's metadata, not its document (which Chroma full-text indexes
+    at a cost no query uses); a record written before, its JSON in the document, is still found and read."""
+    exps = _exps()[:2]
+    vecs = embedder.embed([e.key_text() for e in exps])
+    index = ChromaExperienceIndex(
+        make_client(path=tmp_path / "c"), model_name=embedder.model_name, dimension=embedder.dimension
+    )
+    index.upsert(exps[:1], vecs[:1])
+    stored = index._collection.get(ids=[exps[0].id], include=["documents", "metadatas"])
+    assert stored["documents"] == [None] and stored["metadatas"][0]["body"] == exps[0].model_dump_json()
+    index._collection.add(  # as an index written before kept it
+        ids=[exps[1].id],
+        embeddings=vecs[1:2],
+        documents=[exps[1].model_dump_json()],
+        metadatas=[{"status": "active", "version": exps[1].version}],
+    )
+    found = {e.id: e for e, _ in index.query(vecs[1], 2)}
+    assert found == {exps[0].id: exps[0], exps[1].id: exps[1]}
+    assert index.versions() == {exps[0].id: exps[0].version, exps[1].id: exps[1].version}

@@ -501,7 +501,9 @@ def test_an_experience_stop_state_judgments_are_kept_together_and_read_whole(
     assert index is not None
     assert index.kind_count("stop_state") == len(judged) + 3 and index.count() == len(judged) + 4
     if isinstance(index, ChromaLessonIndex):  # 20 judgments in two records, 3 in one
-        assert index._collections["stop_state"].count() == 3
+        stored = index._collections["stop_state"].get(include=["documents", "metadatas"])
+        assert len(stored["ids"]) == 3 and stored["documents"] == [None, None, None]  # no full-text index
+        assert sorted(int(m["lessons"]) for m in stored["metadatas"]) == [3, 4, 16]
     mine = sorted(
         (h.lesson for h in index.lessons_of("stop_state") if h.experience_id == "exp_judged"),
         key=lambda lesson: lesson.step_index,
@@ -537,7 +539,7 @@ def test_stop_state_judgments_written_one_a_record_are_still_read(embedder: Any,
 
 
 def test_a_lesson_record_carries_no_empty_field_and_reads_back_the_same_lesson() -> None:
-    from app.adapters.lesson_records import hit_of, lesson_document
+    from app.adapters.lesson_records import hit_of, lesson_body
 
     for lesson in [
         _move("Exit the bathroom", "a hallway with a door"),
@@ -545,7 +547,7 @@ def test_a_lesson_record_carries_no_empty_field_and_reads_back_the_same_lesson()
         _state_judgment(3.0, "go_on", "stop_here"),
         Lesson(kind="option", goal="turn left", step_index=1, option_text="a door", verdict="not_the_way"),
     ]:
-        document = lesson_document(lesson)
+        document = lesson_body(lesson)
         assert '""' not in document and "null" not in document and "{}" not in document
         assert len(document) < len(lesson.model_dump_json())
         assert hit_of(document, {"experience_id": "e"}, 0.5).lesson == lesson
