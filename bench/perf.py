@@ -259,6 +259,7 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
     landmark query plus the index query.
     """
     from app.adapters.chroma_index import BODY_KEY, ChromaExperienceIndex, make_client
+    from app.adapters.record_body import pack_body
     from app.core.experience import Experience
     from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
     from app.core.retrieval import ExperienceRetriever
@@ -290,7 +291,7 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
                             "status": "active",
                             "version": 1,
                             "environment_id": f"scan{(have + j) % 90:02d}",
-                            BODY_KEY: pairs[j][1],
+                            BODY_KEY: pack_body(pairs[j][1]),
                         }
                         for j in range(n)
                     ],

@@ -1,9 +1,9 @@
 """Chroma-backed ExperienceIndex: our own embeddings (never Chroma's default ONNX model), cosine space.
 
 The collection is named after the embedding model so a model change never mixes vectors. Each record carries the
-experience JSON (its retrieval view) in its metadata (`body`), so a query returns whole experiences; not as its
-document, which Chroma's local store full-text indexes at a cost no query here uses (a record written before keeps
-it there and is read from there). Only `active` experiences are kept in the collection:
+experience JSON (its retrieval view) in its metadata (`body`, compressed: app/adapters/record_body.py), so a query
+returns whole experiences; not as its document, which Chroma's local store full-text indexes at a cost no query
+here uses (a record written before keeps it there and is read from there). Only `active` experiences are kept in the collection:
 a quarantined or archived one is removed from it (SQL keeps it), so queries need no metadata filter, which in
 Chroma turns the HNSW search into a scan (368 ms instead of ~2 ms at 100k records, measured by `sevln bench perf`).
 """
@@ -20,6 +20,7 @@ from urllib.parse import urlparse
 import numpy as np
 
 from app.adapters.embedder import collection_safe
+from app.adapters.record_body import pack_body, unpack_body
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import StoreUnavailable
@@ -113,7 +114,7 @@ class ChromaExperienceIndex:
                     ids=[experiences[i].id for i in rows],
                     embeddings=vecs[rows],
                     metadatas=[
-                        {**_metadata(experiences[i]), BODY_KEY: experiences[i].model_dump_json()}
+                        {**_metadata(experiences[i]), BODY_KEY: pack_body(experiences[i].model_dump_json())}
                         for i in rows
                     ],
                 )
@@ -172,7 +173,7 @@ class ChromaExperienceIndex:
 
 def _body(metadata: Any, document: str | None) -> str | None:
     body = (metadata or {}).get(BODY_KEY)
-    return body if isinstance(body, str) else document
+    return unpack_body(body) if isinstance(body, str) else document
 
 
 def _metadata(exp: Experience) -> dict[str, str | int]:

@@ -38,6 +38,7 @@ from app.adapters.lesson_records import (
     lessons_in,
     record_body,
 )
+from app.adapters.record_body import pack_body
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
@@ -102,7 +103,7 @@ class ChromaLessonIndex:
                     collection.add(
                         ids=[r[0] for r in chunk],
                         embeddings=np.asarray([r[2] for r in chunk], dtype=np.float32),
-                        metadatas=[{**r[3], BODY_KEY: r[1]} for r in chunk],  # type: ignore[misc]
+                        metadatas=[{**r[3], BODY_KEY: pack_body(r[1])} for r in chunk],  # type: ignore[misc]
                     )
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:

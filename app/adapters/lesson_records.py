@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from app.adapters.record_body import unpack_body
 from app.core.experience import Experience
 from app.core.lessons import KEY_PARTS, LOOK_PARTS, Lesson, LessonKind
 from app.core.ports import LessonHit
@@ -125,9 +126,10 @@ def whole_record_id(experience: Experience, kind: LessonKind, start: int, body: 
 
 
 def record_body(document: str | None, metadata: Any) -> str | None:
-    """A stored record's body: its metadata's, or, for a record written before, its document."""
+    """A stored record's body: its metadata's (`record_body.pack_body`), or, for a record written before, its
+    document."""
     body = (metadata or {}).get(BODY_KEY)
-    return body if isinstance(body, str) else document
+    return unpack_body(body) if isinstance(body, str) else document
 
 
 def lessons_in(metadata: dict[str, Any] | None) -> int:

@@ -9,6 +9,7 @@ import numpy as np
 
 from app.adapters.chroma_index import ChromaExperienceIndex, collection_name, make_client
 from app.adapters.memory_index import InMemoryExperienceIndex
+from app.adapters.record_body import pack_body, unpack_body
 from app.core.experience import Experience
 
 
@@ -119,7 +120,8 @@ def test_an_experience_record_keeps_its_body_out_of_the_full_text_index_and_old_
     )
     index.upsert(exps[:1], vecs[:1])
     stored = index._collection.get(ids=[exps[0].id], include=["documents", "metadatas"])
-    assert stored["documents"] == [None] and stored["metadatas"][0]["body"] == exps[0].model_dump_json()
+    assert stored["documents"] == [None]
+    assert unpack_body(stored["metadatas"][0]["body"]) == exps[0].model_dump_json()
     index._collection.add(  # as an index written before kept it
         ids=[exps[1].id],
         embeddings=vecs[1:2],
@@ -129,3 +131,14 @@ def test_an_experience_record_keeps_its_body_out_of_the_full_text_index_and_old_
     found = {e.id: e for e, _ in index.query(vecs[1], 2)}
     assert found == {exps[0].id: exps[0], exps[1].id: exps[1]}
     assert index.versions() == {exps[0].id: exps[0].version, exps[1].id: exps[1].version}
+
+
+def test_a_long_body_is_stored_compressed_and_a_short_one_as_it_is() -> None:
+    """An experience's JSON (kilobytes) is stored as base64 of its zlib stream, which costs Chroma's writer a
+    fraction of the plain string; a lesson's (a few hundred characters) stays readable JSON; both read back."""
+    short = '{"kind":"stop","goal":"the door"}'
+    long = "[" + ",".join([short] * 60) + "]"
+    assert pack_body(short) == short and unpack_body(short) == short
+    packed = pack_body(long)
+    assert packed[0] not in "{[" and len(packed) < len(long) / 4
+    assert unpack_body(packed) == long
