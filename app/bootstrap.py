@@ -7,6 +7,8 @@ import asyncio
 import contextlib
 import gc
 import logging
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -108,6 +110,23 @@ def build_agent(retriever: ExperienceRetriever, embedder: Embedder, llm: ChatMod
     )
 
 
+def warm_in_background(lessons: ChromaLessonIndex) -> None:
+    """Start keeping the store's option judgments fetched (ChromaLessonIndex.warm) in a thread of its own, off
+    the startup path: until it is done, steps fetch the judgments they meet, as they would anyway."""
+
+    def run() -> None:
+        try:
+            t0 = time.perf_counter()
+            read = lessons.warm("option")
+            log.info("option judgments kept fetched: %d in %.1f s", read, time.perf_counter() - t0)
+        except Exception:  # noqa: BLE001 - a store closed or unreachable meanwhile: steps fetch as they go
+            log.warning(
+                "keeping the option judgments fetched failed; steps fetch them as they go", exc_info=True
+            )
+
+    threading.Thread(target=run, name="sevln-warm-options", daemon=True).start()
+
+
 def fleet_retriever_opener(chroma: Any, embedder: Embedder) -> Callable[[str], ExperienceRetriever]:
     """Opens a fleet's own Chroma collections (experiences and lessons) and a retriever over them."""
 
@@ -118,6 +137,7 @@ def fleet_retriever_opener(chroma: Any, embedder: Embedder) -> Callable[[str], E
         lessons = ChromaLessonIndex(
             chroma, model_name=embedder.model_name, dimension=embedder.dimension, fleet=fleet
         )
+        warm_in_background(lessons)
         return ExperienceRetriever(embedder, index, lessons)
 
     return open_fleet
@@ -153,6 +173,7 @@ async def open_resources(
     lessons = await asyncio.to_thread(
         ChromaLessonIndex, chroma, model_name=embedder.model_name, dimension=embedder.dimension
     )
+    warm_in_background(lessons)
     llm = llm if llm is not None else build_llm(settings)
     retriever = ExperienceRetriever(embedder, index, lessons)
     retrievers = FleetRetrievers(retriever, fleet_retriever_opener(chroma, embedder))

@@ -609,6 +609,11 @@ class _LessonCosts:
         )
         # The stop model is fitted once for a store (seconds at 30k judgments), before the first step that asks.
         retriever.stop_model(None, BuiltinParams().stop_model_min_rows)
+        # As the service does when it opens a store (app.bootstrap.warm_in_background): the option judgments kept
+        # fetched, so a step asks Chroma for ids and distances only.
+        t1 = time.perf_counter()
+        warmed = lessons.warm("option")
+        warm_s = time.perf_counter() - t1
         agent = build_agent(retriever.embedder, (self.experiences, lessons), None)
         timer = LessonTimer(agent.policies["builtin"], retriever)
         agent.policies["builtin"] = timer  # type: ignore[assignment]
@@ -629,6 +634,8 @@ class _LessonCosts:
             "policy_step_with_lessons_ms": distribution(timer.with_ms),
             "policy_step_without_lessons_ms": distribution(timer.without_ms),
             "policy_step_p50_delta_ms": round(with_p50 - without_p50, 2),
+            "option_judgments_warmed": warmed,
+            "option_warm_s": round(warm_s, 2),
             "lesson_hits_per_step_mean": round(statistics.fmean(timer.hits_mean), 1),
             "steps": len(timer.with_ms),
         }
@@ -919,6 +926,12 @@ def perf_markdown(result: dict[str, Any]) -> str:
         for size, kinds in by_kind.items():
             each = ", ".join(f"{kind} {d['p50']:.2f}" for kind, d in kinds.items())
             lines.append(f"- {size}: the lesson write one kind per call, p50 (ms): {each}")
+        for size, row in ls["sizes"].items():
+            if "option_warm_s" in row:
+                lines.append(
+                    f"- {size}: before the policy's steps, {row['option_judgments_warmed']} option judgments kept "
+                    f"fetched in {row['option_warm_s']:.2f} s"
+                )
         lines += [
             "",
             "query = ChromaLessonIndex.query of one session's 4 sub-instructions at once; with embedding = "
@@ -926,8 +939,9 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "ExperienceRetriever.option_judgments of 5 options at once (k as the policy asks); lesson write = "
             "ChromaLessonIndex.upsert of one reflection's experience with 27 lessons (12 option, 8 stop-state); "
             "experience write = its ChromaExperienceIndex.upsert; policy step = BuiltinPolicy.decide on the same "
-            "context with the store's lessons, option judgments and stop model (fitted before the first step) "
-            "and with none (both orders in turn); the lesson write one kind per call = the same lessons written "
+            "context with the store's lessons, option judgments and stop model (fitted before the first step; the "
+            "option judgments kept fetched first, as the service does when it opens a store, while the option "
+            "judgments per step figure is taken before, cold) and with none (both orders in turn); the lesson write one kind per call = the same lessons written "
             "again, each kind in a call of its own. Lessons "
             "are 45 % option judgments, 30 % stop-state judgments, 20 % move and 5 % stop lessons, each move "
             "lesson with its look vectors, random unit keys and short texts (a real store differs in both); a real "

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -120,24 +119,62 @@ class ChromaLessonIndex:
         with self._lock, reachable():  # an empty collection answers empty lists (no count() round trip)
             result = collection.query(query_embeddings=queries, n_results=k, include=["distances"])
             ids: list[list[str]] = [list(row) for row in result.get("ids") or []]
-            known = {i: self._fetched[i] for row in ids for i in row if i in self._fetched}
-            missing = sorted({i for row in ids for i in row} - known.keys())
+            known: dict[str, LessonHit] = {}
+            missing: list[str] = []
+            for rid in dict.fromkeys(i for row in ids for i in row):  # each id looked up once
+                hit = self._fetched.get(rid)
+                if hit is None:
+                    missing.append(rid)
+                else:
+                    known[rid] = hit
+            missing.sort()
             if missing:
-                got = collection.get(ids=missing, include=["documents", "metadatas"])
-                for rid, doc, meta in zip(
-                    got["ids"], got.get("documents") or [], got.get("metadatas") or [], strict=True
-                ):
-                    body = record_body(doc, meta)
-                    if body is not None:
+                got = collection.get(ids=missing, include=["metadatas"])
+                old: list[str] = []  # records written before bodies moved to the metadata: their document
+                for rid, meta in zip(got["ids"], got.get("metadatas") or [], strict=True):
+                    body = record_body(None, meta)
+                    if body is None:
+                        old.append(rid)
+                    else:
                         known[rid] = self._fetched[rid] = hit_of(body, dict(meta or {}), 0.0)
+                if old:
+                    got = collection.get(ids=old, include=["documents", "metadatas"])
+                    for rid, doc, meta in zip(
+                        got["ids"], got.get("documents") or [], got.get("metadatas") or [], strict=True
+                    ):
+                        if doc is not None:
+                            known[rid] = self._fetched[rid] = hit_of(doc, dict(meta or {}), 0.0)
         return [
             [
-                replace(known[rid], similarity=1.0 - float(dist))
+                _with_similarity(known[rid], 1.0 - float(dist))
                 for rid, dist in zip(row, dists, strict=True)
                 if rid in known
             ]
             for row, dists in zip(ids, result.get("distances") or [], strict=True)
         ]
+
+    def warm(self, kind: LessonKind = "option", limit: int = FETCHED_RECORDS) -> int:
+        """Keep up to `limit` records of `kind` fetched, so that a step's query finds their lessons without a
+        second round trip (which was ~3 of a step's ~7 ms for its option judgments on a 100k-lesson store):
+        the service warms the option judgments when it opens a store, in the background (~3 s for 45,000).
+        Page by page, so queries go on meanwhile. Returns how many records it read. Blocking."""
+        if kind in WHOLE_KINDS:
+            raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")
+        read = 0
+        while read < limit:
+            page = min(self._batch, limit - read)
+            with self._lock, reachable():
+                got = self._collections[kind].get(include=["documents", "metadatas"], limit=page, offset=read)
+                for rid, doc, meta in zip(
+                    got["ids"], got.get("documents") or [], got.get("metadatas") or [], strict=True
+                ):
+                    body = record_body(doc, meta)
+                    if body is not None and rid not in self._fetched:
+                        self._fetched[rid] = hit_of(body, dict(meta or {}), 0.0)
+            read += len(got["ids"])
+            if len(got["ids"]) < page:
+                break
+        return read
 
     def delete(self, experience_ids: Sequence[str]) -> None:
         if not experience_ids:
@@ -204,3 +241,9 @@ class ChromaLessonIndex:
             self._collections = {kind: self._open(kind) for kind in KINDS}
             self._fetched.clear()  # a reindex may write the same lessons with more (their look vectors)
             self._held.clear()
+
+
+def _with_similarity(hit: LessonHit, similarity: float) -> LessonHit:
+    """The hit with this query's similarity (the constructor: twice as fast as dataclasses.replace, and a step
+    makes a few hundred)."""
+    return LessonHit(hit.lesson, similarity, hit.experience_id, hit.environment_id, hit.path_id, hit.looks)

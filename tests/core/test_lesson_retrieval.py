@@ -551,3 +551,101 @@ def test_a_lesson_record_carries_no_empty_field_and_reads_back_the_same_lesson()
         assert '""' not in document and "null" not in document and "{}" not in document
         assert len(document) < len(lesson.model_dump_json())
         assert hit_of(document, {"experience_id": "e"}, 0.5).lesson == lesson
+
+
+class _CountedGets:
+    """A Chroma collection that counts the record fetches (`get`) made through it."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner, self.gets = inner, 0
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "get":
+            self.gets += 1
+        return getattr(self.inner, name)
+
+
+def _chroma_retriever(embedder: Any, path: Path) -> ExperienceRetriever:
+    client = make_client(path=path)
+    dims = {"model_name": embedder.model_name, "dimension": embedder.dimension}
+    return ExperienceRetriever(
+        embedder, ChromaExperienceIndex(client, **dims), ChromaLessonIndex(client, **dims)
+    )
+
+
+def test_warmed_option_judgments_are_answered_without_fetching_their_records(
+    embedder: Any, tmp_path: Path
+) -> None:
+    """What the service does when it opens a store: the option judgments are kept fetched (in pages), and a
+    step's query then asks Chroma for ids and distances only, with the same answer as a cold index gives."""
+    cold = _chroma_retriever(embedder, tmp_path / "chroma")
+    cold.add(_judged())
+    goal = embedder.embed(["Leave the bathroom"])[0]
+    options = embedder.embed(["a corridor with a door", "a sink and a bathtub"])
+    want = cold.option_judgments(goal, options, 2)
+    warm = _chroma_retriever(embedder, tmp_path / "chroma")  # another process opening the same store
+    index = warm.lessons
+    assert isinstance(index, ChromaLessonIndex)
+    index._batch = 1  # one record a page
+    assert index.warm("option") == 4
+    counted = index._collections["option"] = _CountedGets(index._collections["option"])  # type: ignore[assignment]
+    got = warm.option_judgments(goal, options, 2)
+    assert counted.gets == 0
+    assert [[(h.lesson, h.experience_id) for h in hits] for hits in got] == [
+        [(h.lesson, h.experience_id) for h in hits] for hits in want
+    ]
+    assert [h.similarity for h in got[0]] == pytest.approx([h.similarity for h in want[0]], abs=1e-6)
+    with pytest.raises(ValueError, match="read whole"):
+        index.warm("stop_state")
+
+
+def test_a_searched_lesson_written_with_its_json_as_document_is_still_found(
+    embedder: Any, tmp_path: Path
+) -> None:
+    """Records from before the lesson JSON moved into the metadata keep it in their document: a query fetches
+    it from there, as a warm-up does."""
+    retriever = _chroma_retriever(embedder, tmp_path / "chroma")
+    index = retriever.lessons
+    assert isinstance(index, ChromaLessonIndex)
+    lesson = _move("Exit the bathroom", "a hallway with a door")
+    index._collections["move"].add(
+        ids=["exp_old:0:digest"],
+        embeddings=embedder.embed([lesson.goal]),
+        documents=[lesson.model_dump_json()],
+        metadatas=[{"experience_id": "exp_old", "version": 1, "trust": 1.0}],
+    )
+    (hits,) = retriever.lessons_for(["Exit the bathroom"], "move", 1)
+    assert hits[0].lesson == lesson and hits[0].experience_id == "exp_old"
+    fresh = ChromaLessonIndex(index.client, model_name=embedder.model_name, dimension=embedder.dimension)
+    assert fresh.warm("move") == 1 and fresh._fetched["exp_old:0:digest"].lesson == lesson
+
+
+def test_the_service_keeps_a_store_option_judgments_fetched_in_the_background(
+    embedder: Any, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """app.bootstrap.warm_in_background: the option judgments end up fetched without the caller waiting for
+    them; a store that fails meanwhile is logged, and steps fetch as they go."""
+    import threading
+
+    from app.bootstrap import warm_in_background
+
+    retriever = _chroma_retriever(embedder, tmp_path / "chroma")
+    retriever.add(_judged())
+    index = retriever.lessons
+    assert isinstance(index, ChromaLessonIndex) and len(index._fetched) == 0
+    warm_in_background(index)
+    deadline = time.monotonic() + 20
+    while len(index._fetched) < 4 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert len(index._fetched) == 4
+
+    class Failing(ChromaLessonIndex):
+        def warm(self, kind: Any = "option", limit: int = 0) -> int:
+            raise ConnectionError("the store is down")
+
+    broken = Failing(index.client, model_name=embedder.model_name, dimension=embedder.dimension)
+    warm_in_background(broken)
+    for thread in threading.enumerate():
+        if thread.name == "sevln-warm-options":
+            thread.join(timeout=20)
+    assert "keeping the option judgments fetched failed" in caplog.text
