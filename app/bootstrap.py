@@ -127,8 +127,11 @@ def warm_in_background(lessons: ChromaLessonIndex) -> None:
     threading.Thread(target=run, name="sevln-warm-options", daemon=True).start()
 
 
-def fleet_retriever_opener(chroma: Any, embedder: Embedder) -> Callable[[str], ExperienceRetriever]:
-    """Opens a fleet's own Chroma collections (experiences and lessons) and a retriever over them."""
+def fleet_retriever_opener(
+    chroma: Any, embedder: Embedder, *, warm: bool = True
+) -> Callable[[str], ExperienceRetriever]:
+    """Opens a fleet's own Chroma collections (experiences and lessons) and a retriever over them (`warm`: and
+    starts keeping its option judgments fetched, for a process that serves steps)."""
 
     def open_fleet(fleet: str) -> ExperienceRetriever:
         index = ChromaExperienceIndex(
@@ -137,7 +140,8 @@ def fleet_retriever_opener(chroma: Any, embedder: Embedder) -> Callable[[str], E
         lessons = ChromaLessonIndex(
             chroma, model_name=embedder.model_name, dimension=embedder.dimension, fleet=fleet
         )
-        warm_in_background(lessons)
+        if warm:
+            warm_in_background(lessons)
         return ExperienceRetriever(embedder, index, lessons)
 
     return open_fleet
@@ -151,10 +155,12 @@ async def open_resources(
     llm: ChatModel | None = None,
     follow_events: bool = True,
     sync_index: bool = True,
+    warm_options: bool = True,
 ) -> Resources:
     """Create and connect everything the service needs (migrating SQL to head first). `follow_events=False`
     (`sevln worker`, which serves no stream) writes and rings events but does not tail the log;
-    `sync_index=False` leaves the experience outbox as it is (`sevln reindex`)."""
+    `sync_index=False` leaves the experience outbox as it is (`sevln reindex`); `warm_options=False` (the
+    worker, the CLI's index commands: no step to serve) leaves the option judgments to be fetched as met."""
     engine = create_engine(settings.sql_url)
     await upgrade_head(engine)
     db = Database(engine)
@@ -173,10 +179,11 @@ async def open_resources(
     lessons = await asyncio.to_thread(
         ChromaLessonIndex, chroma, model_name=embedder.model_name, dimension=embedder.dimension
     )
-    warm_in_background(lessons)
+    if warm_options:
+        warm_in_background(lessons)
     llm = llm if llm is not None else build_llm(settings)
     retriever = ExperienceRetriever(embedder, index, lessons)
-    retrievers = FleetRetrievers(retriever, fleet_retriever_opener(chroma, embedder))
+    retrievers = FleetRetrievers(retriever, fleet_retriever_opener(chroma, embedder, warm=warm_options))
     agent = build_agent(retriever, embedder, llm)
     bus = EventBus(settings.ws_queue_size)
     events = EventService(bus, metrics, db)

@@ -148,7 +148,7 @@ async def _reindex(settings: Settings) -> int:
     from app.bootstrap import close_resources, open_resources
     from app.observability import ServiceMetrics
 
-    resources = await open_resources(settings, ServiceMetrics(), sync_index=False)
+    resources = await open_resources(settings, ServiceMetrics(), sync_index=False, warm_options=False)
     try:
         return await resources.experiences.reindex()
     finally:
@@ -159,7 +159,9 @@ async def _check_index(settings: Settings) -> Any:
     from app.bootstrap import close_resources, open_resources
     from app.observability import ServiceMetrics
 
-    resources = await open_resources(settings, ServiceMetrics(), follow_events=False, sync_index=False)
+    resources = await open_resources(
+        settings, ServiceMetrics(), follow_events=False, sync_index=False, warm_options=False
+    )
     try:
         return await resources.experiences.divergence()
     finally:

@@ -106,7 +106,9 @@ def build_worker(
     from arq import Worker, cron, func
 
     async def startup(ctx: dict[str, Any]) -> None:
-        resources = await open_resources(settings, ServiceMetrics(), embedder=embedder, follow_events=False)
+        resources = await open_resources(
+            settings, ServiceMetrics(), embedder=embedder, follow_events=False, warm_options=False
+        )
         freeze_startup_objects()
         ctx["resources"] = resources
         ctx["settings"] = settings
