@@ -65,6 +65,30 @@ def test_the_lessons_figure_times_a_real_store_at_each_size(world: SyntheticWorl
         row["policy_step_with_lessons_ms"]["n"] == row["policy_step_without_lessons_ms"]["n"] == row["steps"]
     )
     assert row["lesson_hits_per_step_mean"] > 0  # the policy was given lessons to vote with
+    # the timed steps ran after the option judgments were kept fetched, as the service does: 9 in 20 are options
+    assert row["option_judgments_warmed"] == 225 and row["option_warm_s"] >= 0
+    assert "- 500: before the policy's steps, 225 option judgments kept fetched in" in markdown
+
+
+def test_an_in_process_run_keeps_a_loaded_store_option_judgments_fetched(
+    world: SyntheticWorld, embedder: Any, tmp_path: Path
+) -> None:
+    """`--store-from` loads a store as the service opens one: its option judgments kept fetched before the
+    first episode, so frozen runs' steps cost what the service's do."""
+    from app.adapters.chroma_lessons import ChromaLessonIndex
+    from bench.inprocess import InProcessBackend, build_agent, make_index
+
+    rng = random.Random(5)
+    experiences = [_reflection_experience(i, rng, ["kitchen", "sofa", "stairs", "door"]) for i in range(3)]
+    agent = build_agent(embedder, make_index(embedder, tmp_path), None)
+    backend = InProcessBackend(world, agent)
+    assert asyncio.run(backend.load(experiences)) == 3
+    lessons = agent.retriever.lessons
+    assert isinstance(lessons, ChromaLessonIndex)
+    options = [lesson for e in experiences for lesson in e.lessons if lesson.kind == "option"]
+    assert sorted(h.lesson.model_dump_json() for h in lessons._fetched.values()) == sorted(
+        lesson.model_dump_json() for lesson in options
+    )
 
 
 def test_the_lessons_figure_measures_a_fills_own_store_writing_its_last_experiences_as_reflections(
