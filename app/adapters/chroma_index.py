@@ -3,9 +3,10 @@
 The collection is named after the embedding model so a model change never mixes vectors. Each record carries the
 experience JSON (its retrieval view) in its metadata (`body`, compressed: app/adapters/record_body.py), so a query
 returns whole experiences; not as its document, which Chroma's local store full-text indexes at a cost no query
-here uses (a record written before keeps it there and is read from there). Only `active` experiences are kept in the collection:
-a quarantined or archived one is removed from it (SQL keeps it), so queries need no metadata filter, which in
-Chroma turns the HNSW search into a scan (368 ms instead of ~2 ms at 100k records, measured by `sevln bench perf`).
+here uses (a record written before keeps it there and is read from there). Only `active` experiences are kept
+in the collection: a quarantined or archived one is removed from it (SQL keeps it), so queries need no metadata
+filter, which in Chroma turns the HNSW search into a scan (368 ms instead of ~2 ms at 100k records, measured by
+`sevln bench perf`).
 """
 
 from __future__ import annotations

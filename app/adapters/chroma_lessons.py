@@ -156,7 +156,7 @@ class ChromaLessonIndex:
     def warm(self, kind: LessonKind = "option", limit: int = FETCHED_RECORDS) -> int:
         """Keep up to `limit` records of `kind` fetched, so that a step's query finds their lessons without a
         second round trip (which was ~3 of a step's ~7 ms for its option judgments on a 100k-lesson store):
-        the service warms the option judgments when it opens a store, in the background (~3 s for 45,000).
+        the service warms the option judgments when it opens a store, in the background (~2 s for 45,000).
         Page by page, so queries go on meanwhile. Returns how many records it read. Blocking."""
         if kind in WHOLE_KINDS:
             raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")

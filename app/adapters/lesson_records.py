@@ -88,7 +88,7 @@ def lesson_records(
 
 def lesson_body(lesson: Lesson) -> str:
     """A lesson's JSON without its empty fields (an option judgment has no right or wrong way, a move lesson no
-    state): a third shorter in a reflection's mix, and what a Chroma record carries costs its writer per byte.
+    state): a third shorter in a reflection's mix, and what a Chroma record carries costs its writer.
     Reading it back gives the same lesson."""
     empty = {name for name, value in lesson if value is None or value == "" or value == {}}
     return lesson.model_dump_json(exclude=empty)
