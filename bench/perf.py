@@ -258,8 +258,8 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
     `retriever` = ExperienceRetriever.retrieve_sync(k=2), i.e. a fresh (uncached) MiniLM embedding of a
     landmark query plus the index query.
     """
-    from app.adapters.chroma_index import BODY_KEY, ChromaExperienceIndex, make_client
-    from app.adapters.record_body import pack_body
+    from app.adapters.chroma_index import ChromaExperienceIndex, make_client
+    from app.adapters.record_body import BODY_KEY, pack_body
     from app.core.experience import Experience
     from app.core.landmarks import OBJECTS, ROOMS, STRUCTURES
     from app.core.retrieval import ExperienceRetriever

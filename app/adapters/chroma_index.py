@@ -21,13 +21,12 @@ from urllib.parse import urlparse
 import numpy as np
 
 from app.adapters.embedder import collection_safe
-from app.adapters.record_body import pack_body, unpack_body
+from app.adapters.record_body import BODY_KEY, pack_body, stored_body
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import StoreUnavailable
 
 COLLECTION_PREFIX = "sevln-exp-"
-BODY_KEY = "body"  # the metadata field holding a record's experience JSON
 
 
 def collection_name(model_name: str, fleet: str = DEFAULT_FLEET) -> str:
@@ -138,7 +137,7 @@ class ChromaExperienceIndex:
         return [
             (Experience.model_validate_json(body), 1.0 - float(dist))
             for meta, doc, dist in zip(metas, docs, dists, strict=True)
-            if (body := _body(meta, doc)) is not None
+            if (body := stored_body(meta, doc)) is not None
         ]
 
     def delete(self, ids: Sequence[str]) -> None:
@@ -170,11 +169,6 @@ class ChromaExperienceIndex:
         with self._lock, reachable():
             self.client.delete_collection(self.name)
             self._collection = self._open()
-
-
-def _body(metadata: Any, document: str | None) -> str | None:
-    body = (metadata or {}).get(BODY_KEY)
-    return unpack_body(body) if isinstance(body, str) else document
 
 
 def _metadata(exp: Experience) -> dict[str, str | int]:

@@ -25,7 +25,6 @@ from cachetools import LRUCache
 from app.adapters.chroma_index import fleet_collection, reachable
 from app.adapters.embedder import collection_safe
 from app.adapters.lesson_records import (
-    BODY_KEY,
     EUCLIDEAN_KINDS,
     KINDS,
     WHOLE_KINDS,
@@ -35,9 +34,8 @@ from app.adapters.lesson_records import (
     lesson_entries,
     lesson_records,
     lessons_in,
-    record_body,
 )
-from app.adapters.record_body import pack_body
+from app.adapters.record_body import BODY_KEY, pack_body, stored_body
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
@@ -132,7 +130,7 @@ class ChromaLessonIndex:
                 got = collection.get(ids=missing, include=["metadatas"])
                 old: list[str] = []  # records written before bodies moved to the metadata: their document
                 for rid, meta in zip(got["ids"], got.get("metadatas") or [], strict=True):
-                    body = record_body(None, meta)
+                    body = stored_body(meta, None)
                     if body is None:
                         old.append(rid)
                     else:
@@ -168,7 +166,7 @@ class ChromaLessonIndex:
                 for rid, doc, meta in zip(
                     got["ids"], got.get("documents") or [], got.get("metadatas") or [], strict=True
                 ):
-                    body = record_body(doc, meta)
+                    body = stored_body(meta, doc)
                     if body is not None and rid not in self._fetched:
                         self._fetched[rid] = hit_of(body, dict(meta or {}), 0.0)
             read += len(got["ids"])
@@ -216,7 +214,7 @@ class ChromaLessonIndex:
                 out += [
                     hit
                     for doc, meta in zip(docs, metas, strict=True)
-                    if (body := record_body(doc, meta)) is not None
+                    if (body := stored_body(meta, doc)) is not None
                     for hit in hits_of(body, dict(meta or {}))
                 ]
                 if len(got["ids"]) < self._batch:

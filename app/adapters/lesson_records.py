@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from app.adapters.record_body import unpack_body
 from app.core.experience import Experience
 from app.core.lessons import KEY_PARTS, LOOK_PARTS, Lesson, LessonKind
 from app.core.ports import LessonHit
@@ -29,10 +28,6 @@ LOOKS_KEY = "looks"  # the metadata field holding a record's look vectors: float
 # most of that call), with how many in LESSONS_KEY.
 WHOLE_KINDS: tuple[LessonKind, ...] = ("stop_state",)
 LESSONS_KEY = "lessons"
-# Where a Chroma record keeps its body (the lesson's JSON, a JSON list for a whole-read kind): metadata, not the
-# document, which Chroma full-text indexes at a cost no query here uses. Records written before keep it in the
-# document, and are read from there.
-BODY_KEY = "body"
 STOP_STATES_PER_RECORD = 16  # a record's body stays a few kB (what a record carries costs Chroma's writer)
 # A record as an index stores it: id, body (a lesson's JSON; for a whole-read kind a JSON list of lessons), key
 # vector, metadata.
@@ -123,13 +118,6 @@ def whole_record_id(experience: Experience, kind: LessonKind, start: int, body: 
     where = f"{experience.environment_id}\n{experience.metadata.get('path_id')}\n{body}"
     digest = hashlib.blake2b(where.encode(), digest_size=8).hexdigest()
     return f"{experience.id}:{kind}{start}:{digest}"
-
-
-def record_body(document: str | None, metadata: Any) -> str | None:
-    """A stored record's body: its metadata's (`record_body.pack_body`), or, for a record written before, its
-    document."""
-    body = (metadata or {}).get(BODY_KEY)
-    return unpack_body(body) if isinstance(body, str) else document
 
 
 def lessons_in(metadata: dict[str, Any] | None) -> int:

@@ -1,4 +1,5 @@
-"""How a Chroma record carries a long JSON body: compressed (zlib, then base64) from COMPRESS_FROM characters on.
+"""How a Chroma record carries its JSON body: in its metadata, compressed (zlib, then base64) from COMPRESS_FROM
+characters on.
 
 Chroma's local writer pays for a long string in a record by what it contains, not only its length: adding one
 experience's 5 kB retrieval-view JSON to 3,600 of them took 27.8 ms p50 as a metadata string and 11.7 ms
@@ -11,7 +12,11 @@ from __future__ import annotations
 
 import base64
 import zlib
+from typing import Any
 
+# The metadata field a record keeps its body in (not the document, which Chroma's local store full-text indexes
+# at a cost no query here uses). Records written before keep it in the document, and are read from there.
+BODY_KEY = "body"
 COMPRESS_FROM = 1024
 LEVEL = 6
 
@@ -28,3 +33,9 @@ def unpack_body(stored: str) -> str:
     if stored[:1] in ("{", "["):
         return stored
     return zlib.decompress(base64.b64decode(stored)).decode("utf-8")
+
+
+def stored_body(metadata: Any, document: str | None) -> str | None:
+    """A stored record's body: its metadata's (`pack_body`), or, for a record written before, its document."""
+    body = (metadata or {}).get(BODY_KEY)
+    return unpack_body(body) if isinstance(body, str) else document
