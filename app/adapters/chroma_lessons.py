@@ -34,6 +34,7 @@ from app.adapters.lesson_records import (
     lesson_entries,
     lesson_records,
     lessons_in,
+    refuse_whole_kind,
 )
 from app.adapters.record_body import BODY_KEY, pack_body, stored_body
 from app.core.experience import Experience
@@ -108,8 +109,7 @@ class ChromaLessonIndex:
         documents and metadata is most of a query's cost, and a session's steps ask for many of the same
         judgments (in closed loop this halves the policy's per-step time; docs/benchmarks.md). A record's id
         stands for one lesson (`record_id`), so what was fetched stays right."""
-        if kind in WHOLE_KINDS:
-            raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")
+        refuse_whole_kind(kind)
         queries = np.asarray(vectors, dtype=np.float32).reshape(-1, key_dimension(kind, self.dimension))
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
@@ -156,8 +156,7 @@ class ChromaLessonIndex:
         second round trip (which was ~3 of a step's ~7 ms for its option judgments on a 100k-lesson store):
         the service warms the option judgments when it opens a store, in the background (~2 s for 45,000).
         Page by page, so queries go on meanwhile. Returns how many records it read. Blocking."""
-        if kind in WHOLE_KINDS:
-            raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")
+        refuse_whole_kind(kind)
         read = 0
         while read < limit:
             page = min(self._batch, limit - read)

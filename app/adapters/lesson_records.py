@@ -41,6 +41,12 @@ def key_dimension(kind: LessonKind, embedding_dimension: int) -> int:
     return embedding_dimension * KEY_PARTS[kind]
 
 
+def refuse_whole_kind(kind: LessonKind) -> None:
+    """ValueError with a sentence for a vector search (or a warm-up for one) of a kind read whole."""
+    if kind in WHOLE_KINDS:
+        raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")
+
+
 def lesson_records(
     experiences: Sequence[Experience], vectors: Sequence[Sequence[np.ndarray]], dimension: int
 ) -> dict[LessonKind, list[Record]]:

@@ -8,12 +8,12 @@ import numpy as np
 
 from app.adapters.lesson_records import (
     KINDS,
-    WHOLE_KINDS,
     hit_of,
     hits_of,
     lesson_entries,
     lesson_records,
     lessons_in,
+    refuse_whole_kind,
 )
 from app.core.experience import Experience
 from app.core.lessons import LessonKind
@@ -41,8 +41,7 @@ class InMemoryLessonIndex:
             self._matrix[kind] = None
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
-        if kind in WHOLE_KINDS:
-            raise ValueError(f"{kind} lessons are read whole (lessons_of), never searched by vector")
+        refuse_whole_kind(kind)
         queries = np.asarray(vectors, dtype=np.float32)
         queries = queries.reshape(len(queries), -1) if queries.size else queries.reshape(0, 0)
         if k <= 0 or not self._rows[kind]:
