@@ -11,6 +11,7 @@ filter, which in Chroma turns the HNSW search into a scan (368 ms instead of ~2 
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -27,6 +28,13 @@ from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import StoreUnavailable
 
 COLLECTION_PREFIX = "sevln-exp-"
+# How many records Chroma's HNSW index takes before it persists them. Until then its local writer reads back every
+# record not yet persisted on each write: at Chroma's default (1,000) a one-record write into a 3,650-record
+# collection costs 13.8 ms p50, at 100 it costs 5.5 (benchmarks.md, "Session 19"); persisting 100 records at a
+# time is incremental, so the bulk load is no slower.
+SYNC_THRESHOLD = 100
+
+log = logging.getLogger(__name__)
 
 
 def collection_name(model_name: str, fleet: str = DEFAULT_FLEET) -> str:
@@ -40,6 +48,25 @@ def fleet_collection(name: str, fleet: str) -> str:
     if fleet == DEFAULT_FLEET:
         return name[:63]
     return f"{name[: 63 - len(fleet) - 2]}--{fleet}"
+
+
+def open_collection(client: Any, name: str, *, space: str, metadata: dict[str, Any]) -> Any:
+    """Open (or create) the collection `name`: our own vectors in `space`, persisted every SYNC_THRESHOLD
+    records. A collection made before with another threshold is changed to it, which Chroma applies from the
+    next time a process opens the store."""
+    collection = client.get_or_create_collection(
+        name,
+        embedding_function=None,
+        configuration={"hnsw": {"space": space, "sync_threshold": SYNC_THRESHOLD}},
+        metadata=metadata,
+    )
+    hnsw = (getattr(collection, "configuration_json", None) or {}).get("hnsw") or {}
+    if hnsw.get("sync_threshold") != SYNC_THRESHOLD:
+        try:
+            collection.modify(configuration={"hnsw": {"sync_threshold": SYNC_THRESHOLD}})
+        except Exception:  # noqa: BLE001 - a store that keeps its threshold still works, only writes slower
+            log.warning("could not set %s's sync threshold to %d", name, SYNC_THRESHOLD, exc_info=True)
+    return collection
 
 
 @contextmanager
@@ -89,10 +116,10 @@ class ChromaExperienceIndex:
         self._collection = self._open()
 
     def _open(self) -> Any:
-        return self.client.get_or_create_collection(
+        return open_collection(
+            self.client,
             self.name,
-            embedding_function=None,
-            configuration={"hnsw": {"space": "cosine"}},
+            space="cosine",
             metadata={"embedding_model": self.model_name, "dimension": self.dimension},
         )
 

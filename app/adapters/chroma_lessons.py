@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from cachetools import LRUCache
 
-from app.adapters.chroma_index import fleet_collection, reachable
+from app.adapters.chroma_index import fleet_collection, open_collection, reachable
 from app.adapters.embedder import collection_safe
 from app.adapters.lesson_records import (
     EUCLIDEAN_KINDS,
@@ -70,10 +70,10 @@ class ChromaLessonIndex:
         self._held: dict[str, int] = {}
 
     def _open(self, kind: LessonKind) -> Any:
-        return self.client.get_or_create_collection(
+        return open_collection(
+            self.client,
             lesson_collection_name(kind, self.model_name, self.fleet),
-            embedding_function=None,
-            configuration={"hnsw": {"space": "l2" if kind in EUCLIDEAN_KINDS else "cosine"}},
+            space="l2" if kind in EUCLIDEAN_KINDS else "cosine",
             metadata={
                 "embedding_model": self.model_name,
                 "dimension": key_dimension(kind, self.dimension),

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from app.adapters.chroma_index import ChromaExperienceIndex, collection_name, make_client
 from app.adapters.memory_index import InMemoryExperienceIndex
@@ -142,3 +143,82 @@ def test_a_long_body_is_stored_compressed_and_a_short_one_as_it_is() -> None:
     packed = pack_body(long)
     assert packed[0] not in "{[" and len(packed) < len(long) / 4
     assert unpack_body(packed) == long
+
+
+def _unpersisted(path: Path) -> int:
+    """How many records Chroma's log holds that its HNSW index has not yet persisted: what its local writer
+    reads back on every write (the log is purged up to what every segment has persisted)."""
+    import sqlite3
+
+    with sqlite3.connect(path / "chroma.sqlite3") as db:
+        return int(db.execute("SELECT COUNT(*) FROM embeddings_queue").fetchone()[0])
+
+
+def test_every_collection_persists_every_sync_threshold_records_so_writes_read_back_little(
+    tmp_path: Path,
+) -> None:
+    """At Chroma's default (1,000) each write re-read up to 999 unpersisted records, so an experience's
+    one-record write cost more than twice what it does at SYNC_THRESHOLD (benchmarks.md, "Session 19")."""
+    from app.adapters.chroma_index import SYNC_THRESHOLD
+    from app.adapters.chroma_lessons import ChromaLessonIndex
+
+    client = make_client(path=tmp_path / "c")
+    index = ChromaExperienceIndex(client, model_name="test-model", dimension=8)
+    lessons = ChromaLessonIndex(client, model_name="test-model", dimension=8)
+    collections = [index._collection, *lessons._collections.values()]
+    assert {c.configuration_json["hnsw"]["sync_threshold"] for c in collections} == {SYNC_THRESHOLD}
+    rng = np.random.default_rng(0)
+    for i in range(25):  # 25 writes of 10, as reflections write: the log never holds more than a threshold
+        exps = [Experience(id=f"exp_{i}_{j}", landmarks=["x"], instruction="go") for j in range(10)]
+        index.upsert(exps, rng.standard_normal((10, 8)).astype(np.float32))
+        assert _unpersisted(tmp_path / "c") <= 110  # at Chroma's default all 250 stay
+    assert index.count() == 250
+
+
+def test_a_collection_made_with_chromas_default_threshold_is_changed_on_open(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A store made before keeps its records and gets the threshold (Chroma applies it from the next process
+    that opens the store); where Chroma refuses the change, the index still opens and works, with a warning."""
+    from app.adapters.chroma_index import SYNC_THRESHOLD
+
+    client = make_client(path=tmp_path / "c")
+    name = collection_name("test-model")
+    old = client.get_or_create_collection(
+        name, embedding_function=None, configuration={"hnsw": {"space": "cosine"}}
+    )
+    old.add(ids=["e0"], embeddings=[[1.0] * 8], metadatas=[{"status": "active"}])
+    assert old.configuration_json["hnsw"]["sync_threshold"] == 1000
+    index = ChromaExperienceIndex(client, model_name="test-model", dimension=8)
+    assert index._collection.configuration_json["hnsw"]["sync_threshold"] == SYNC_THRESHOLD
+    assert index.ids() == ["e0"]
+    reopened = make_client(path=tmp_path / "c").get_collection(name)
+    assert reopened.configuration_json["hnsw"]["sync_threshold"] == SYNC_THRESHOLD
+
+    class Refusing:  # a Chroma that will not change a collection's configuration (a server of another version)
+        def __init__(self, inner: Any) -> None:
+            self.inner = inner
+
+        def __getattr__(self, attr: str) -> Any:
+            return getattr(self.inner, attr)
+
+        def modify(self, **_: Any) -> None:
+            raise ValueError("configuration cannot be changed")
+
+    class RefusingClient:
+        def __init__(self, inner: Any) -> None:
+            self.inner = inner
+
+        def __getattr__(self, attr: str) -> Any:
+            return getattr(self.inner, attr)
+
+        def get_or_create_collection(self, *args: Any, **kwargs: Any) -> Any:
+            return Refusing(self.inner.get_or_create_collection(*args, **kwargs))
+
+    other = make_client(path=tmp_path / "d")
+    other.get_or_create_collection(name, embedding_function=None, configuration={"hnsw": {"space": "cosine"}})
+    with caplog.at_level("WARNING", logger="app.adapters.chroma_index"):
+        kept = ChromaExperienceIndex(RefusingClient(other), model_name="test-model", dimension=8)
+    assert "could not set" in caplog.text and name in caplog.text
+    kept.upsert([Experience(id="e1", landmarks=["x"], instruction="go")], np.ones((1, 8), dtype=np.float32))
+    assert kept.ids() == ["e1"]
