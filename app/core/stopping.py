@@ -10,6 +10,7 @@ was chosen and what it achieves.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -18,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from app.core.lessons import Lesson
+
+log = logging.getLogger(__name__)
 
 # The numbers a stop-state judgment is indexed by, each divided by its scale (about one standard deviation in
 # judged states of r2r:train): the index is the judgments' store (SQL keeps the record), the model reads them all.
@@ -133,6 +136,18 @@ class StopModel:
         self.regressor = regressor
         self.rows = rows
         self.unknown = unknown  # features no judged state had (an older store's): read as 0, not learnt from
+        try:
+            self._trees: FlatTrees | None = FlatTrees(regressor)
+        except (
+            AttributeError,
+            KeyError,
+            TypeError,
+            ValueError,
+        ):  # a scikit-learn that keeps its trees otherwise
+            log.warning(
+                "stop model: predicting with scikit-learn (its trees could not be read)", exc_info=True
+            )
+            self._trees = None
 
     @classmethod
     def fit(cls, lessons: Sequence[Lesson], min_rows: int) -> StopModel | None:
@@ -157,5 +172,57 @@ class StopModel:
     def estimate(self, state: Mapping[str, float]) -> StopEstimate:
         row = state_row(state)
         row[self.unknown] = 0.0
-        advantage = float(self.regressor.predict(row[None, :])[0])
+        if self._trees is not None:
+            advantage = self._trees.predict(row.tolist())
+        else:
+            advantage = float(self.regressor.predict(row[None, :])[0])
         return StopEstimate(advantage=advantage, rows=self.rows)
+
+
+class FlatTrees:
+    """A fitted HistGradientBoostingRegressor's trees as lists, walked for one row in Python: the same
+    comparisons and the same sum in the same order as its `predict` (bit for bit, tests/core/test_stopping.py),
+    without the OpenMP region `predict` opens for every tree, which made a step's estimate ~3.4 ms p50 on two
+    cores for ~80 trees (benchmarks.md, "Session 19"). Reads the regressor's fitted trees (`_predictors`, its
+    private attribute); where they are not there as expected, StopModel predicts with scikit-learn."""
+
+    def __init__(self, regressor: Any) -> None:
+        baseline = np.asarray(regressor._baseline_prediction, dtype=np.float64).ravel()
+        if baseline.shape != (1,):
+            raise ValueError("a stop model predicts one number")
+        self.baseline = float(baseline[0])
+        self.trees: list[
+            tuple[list[int], list[float], list[bool], list[int], list[int], list[bool], list[float]]
+        ]
+        self.trees = []
+        for (predictor,) in regressor._predictors:
+            nodes = predictor.nodes
+            if np.asarray(nodes["is_categorical"]).any():
+                raise ValueError("a categorical split")
+            self.trees.append(
+                (
+                    nodes["feature_idx"].tolist(),
+                    nodes["num_threshold"].astype(np.float64).tolist(),
+                    nodes["missing_go_to_left"].astype(bool).tolist(),
+                    nodes["left"].tolist(),
+                    nodes["right"].tolist(),
+                    nodes["is_leaf"].astype(bool).tolist(),
+                    nodes["value"].astype(np.float64).tolist(),
+                )
+            )
+
+    def predict(self, row: Sequence[float]) -> float:
+        """The regression for one row of floats (NaN for a missing feature, sent the way its split learnt)."""
+        raw = 0.0 + self.baseline
+        for feature, threshold, missing_left, left, right, leaf, value in self.trees:
+            node = 0
+            while not leaf[node]:
+                x = row[feature[node]]
+                if x != x:  # NaN
+                    node = left[node] if missing_left[node] else right[node]
+                elif x <= threshold[node]:
+                    node = left[node]
+                else:
+                    node = right[node]
+            raw += value[node]
+        return raw

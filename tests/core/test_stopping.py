@@ -112,3 +112,53 @@ def test_only_a_stop_state_judgment_carries_a_state() -> None:
             state={f"f{i}": 1.0 for i in range(17)},  # more numbers than a state holds
             verdict="go_on",
         )
+
+
+def _noisy_judgments(n: int, seed: int) -> list[Lesson]:
+    """Judged states of every feature, some missing (an older store's), with noisy verdicts: trees of many
+    splits, some sending missing values left and some right."""
+    rng = random.Random(seed)
+    out = []
+    for _ in range(n):
+        state = {f: round(abs(rng.gauss(3.0, 2.0)), 3) for f in STOP_FEATURES if rng.random() > 0.15}
+        state.setdefault("moves", 1.0)
+        here = state.get("final_sim", 0.0) + 0.3 * rng.gauss(0, 1) > 3.5
+        after = state.get("moves", 0.0) + rng.gauss(0, 1) > 4.0
+        out.append(_judged(state, "stop_here" if here else "go_on", "stop_here" if after else "go_on"))
+    return out
+
+
+def test_a_step_estimate_is_exactly_what_scikit_learn_predicts() -> None:
+    """The model walks its trees itself (no OpenMP region per tree, ~3.4 ms a step on two cores): the same
+    number, bit for bit, as the regressor's predict, missing features included."""
+    import numpy as np
+
+    model = StopModel.fit(_noisy_judgments(6000, 1), min_rows=500)
+    assert model is not None and model._trees is not None
+    assert model.regressor.n_iter_ > 20  # enough trees to mean something
+    rng = random.Random(2)
+    for _ in range(400):
+        state = {f: round(rng.gauss(3.0, 2.5), 3) for f in STOP_FEATURES if rng.random() > 0.25}
+        row = state_row(state)
+        row[model.unknown] = 0.0
+        assert model.estimate(state).advantage == float(model.regressor.predict(row[None, :])[0])
+    assert np.isnan(state_row({"moves": 1.0})).any()  # the rows above did miss features
+
+
+def test_a_model_whose_trees_cannot_be_read_predicts_with_scikit_learn(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    fitted = StopModel.fit(_episodes(120), min_rows=500)
+    assert fitted is not None
+
+    class Opaque:  # a scikit-learn that keeps its trees some other way
+        def __init__(self, inner: object) -> None:
+            self.inner = inner
+
+        def predict(self, x: object) -> object:
+            return self.inner.predict(x)  # type: ignore[attr-defined]
+
+    with caplog.at_level("WARNING", logger="app.core.stopping"):
+        model = StopModel(Opaque(fitted.regressor), fitted.rows, fitted.unknown)
+    assert model._trees is None and "predicting with scikit-learn" in caplog.text
+    assert model.estimate(_state(4.0, 0.7)) == fitted.estimate(_state(4.0, 0.7))
