@@ -136,18 +136,14 @@ class StopModel:
         self.regressor = regressor
         self.rows = rows
         self.unknown = unknown  # features no judged state had (an older store's): read as 0, not learnt from
+        self._trees: FlatTrees | None = None
         try:
-            self._trees: FlatTrees | None = FlatTrees(regressor)
-        except (
-            AttributeError,
-            KeyError,
-            TypeError,
-            ValueError,
-        ):  # a scikit-learn that keeps its trees otherwise
+            self._trees = FlatTrees(regressor)
+        # A scikit-learn that keeps its trees some other way: predict with it, as before.
+        except (AttributeError, KeyError, TypeError, ValueError):
             log.warning(
                 "stop model: predicting with scikit-learn (its trees could not be read)", exc_info=True
             )
-            self._trees = None
 
     @classmethod
     def fit(cls, lessons: Sequence[Lesson], min_rows: int) -> StopModel | None:
