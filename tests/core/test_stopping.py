@@ -137,12 +137,14 @@ def test_a_step_estimate_is_exactly_what_scikit_learn_predicts() -> None:
     assert model is not None and model._trees is not None
     assert model.regressor.n_iter_ > 20  # enough trees to mean something
     rng = random.Random(2)
+    missing = 0
     for _ in range(400):
         state = {f: round(rng.gauss(3.0, 2.5), 3) for f in STOP_FEATURES if rng.random() > 0.25}
         row = state_row(state)
         row[model.unknown] = 0.0
+        missing += bool(np.isnan(row).any())
         assert model.estimate(state).advantage == float(model.regressor.predict(row[None, :])[0])
-    assert np.isnan(state_row({"moves": 1.0})).any()  # the rows above did miss features
+    assert missing > 300  # most rows miss a feature: where a split sends a missing value is checked too
 
 
 def test_a_model_whose_trees_cannot_be_read_predicts_with_scikit_learn(
