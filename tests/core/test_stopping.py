@@ -129,7 +129,7 @@ def _noisy_judgments(n: int, seed: int) -> list[Lesson]:
 
 
 def test_a_step_estimate_is_exactly_what_scikit_learn_predicts() -> None:
-    """The model walks its trees itself (no OpenMP region per tree, ~3.4 ms a step on two cores): the same
+    """The model walks its trees itself (no OpenMP region per tree, 0.75–3.45 ms a step on two cores): the same
     number, bit for bit, as the regressor's predict, missing features included."""
     import numpy as np
 
