@@ -111,17 +111,17 @@ def build_agent(retriever: ExperienceRetriever, embedder: Embedder, llm: ChatMod
 
 
 def warm_in_background(lessons: ChromaLessonIndex) -> None:
-    """Start keeping the store's option judgments fetched (ChromaLessonIndex.warm) in a thread of its own, off
-    the startup path: until it is done, steps fetch the judgments they meet, as they would anyway."""
+    """Start copying the store's option judgments into the process (ChromaLessonIndex.warm) in a thread of its
+    own, off the startup path: until it is done, steps ask Chroma for the judgments they meet."""
 
     def run() -> None:
         try:
             t0 = time.perf_counter()
             read = lessons.warm("option")
-            log.info("option judgments kept fetched: %d in %.1f s", read, time.perf_counter() - t0)
+            log.info("option judgments copied into the process: %d in %.1f s", read, time.perf_counter() - t0)
         except Exception:  # noqa: BLE001 - a store closed or unreachable meanwhile: steps fetch as they go
             log.warning(
-                "keeping the option judgments fetched failed; steps fetch them as they go", exc_info=True
+                "copying the option judgments into the process failed; steps ask Chroma", exc_info=True
             )
 
     threading.Thread(target=run, name="sevln-warm-options", daemon=True).start()

@@ -228,9 +228,9 @@ class InProcessBackend:
         return self.agent.retriever.index.count()
 
     async def load(self, experiences: list[Experience]) -> int:
-        """Index experiences (and their lessons) in batches, off the loop; then keep the option judgments fetched,
-        as the service does when it opens a store (app.bootstrap.warm_in_background), here before the first
-        episode."""
+        """Index experiences (and their lessons) in batches, off the loop; then copy the option judgments into the
+        process, as the service does when it opens a store (app.bootstrap.warm_in_background), here before the
+        first episode."""
         for start in range(0, len(experiences), LOAD_BATCH):
             await asyncio.to_thread(self.agent.retriever.add, experiences[start : start + LOAD_BATCH])
         warm = getattr(self.agent.retriever.lessons, "warm", None)

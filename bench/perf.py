@@ -609,8 +609,8 @@ class _LessonCosts:
         )
         # The stop model is fitted once for a store (seconds at 30k judgments), before the first step that asks.
         retriever.stop_model(None, BuiltinParams().stop_model_min_rows)
-        # As the service does when it opens a store (app.bootstrap.warm_in_background): the option judgments kept
-        # fetched, so a step asks Chroma for ids and distances only.
+        # As the service does when it opens a store (app.bootstrap.warm_in_background): the option judgments copied
+        # into the process, so a step searches them without a call into Chroma.
         t1 = time.perf_counter()
         warmed = lessons.warm("option")
         warm_s = time.perf_counter() - t1
@@ -929,8 +929,8 @@ def perf_markdown(result: dict[str, Any]) -> str:
         for size, row in ls["sizes"].items():
             if "option_warm_s" in row:
                 lines.append(
-                    f"- {size}: before the policy's steps, {row['option_judgments_warmed']} option judgments kept "
-                    f"fetched in {row['option_warm_s']:.2f} s"
+                    f"- {size}: before the policy's steps, {row['option_judgments_warmed']} option judgments copied "
+                    f"into the process in {row['option_warm_s']:.2f} s"
                 )
         lines += [
             "",
@@ -940,8 +940,8 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "ChromaLessonIndex.upsert of one reflection's experience with 27 lessons (12 option, 8 stop-state); "
             "experience write = its ChromaExperienceIndex.upsert; policy step = BuiltinPolicy.decide on the same "
             "context with the store's lessons, option judgments and stop model (fitted before the first step; the "
-            "option judgments kept fetched first, as the service does when it opens a store, while the option "
-            "judgments per step figure is taken before, cold) and with none (both orders in turn); the lesson "
+            "option judgments copied into the process first, as the service does when it opens a store, while the "
+            "option judgments per step figure is taken before, from Chroma) and with none (both orders in turn); the lesson "
             "write one kind per call = the same lessons written "
             "again, each kind in a call of its own. Lessons "
             "are 45 % option judgments, 30 % stop-state judgments, 20 % move and 5 % stop lessons, each move "

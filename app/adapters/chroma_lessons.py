@@ -15,7 +15,9 @@ indexed.
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -35,8 +37,10 @@ from app.adapters.lesson_records import (
     lesson_records,
     lessons_in,
     refuse_whole_kind,
+    with_similarity,
 )
 from app.adapters.record_body import BODY_KEY, pack_body, stored_body
+from app.adapters.resident_index import RESIDENT_MAX, ResidentIndex
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.lessons import LessonKind
@@ -46,6 +50,14 @@ COLLECTION_PREFIX = "sevln-lessons-"
 # Lessons kept in memory once fetched, the ones steps keep asking for: ~1 kB each, a move lesson ~4 kB with its
 # look vectors (about 80 MB when full, in a fill's mix of kinds).
 FETCHED_RECORDS = 50_000
+# The kind a step searches (its option judgments): where a process warms it, a copy of it lives in the process
+# (app/adapters/resident_index.py), filled RESIDENT_PAGE records at a time and checked against Chroma, for what
+# other processes wrote, at most every RESIDENT_SYNC_S seconds (as long as a session's lessons are remembered).
+RESIDENT_KIND: LessonKind = "option"
+RESIDENT_PAGE = 1000
+RESIDENT_SYNC_S = 30.0
+
+log = logging.getLogger(__name__)
 
 
 def lesson_collection_name(kind: LessonKind, model_name: str, fleet: str = DEFAULT_FLEET) -> str:
@@ -68,6 +80,10 @@ class ChromaLessonIndex:
         self._fetched: LRUCache[str, LessonHit] = LRUCache(maxsize=FETCHED_RECORDS)
         # How many lessons each record of a whole-read kind holds, by id (an id stands for one record's content).
         self._held: dict[str, int] = {}
+        # The in-process copy of RESIDENT_KIND, once `warm` made it; queries use it when it is `ready`.
+        self._resident: ResidentIndex | None = None
+        self._synced_at = 0.0
+        self._syncing = False
 
     def _open(self, kind: LessonKind) -> Any:
         return open_collection(
@@ -103,6 +119,17 @@ class ChromaLessonIndex:
                         embeddings=np.asarray([r[2] for r in chunk], dtype=np.float32),
                         metadatas=[{**r[3], BODY_KEY: pack_body(r[1])} for r in chunk],  # type: ignore[misc]
                     )
+            resident = self._resident
+            if resident is not None:  # this process's own writes show in its copy at once
+                if not fresh:
+                    resident.remove_experiences(ids)
+                rows = records[RESIDENT_KIND]
+                if rows:
+                    resident.add(
+                        [r[0] for r in rows],
+                        np.asarray([r[2] for r in rows], dtype=np.float32),
+                        [hit_of(r[1], dict(r[3]), 0.0) for r in rows],
+                    )
 
     def query(self, vectors: np.ndarray, k: int, kind: LessonKind) -> list[list[LessonHit]]:
         """Ask Chroma for ids and distances only, and fetch the lessons of ids not seen before: fetching
@@ -113,6 +140,10 @@ class ChromaLessonIndex:
         queries = np.asarray(vectors, dtype=np.float32).reshape(-1, key_dimension(kind, self.dimension))
         if k <= 0 or len(queries) == 0:
             return [[] for _ in range(len(queries))]
+        resident = self._resident if kind == RESIDENT_KIND else None
+        if resident is not None and resident.ready:  # no call into Chroma, and no wait on its lock
+            self._sync_soon()
+            return resident.search(queries, k)
         collection = self._collections[kind]
         with self._lock, reachable():  # an empty collection answers empty lists (no count() round trip)
             result = collection.query(query_embeddings=queries, n_results=k, include=["distances"])
@@ -144,7 +175,7 @@ class ChromaLessonIndex:
                             known[rid] = self._fetched[rid] = hit_of(doc, dict(meta or {}), 0.0)
         return [
             [
-                _with_similarity(known[rid], 1.0 - float(dist))
+                with_similarity(known[rid], 1.0 - float(dist))
                 for rid, dist in zip(row, dists, strict=True)
                 if rid in known
             ]
@@ -155,8 +186,18 @@ class ChromaLessonIndex:
         """Keep up to `limit` records of `kind` fetched, so that a step's query finds their lessons without a
         second round trip (which was ~3 of a step's ~7 ms for its option judgments on a 100k-lesson store):
         the service warms the option judgments when it opens a store, in the background (~2 s for 45,000).
-        Page by page, so queries go on meanwhile. Returns how many records it read. Blocking."""
+        Page by page, so queries go on meanwhile. Returns how many records it read. Blocking.
+
+        RESIDENT_KIND's records, up to RESIDENT_MAX, are instead copied into the process (`ResidentIndex`), so
+        that a step's option judgments are searched without a call into Chroma (~1 ms a call whatever the
+        collection holds, plus ~0.5 ms a query vector; docs/benchmarks.md, "Session 20")."""
         refuse_whole_kind(kind)
+        if kind == RESIDENT_KIND:
+            with self._lock, reachable():
+                count = int(self._collections[kind].count())
+            if count <= RESIDENT_MAX:
+                return self._copy_resident()
+            log.info("%d %s records: more than an in-process copy holds; steps ask Chroma", count, kind)
         read = 0
         while read < limit:
             page = min(self._batch, limit - read)
@@ -173,12 +214,73 @@ class ChromaLessonIndex:
                 break
         return read
 
+    def _copy_resident(self) -> int:
+        """Fill a new in-process copy of RESIDENT_KIND page by page (the records' keys, parsed lessons), then
+        bring it level with Chroma (`sync_resident`: what paging by offset missed while others wrote) and use it.
+        Until then queries ask Chroma; this process's writes go to the copy from the start."""
+        resident = ResidentIndex(key_dimension(RESIDENT_KIND, self.dimension))
+        with self._lock:
+            self._resident = resident
+        read = 0
+        while True:
+            with self._lock, reachable():
+                got = self._collections[RESIDENT_KIND].get(
+                    include=["embeddings", "documents", "metadatas"], limit=RESIDENT_PAGE, offset=read
+                )
+            resident.add(*_resident_rows(got))  # outside the lock: steps' Chroma queries go on
+            read += len(got["ids"])
+            if len(got["ids"]) < RESIDENT_PAGE:
+                break
+        self.sync_resident()
+        resident.ready = True
+        return read
+
+    def sync_resident(self) -> None:
+        """Make the in-process copy hold what Chroma holds: drop the records Chroma no longer has, fetch the ones
+        it lacks (another process's writes). Lists the collection's ids: ~50 ms at 45,000 records. Blocking."""
+        resident = self._resident
+        if resident is None:
+            return
+        with self._lock, reachable():
+            collection = self._collections[RESIDENT_KIND]
+            held = set(collection.get(include=[])["ids"])
+            have = resident.ids()
+            resident.remove_ids(have - held)
+            missing = sorted(held - have)
+            for start in range(0, len(missing), RESIDENT_PAGE):
+                got = collection.get(
+                    ids=missing[start : start + RESIDENT_PAGE],
+                    include=["embeddings", "documents", "metadatas"],
+                )
+                resident.add(*_resident_rows(got))
+            self._synced_at = time.monotonic()
+
+    def _sync_soon(self) -> None:
+        """Past RESIDENT_SYNC_S since the copy was last checked, check it in a thread of its own (one at a time):
+        the step that notices does not wait."""
+        if self._syncing or time.monotonic() - self._synced_at < RESIDENT_SYNC_S:
+            return
+        self._syncing = True
+
+        def run() -> None:
+            try:
+                self.sync_resident()
+            except Exception:  # noqa: BLE001 - a store unreachable for a while: the copy is checked again later
+                log.warning("checking the in-process option judgments against Chroma failed", exc_info=True)
+                self._synced_at = time.monotonic()
+            finally:
+                self._syncing = False
+
+        threading.Thread(target=run, name="sevln-resident-sync", daemon=True).start()
+
     def delete(self, experience_ids: Sequence[str]) -> None:
         if not experience_ids:
             return
         with self._lock, reachable():
             for collection in self._collections.values():
                 collection.delete(where={"experience_id": {"$in": list(experience_ids)}})
+            if self._resident is not None:
+                self._resident.remove_experiences(experience_ids)
 
     def count(self) -> int:
         return sum(self.kind_count(kind) for kind in KINDS)
@@ -238,9 +340,26 @@ class ChromaLessonIndex:
             self._collections = {kind: self._open(kind) for kind in KINDS}
             self._fetched.clear()  # a reindex may write the same lessons with more (their look vectors)
             self._held.clear()
+            if self._resident is not None:  # the collection is empty now, and so is its copy
+                self._resident = ResidentIndex(key_dimension(RESIDENT_KIND, self.dimension))
+                self._resident.ready = True
 
 
-def _with_similarity(hit: LessonHit, similarity: float) -> LessonHit:
-    """The hit with this query's similarity (the constructor: twice as fast as dataclasses.replace, and a step
-    makes a few hundred)."""
-    return LessonHit(hit.lesson, similarity, hit.experience_id, hit.environment_id, hit.path_id, hit.looks)
+def _resident_rows(got: dict[str, Any]) -> tuple[list[str], np.ndarray, list[LessonHit]]:
+    """(ids, keys, hits) of the records of a Chroma get with embeddings, documents and metadata that hold a
+    lesson."""
+    ids: list[str] = []
+    keys: list[np.ndarray] = []
+    hits: list[LessonHit] = []
+    embeddings = got.get("embeddings")
+    docs = got.get("documents") or [None] * len(got["ids"])
+    metas = got.get("metadatas") or [None] * len(got["ids"])
+    for rid, key, doc, meta in zip(
+        got["ids"], embeddings if embeddings is not None else [], docs, metas, strict=True
+    ):
+        body = stored_body(meta, doc)
+        if body is not None:
+            ids.append(rid)
+            keys.append(np.asarray(key, dtype=np.float32))
+            hits.append(hit_of(body, dict(meta or {}), 0.0))
+    return ids, np.asarray(keys, dtype=np.float32) if keys else np.zeros((0, 0), dtype=np.float32), hits

@@ -183,3 +183,9 @@ def _hit(lesson: Lesson, metadata: dict[str, Any], similarity: float) -> LessonH
         path_id=None if path is None else str(path),
         looks=looks,
     )
+
+
+def with_similarity(hit: LessonHit, similarity: float) -> LessonHit:
+    """The hit with this query's similarity (the constructor: twice as fast as dataclasses.replace, and a step
+    makes a few hundred)."""
+    return LessonHit(hit.lesson, similarity, hit.experience_id, hit.environment_id, hit.path_id, hit.looks)

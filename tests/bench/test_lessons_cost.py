@@ -65,16 +65,17 @@ def test_the_lessons_figure_times_a_real_store_at_each_size(world: SyntheticWorl
         row["policy_step_with_lessons_ms"]["n"] == row["policy_step_without_lessons_ms"]["n"] == row["steps"]
     )
     assert row["lesson_hits_per_step_mean"] > 0  # the policy was given lessons to vote with
-    # the timed steps ran after the option judgments were kept fetched, as the service does: 9 in 20 are options
+    # the timed steps ran after the option judgments were copied into the process, as the service does: 9 in 20
+    # are options
     assert row["option_judgments_warmed"] == 225 and row["option_warm_s"] >= 0
-    assert "- 500: before the policy's steps, 225 option judgments kept fetched in" in markdown
+    assert "- 500: before the policy's steps, 225 option judgments copied into the process in" in markdown
 
 
-def test_an_in_process_run_keeps_a_loaded_store_option_judgments_fetched(
+def test_an_in_process_run_copies_a_loaded_store_option_judgments_into_the_process(
     world: SyntheticWorld, embedder: Any, tmp_path: Path
 ) -> None:
-    """`--store-from` loads a store as the service opens one: its option judgments kept fetched before the
-    first episode, so frozen runs' steps cost what the service's do."""
+    """`--store-from` loads a store as the service opens one: its option judgments copied into the process
+    before the first episode, so frozen runs' steps search them as the service's do."""
     from app.adapters.chroma_lessons import ChromaLessonIndex
     from bench.inprocess import InProcessBackend, build_agent, make_index
 
@@ -86,7 +87,10 @@ def test_an_in_process_run_keeps_a_loaded_store_option_judgments_fetched(
     lessons = agent.retriever.lessons
     assert isinstance(lessons, ChromaLessonIndex)
     options = [lesson for e in experiences for lesson in e.lessons if lesson.kind == "option"]
-    assert sorted(h.lesson.model_dump_json() for h in lessons._fetched.values()) == sorted(
+    resident = lessons._resident
+    assert resident is not None and resident.ready
+    held = [h for h in resident._hits if h is not None]
+    assert sorted(h.lesson.model_dump_json() for h in held) == sorted(
         lesson.model_dump_json() for lesson in options
     )
 

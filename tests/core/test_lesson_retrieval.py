@@ -54,17 +54,20 @@ def _experiences() -> list[Any]:
     ]
 
 
-@pytest.fixture(params=["memory", "chroma"])
+@pytest.fixture(params=["memory", "chroma", "chroma-resident"])
 def retriever(request: pytest.FixtureRequest, embedder: Any, tmp_path: Path) -> ExperienceRetriever:
+    """Each lesson index; `chroma-resident` warmed as a serving process warms it, so that its option judgments
+    are searched in the process and every write after goes to that copy too."""
     if request.param == "memory":
         return ExperienceRetriever(
             embedder, InMemoryExperienceIndex(), InMemoryLessonIndex(embedder.dimension)
         )
     client = make_client(path=tmp_path / "chroma")
     dims = {"model_name": embedder.model_name, "dimension": embedder.dimension}
-    return ExperienceRetriever(
-        embedder, ChromaExperienceIndex(client, **dims), ChromaLessonIndex(client, **dims)
-    )
+    lessons = ChromaLessonIndex(client, **dims)
+    if request.param == "chroma-resident":
+        assert lessons.warm("option") == 0 and lessons._resident is not None and lessons._resident.ready
+    return ExperienceRetriever(embedder, ChromaExperienceIndex(client, **dims), lessons)
 
 
 def test_lessons_are_found_by_goal_and_kind(retriever: ExperienceRetriever) -> None:
@@ -623,8 +626,8 @@ def test_a_searched_lesson_written_with_its_json_as_document_is_still_found(
 def test_the_service_keeps_a_store_option_judgments_fetched_in_the_background(
     embedder: Any, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    """app.bootstrap.warm_in_background: the option judgments end up fetched without the caller waiting for
-    them; a store that fails meanwhile is logged, and steps fetch as they go."""
+    """app.bootstrap.warm_in_background: the option judgments end up copied into the process without the caller
+    waiting for them; a store that fails meanwhile is logged, and steps ask Chroma as they go."""
     import threading
 
     from app.bootstrap import warm_in_background
@@ -632,12 +635,12 @@ def test_the_service_keeps_a_store_option_judgments_fetched_in_the_background(
     retriever = _chroma_retriever(embedder, tmp_path / "chroma")
     retriever.add(_judged())
     index = retriever.lessons
-    assert isinstance(index, ChromaLessonIndex) and len(index._fetched) == 0
+    assert isinstance(index, ChromaLessonIndex) and index._resident is None
     warm_in_background(index)
     deadline = time.monotonic() + 20
-    while len(index._fetched) < 4 and time.monotonic() < deadline:
+    while not (index._resident and index._resident.ready) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert len(index._fetched) == 4
+    assert index._resident is not None and index._resident.ready and len(index._resident) == 4
 
     class Failing(ChromaLessonIndex):
         def warm(self, kind: Any = "option", limit: int = 0) -> int:
@@ -648,4 +651,4 @@ def test_the_service_keeps_a_store_option_judgments_fetched_in_the_background(
     for thread in threading.enumerate():
         if thread.name == "sevln-warm-options":
             thread.join(timeout=20)
-    assert "keeping the option judgments fetched failed" in caplog.text
+    assert "copying the option judgments into the process failed" in caplog.text
