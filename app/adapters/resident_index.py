@@ -8,7 +8,8 @@ within RESIDENT_SYNC_S (ChromaLessonIndex)."""
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 
 import faiss
 import numpy as np
@@ -27,9 +28,18 @@ RESIDENT_MAX = 150_000
 # are built into a new graph.
 REBUILD_SHARE = 0.25
 
-# Searches of a few vectors: one thread (an OpenMP team woken per query costs more than it saves). This is FAISS's
-# own OpenMP runtime, apart from torch's and scikit-learn's.
-faiss.omp_set_num_threads(1)
+
+@contextmanager
+def _one_openmp_thread() -> Iterator[None]:
+    """FAISS on one OpenMP thread for the call: a graph that does not depend on threads' timing (a frozen store
+    answers alike on every load), and no team of threads woken for a step's few vectors. FAISS shares torch's
+    OpenMP runtime and the setting is the calling thread's own, so it is put back after."""
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
 
 
 class ResidentIndex:
@@ -71,7 +81,8 @@ class ResidentIndex:
             if vectors.shape[1] != self.dimension:
                 raise ValueError(f"keys are {vectors.shape[1]} wide; this index holds {self.dimension}")
             start = len(self._ids)
-            self._graph.add(vectors)
+            with _one_openmp_thread():
+                self._graph.add(vectors)
             for n, i in enumerate(fresh):
                 label = start + n
                 self._ids.append(ids[i])
@@ -123,7 +134,8 @@ class ResidentIndex:
         self._graph = self._new_graph()
         self._ids, self._hits, self._label, self._by_experience = [], [], {}, {}
         if live:
-            self._graph.add(np.ascontiguousarray(keys, dtype=np.float32))
+            with _one_openmp_thread():
+                self._graph.add(np.ascontiguousarray(keys, dtype=np.float32))
         for label, (rid, hit) in enumerate(zip(ids, hits, strict=True)):
             assert hit is not None
             self._ids.append(rid)
@@ -150,7 +162,8 @@ class ResidentIndex:
                 # The selector reads the bitmap in place: `bits` keeps it alive through the search.
                 bits = self._live_bits
                 params.sel = faiss.IDSelectorBitmap(total, faiss.swig_ptr(bits))
-            sims, labels = self._graph.search(queries, min(k, len(self._label)), params=params)
+            with _one_openmp_thread():
+                sims, labels = self._graph.search(queries, min(k, len(self._label)), params=params)
             return [
                 [
                     with_similarity(hit, float(sim))

@@ -79,6 +79,33 @@ def test_removed_records_are_never_found_and_a_graph_mostly_removed_is_built_ane
     assert index.search(query[None, :], 5) == [[]]
 
 
+def test_the_same_records_build_the_same_graph_and_torch_keeps_its_threads() -> None:
+    """One OpenMP thread for FAISS's calls, set for the call only: the graph is byte for byte the same on every
+    build (a frozen store answers alike on every load), and torch, which shares the OpenMP runtime, keeps the
+    threads it was given."""
+    import faiss
+    import torch
+
+    before, openmp = torch.get_num_threads(), faiss.omp_get_max_threads()
+    torch.set_num_threads(2)
+    faiss.omp_set_num_threads(2)  # this thread's OpenMP setting, which torch's parallel regions read too
+    try:
+        keys = _unit(2000, 64, 6)
+        ids, hits = [f"r{i}" for i in range(2000)], [_hit(i, f"e{i % 50}") for i in range(2000)]
+        graphs = []
+        for _ in range(2):
+            index = ResidentIndex(64)
+            index.add(ids[:1500], keys[:1500], hits[:1500])
+            index.add(ids[1500:], keys[1500:], hits[1500:])
+            index.search(keys[:3], 10)
+            graphs.append(faiss.serialize_index(index._graph).tobytes())
+            assert torch.get_num_threads() == 2 and faiss.omp_get_max_threads() == 2
+        assert graphs[0] == graphs[1]
+    finally:
+        torch.set_num_threads(before)
+        faiss.omp_set_num_threads(openmp)
+
+
 def _option(goal: str, option: str, verdict: str) -> Lesson:
     return Lesson(kind="option", goal=goal, step_index=0, option_text=option, verdict=verdict)  # type: ignore[arg-type]
 
