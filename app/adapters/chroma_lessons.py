@@ -237,7 +237,8 @@ class ChromaLessonIndex:
 
     def sync_resident(self) -> None:
         """Make the in-process copy hold what Chroma holds: drop the records Chroma no longer has, fetch the ones
-        it lacks (another process's writes). Lists the collection's ids: ~50 ms at 45,000 records. Blocking."""
+        it lacks (another process's writes). Lists the collection's ids under the lock: ~110 ms at 44,000
+        records on a 2-core machine (benchmarks.md, "Session 20"). Blocking."""
         resident = self._resident
         if resident is None:
             return
