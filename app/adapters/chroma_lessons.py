@@ -222,16 +222,22 @@ class ChromaLessonIndex:
         with self._lock:
             self._resident = resident
         read = 0
-        while True:
-            with self._lock, reachable():
-                got = self._collections[RESIDENT_KIND].get(
-                    include=["embeddings", "documents", "metadatas"], limit=RESIDENT_PAGE, offset=read
-                )
-            resident.add(*_resident_rows(got))  # outside the lock: steps' Chroma queries go on
-            read += len(got["ids"])
-            if len(got["ids"]) < RESIDENT_PAGE:
-                break
-        self.sync_resident()
+        try:
+            while True:
+                with self._lock, reachable():
+                    got = self._collections[RESIDENT_KIND].get(
+                        include=["embeddings", "documents", "metadatas"], limit=RESIDENT_PAGE, offset=read
+                    )
+                resident.add(*_resident_rows(got))  # outside the lock: steps' Chroma queries go on
+                read += len(got["ids"])
+                if len(got["ids"]) < RESIDENT_PAGE:
+                    break
+            self.sync_resident()
+        except BaseException:  # a copy left half made would only grow: steps go on asking Chroma
+            with self._lock:
+                if self._resident is resident:
+                    self._resident = None
+            raise
         resident.ready = True
         return read
 

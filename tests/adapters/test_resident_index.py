@@ -16,7 +16,7 @@ from app.adapters.chroma_index import make_client
 from app.adapters.chroma_lessons import ChromaLessonIndex
 from app.adapters.resident_index import ResidentIndex
 from app.core.lessons import Lesson
-from app.core.ports import LessonHit
+from app.core.ports import LessonHit, StoreUnavailable
 from app.core.retrieval import ExperienceRetriever, key_vector
 from tests import factories as make
 
@@ -251,3 +251,30 @@ def test_the_copy_holds_what_a_key_vector_pair_reads_like(embedder: Any, tmp_pat
     want = float(key_vector([goal, option]) @ key_vector([stored_goal, stored]))
     assert hits[0].similarity == pytest.approx(want, abs=1e-5)
     assert hits[0].similarity == pytest.approx((goal @ stored_goal + option @ stored) / 2, abs=1e-5)
+
+
+def test_a_copy_that_fails_half_way_is_dropped_and_steps_ask_chroma(
+    embedder: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    api, _ = _two_processes(embedder, tmp_path / "chroma")
+    api.add([_experience(f"exp_{i}", text) for i, text in enumerate(["a door", "a sink", "stairs"])])
+    lessons = api.lessons
+    assert isinstance(lessons, ChromaLessonIndex)
+    inner = lessons._collections["option"]
+
+    class GoneAfterOnePage:
+        def __getattr__(self, name: str) -> Any:
+            return getattr(inner, name)
+
+        def get(self, **kwargs: Any) -> Any:
+            if kwargs.get("offset", 0) > 0:
+                raise ConnectionError("the store went away")
+            return inner.get(**kwargs)
+
+    lessons._collections["option"] = GoneAfterOnePage()
+    monkeypatch.setattr(chroma_lessons, "RESIDENT_PAGE", 2)
+    with pytest.raises(StoreUnavailable, match="cannot be reached"):
+        lessons.warm("option")
+    assert lessons._resident is None  # not a half copy that would only grow
+    lessons._collections["option"] = inner
+    assert _ask(api, embedder, "a door")[0] == ("exp_0", "the_way")  # from Chroma
