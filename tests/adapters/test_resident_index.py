@@ -158,6 +158,14 @@ def _warmed_with_a_door(
     return api, worker, lessons
 
 
+def _three_judged(embedder: Any, path: Path) -> tuple[ExperienceRetriever, ChromaLessonIndex]:
+    """A store of three judgments (a door, a sink, stairs: each the way), not warmed."""
+    api, _ = _two_processes(embedder, path / "chroma")
+    api.add([_experience(f"exp_{i}", text) for i, text in enumerate(["a door", "a sink", "stairs"])])
+    assert isinstance(api.lessons, ChromaLessonIndex)
+    return api, api.lessons
+
+
 def _ask(retriever: ExperienceRetriever, embedder: Any, option: str, k: int = 5) -> list[tuple[str, str]]:
     goal = embedder.embed(["Leave the bathroom"])[0]
     (hits,) = retriever.option_judgments(goal, embedder.embed([option]), k)
@@ -222,10 +230,7 @@ def test_a_check_that_fails_is_logged_and_steps_go_on_from_the_copy(
 def test_a_store_too_large_to_copy_is_searched_in_chroma_and_a_cleared_one_starts_empty(
     embedder: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    api, _ = _two_processes(embedder, tmp_path / "chroma")
-    api.add([_experience(f"exp_{i}", text) for i, text in enumerate(["a door", "a sink", "stairs"])])
-    lessons = api.lessons
-    assert isinstance(lessons, ChromaLessonIndex)
+    api, lessons = _three_judged(embedder, tmp_path)
     monkeypatch.setattr(chroma_lessons, "RESIDENT_MAX", 2)
     assert lessons.warm("option") == 3 and lessons._resident is None  # kept fetched instead, as before
     counted = lessons._collections["option"] = _Counted(lessons._collections["option"])  # type: ignore[assignment]
@@ -256,10 +261,7 @@ def test_the_copy_holds_what_a_key_vector_pair_reads_like(embedder: Any, tmp_pat
 def test_a_copy_that_fails_half_way_is_dropped_and_steps_ask_chroma(
     embedder: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    api, _ = _two_processes(embedder, tmp_path / "chroma")
-    api.add([_experience(f"exp_{i}", text) for i, text in enumerate(["a door", "a sink", "stairs"])])
-    lessons = api.lessons
-    assert isinstance(lessons, ChromaLessonIndex)
+    api, lessons = _three_judged(embedder, tmp_path)
     inner = lessons._collections["option"]
 
     class GoneAfterOnePage:
