@@ -25,7 +25,8 @@ SEARCH_EF = 100
 # Past this many records the copy is not made (its keys alone would take more than ~450 MB): queries go to Chroma.
 RESIDENT_MAX = 150_000
 # Removed records stay in the graph, skipped by every search, until they are this share of it; then the live ones
-# are built into a new graph.
+# are built into a new graph, which holds the index's lock while it runs (~10 s at 44,000 records on 2 cores:
+# the steps of that moment wait; a curation or re-reflection of a quarter of the store brings it on).
 REBUILD_SHARE = 0.25
 
 
