@@ -54,7 +54,7 @@ class ResidentIndex:
         self._ids: list[str] = []  # by label (FAISS numbers records in the order they were added)
         self._hits: list[LessonHit | None] = []  # None: removed
         self._label: dict[str, int] = {}  # live records only
-        self._by_experience: dict[str, list[int]] = {}
+        self._by_experience: dict[str, set[int]] = {}  # live labels by experience id
         self._live_bits: np.ndarray | None = None  # the bitmap searches skip removed labels by, when any are
         self.ready = False  # every record of the collection is in (until then, ask Chroma)
 
@@ -74,52 +74,52 @@ class ResidentIndex:
     def add(self, ids: Sequence[str], keys: np.ndarray, hits: Sequence[LessonHit]) -> int:
         """Add the records not held already (an id stands for one record's content); returns how many."""
         with self._lock:
-            fresh = [i for i, rid in enumerate(ids) if rid not in self._label]
-            fresh = list({ids[i]: i for i in fresh}.values())  # an id twice in one call: once
-            if not fresh:
-                return 0
-            vectors = np.ascontiguousarray(np.asarray(keys, dtype=np.float32)[fresh])
-            if vectors.shape[1] != self.dimension:
-                raise ValueError(f"keys are {vectors.shape[1]} wide; this index holds {self.dimension}")
-            start = len(self._ids)
-            with _one_openmp_thread():
-                self._graph.add(vectors)
-            for n, i in enumerate(fresh):
-                label = start + n
-                self._ids.append(ids[i])
-                self._hits.append(hits[i])
-                self._label[ids[i]] = label
-                self._by_experience.setdefault(hits[i].experience_id, []).append(label)
-            if self._live_bits is not None:
-                self._live_bits = None  # rebuilt at the next search, with the new labels live
-            return len(fresh)
+            return self._add(ids, keys, hits)
+
+    def _add(self, ids: Sequence[str], keys: np.ndarray, hits: Sequence[LessonHit]) -> int:
+        fresh = [i for i, rid in enumerate(ids) if rid not in self._label]
+        fresh = list({ids[i]: i for i in fresh}.values())  # an id twice in one call: once
+        if not fresh:
+            return 0
+        vectors = np.ascontiguousarray(np.asarray(keys, dtype=np.float32)[fresh])
+        if vectors.shape[1] != self.dimension:
+            raise ValueError(f"keys are {vectors.shape[1]} wide; this index holds {self.dimension}")
+        start = len(self._ids)
+        with _one_openmp_thread():
+            self._graph.add(vectors)
+        for n, i in enumerate(fresh):
+            label = start + n
+            self._ids.append(ids[i])
+            self._hits.append(hits[i])
+            self._label[ids[i]] = label
+            self._by_experience.setdefault(hits[i].experience_id, set()).add(label)
+        self._live_bits = None  # rebuilt at the next search, with the new labels live
+        return len(fresh)
 
     def remove_experiences(self, experience_ids: Iterable[str]) -> int:
         """Remove every record of these experiences; returns how many."""
         with self._lock:
-            labels = [label for eid in experience_ids for label in self._by_experience.pop(eid, [])]
-            return self._remove(labels)
+            return self._remove(
+                [label for eid in experience_ids for label in self._by_experience.get(eid, ())]
+            )
 
     def remove_ids(self, ids: Iterable[str]) -> int:
         with self._lock:
-            labels = [self._label[rid] for rid in ids if rid in self._label]
-            for label in labels:
-                hit = self._hits[label]
-                if hit is not None:
-                    kept = [x for x in self._by_experience.get(hit.experience_id, []) if x != label]
-                    if kept:
-                        self._by_experience[hit.experience_id] = kept
-                    else:
-                        self._by_experience.pop(hit.experience_id, None)
-            return self._remove(labels)
+            return self._remove([self._label[rid] for rid in ids if rid in self._label])
 
     def _remove(self, labels: list[int]) -> int:
         removed = 0
         for label in labels:
-            if self._hits[label] is not None:
-                self._label.pop(self._ids[label], None)
-                self._hits[label] = None
-                removed += 1
+            hit = self._hits[label]
+            if hit is None:
+                continue
+            self._label.pop(self._ids[label], None)
+            self._hits[label] = None
+            held = self._by_experience[hit.experience_id]
+            held.discard(label)
+            if not held:
+                del self._by_experience[hit.experience_id]
+            removed += 1
         if removed:
             self._live_bits = None
             if len(self._ids) - len(self._label) > REBUILD_SHARE * len(self._ids):
@@ -131,18 +131,10 @@ class ResidentIndex:
         live = sorted(self._label.values())
         keys = self._graph.reconstruct_n(0, len(self._ids))[live] if live else np.zeros((0, self.dimension))
         ids = [self._ids[label] for label in live]
-        hits = [self._hits[label] for label in live]
+        hits = [hit for label in live if (hit := self._hits[label]) is not None]
         self._graph = self._new_graph()
         self._ids, self._hits, self._label, self._by_experience = [], [], {}, {}
-        if live:
-            with _one_openmp_thread():
-                self._graph.add(np.ascontiguousarray(keys, dtype=np.float32))
-        for label, (rid, hit) in enumerate(zip(ids, hits, strict=True)):
-            assert hit is not None
-            self._ids.append(rid)
-            self._hits.append(hit)
-            self._label[rid] = label
-            self._by_experience.setdefault(hit.experience_id, []).append(label)
+        self._add(ids, keys, hits)
 
     def search(self, queries: np.ndarray, k: int) -> list[list[LessonHit]]:
         """For each query, the k nearest live records' hits with their cosine, best first."""
