@@ -23,7 +23,9 @@ PATTERNS: dict[str, re.Pattern[str]] = {
     "a numbered work session": re.compile(r"(?<![\w-])[Ss]essions?\s+" + _N),
     # a capitalised one always; a lower-case one unless it is a count ("stop 2 places"); never the option
     # `--look-past-stop 2` or a figure ("stop 18.8 ms")
-    "a numbered work stop": re.compile(r"(?<![\w-])(?:Stops?\s+" + _N + r"|stops?\s+" + _N + r"(?!\s+[a-z(]))"),
+    "a numbered work stop": re.compile(
+        r"(?<![\w-])(?:Stops?\s+" + _N + r"|stops?\s+" + _N + r"(?!\s+[a-z(]))"
+    ),
     "a numbered issue": re.compile(r"(?<![\w/-])[Ii]ssues?\s+" + _N),
     "the targets of an issue": re.compile(r"\b[Tt]he\s+issue['’]s\b"),
     "a design document outside the repository": re.compile(r"\bDESIGN\b(?:\.md)?(?=\s*§|\s+doc)"),
