@@ -1,4 +1,4 @@
-"""The HTTP robot: drives text-world episodes against a service that speaks contract v1 (DESIGN §3).
+"""The HTTP robot: drives text-world episodes against a service that speaks contract v1 (docs/contract.md).
 
 Per episode: PUT /v1/environments/{scan} (once per scan and robot), POST /v1/sessions, POST
 /v1/sessions/{id}/steps with the world's observation until `done`, moving as told, POST /v1/sessions/{id}/finish,

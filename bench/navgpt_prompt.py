@@ -11,7 +11,7 @@ episodes. It is never sent to a model and is not part of the service.
 
 Two variants:
 
-- ``full``: every step's observation in full (the form of the comparison asked for in issue 15: the full
+- ``full``: every step's observation in full (the form the prompt-size comparison uses: the full
   observation text of every visited place);
 - ``repo``: what the repository's agent assembles: past observations shortened to the one-line panorama summary
   ("Scene from the viewpoint is a ..."), only the latest in full, and the scratchpad cut to its last 7,000

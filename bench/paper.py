@@ -40,11 +40,11 @@ from bench.report import METRICS_HEADER, PAPER_GPT4O, load_report, metrics_row, 
 ENTRIES = (0, 100, 1000, 10000)
 SHOTS = (0, 2, 5)
 PARTS = ("table1", "shots", "entries", "baseline")
-# What DESIGN §1 quotes of the paper (GPT-4o); theirs, shown beside ours and never mixed with it.
+# What the paper (arXiv 2507.13152) reports for GPT-4o; theirs, shown beside ours and never mixed with it.
 PAPER_NOTES = {
-    "table1": "paper (GPT-4o, as DESIGN §1 quotes it): full method SR 57 on R2R val-unseen and SR 54.7 on the "
+    "table1": "paper (GPT-4o, arXiv 2507.13152): full method SR 57 on R2R val-unseen and SR 54.7 on the "
     "72-scene subset; w/o CoT w/o reflection SR 34.4",
-    "shots": "paper: N = 2 shots is best, N = 5 is worse (no figures quoted in DESIGN §1)",
+    "shots": "paper: N = 2 shots is best, N = 5 is worse (no figures quoted here)",
     "entries": "paper: OSR 64.1 → 68.0 as the experience grows from 0 to 50 entries (64.1 is its 72-scene OSR); "
     "ours reads lessons too, so it is sized in experiences of a few hundred to ten thousand",
 }

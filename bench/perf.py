@@ -341,7 +341,7 @@ def retrieval(opts: PerfOptions, embedder: Embedder, log: Log) -> dict[str, Any]
 
 def _synthetic_lesson(i: int, rng: random.Random, terms: Sequence[str]) -> Lesson:
     """A lesson of realistic length (goal ~40 chars, captions ~60) for store-size measurements, in the mix a
-    reflection writes (session 13's 1,400-episode r2r:train fill, 38,351 lessons: 45 % option judgments, 30 %
+    reflection writes (a 1,400-episode r2r:train fill, 38,351 lessons: 45 % option judgments, 30 %
     stop-state judgments, 20 % move and 5 % stop lessons)."""
     a, b, c = rng.sample(list(terms), 3)
     slot = i % 20
@@ -816,13 +816,13 @@ async def run_perf(
 
 
 def _ratio_line(block: dict[str, Any], target: float, robots: int) -> str:
-    """Whether `robots` robots reach `target`× one robot's steps/s (the issue's targets)."""
+    """Whether `robots` robots reach `target`× one robot's steps/s (the throughput targets)."""
     row = block["robots"].get(str(robots))
     if row is None:
         return f"No run with {robots} robots, so the {target}× target at {robots} robots is not measured."
     got = row["speedup_vs_1"]
     verdict = "meets" if got is not None and got >= target else "misses"
-    return f"{robots} robots reach {got}× one robot's steps/s: {verdict} the issue's target of {target}×."
+    return f"{robots} robots reach {got}× one robot's steps/s: {verdict} the target of {target}×."
 
 
 def perf_markdown(result: dict[str, Any]) -> str:
@@ -947,7 +947,7 @@ def perf_markdown(result: dict[str, Any]) -> str:
             "are 45 % option judgments, 30 % stop-state judgments, 20 % move and 5 % stop lessons, each move "
             "lesson with its look vectors, random unit keys and short texts (a real store differs in both); a real "
             f"store's row is a fill's experiences ({REAL_WRITES} of them written as reflections) with their own "
-            "lessons, embedded. Targets (issue 11): query < 20 ms p50, write < 50 ms p50, policy +≤ 5 ms at 100k.",
+            "lessons, embedded. Targets: query < 20 ms p50, write < 50 ms p50, policy +≤ 5 ms at 100k.",
             "",
         ]
     ps = result.get("prompt_size")

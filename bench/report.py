@@ -29,7 +29,7 @@ METRIC_LABELS = {
     "cls": "CLS",
     "tl": "TL",
 }
-# The paper's GPT-4o figures (arXiv 2507.13152, as quoted in DESIGN §1): theirs, for side-by-side display only.
+# The paper's GPT-4o figures (arXiv 2507.13152): theirs, for side-by-side display only.
 PAPER_GPT4O: dict[str, dict[str, float]] = {
     "r2r:val_unseen": {"ne": 5.03, "osr": 66.0, "sr": 57.0, "spl": 50.0},
     "mapgpt72": {"ne": 5.07, "osr": 64.1, "sr": 54.7, "spl": 47.0},

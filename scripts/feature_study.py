@@ -1,4 +1,4 @@
-"""Teacher-forced study (issue 11): does the built-in policy's own experience of its scores carry to buildings never
+"""Teacher-forced study: does the built-in policy's own experience of its scores carry to buildings never
 seen? A judgment keyed by what the policy computed for an option (its score parts, its margin to the best, its
 rank, the step, the direction) instead of by captions cannot depend on the building.
 

@@ -1,4 +1,4 @@
-"""Teacher-forced lesson study (issue 11): a store's lessons against decisions along the reference path.
+"""Teacher-forced lesson study: a store's lessons against decisions along the reference path.
 
 usage: PYTHONPATH=. python scripts/lesson_study.py LESSONS SPLIT N [name=param:value,param:value ...]
 LESSONS is a fill's experiences.jsonl (or a lessons*.jsonl of {lesson, experience_id, environment_id} rows);

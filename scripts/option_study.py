@@ -1,4 +1,4 @@
-"""Teacher-forced study of (sub-goal, option) lessons (issue 11): do judgments of options under like-worded
+"""Teacher-forced study of (sub-goal, option) lessons: do judgments of options under like-worded
 sub-goals, from buildings never seen, pick the right way better than the built-in policy alone?
 
 usage: PYTHONPATH=. python scripts/option_study.py N_TRAIN N_VAL [name=param:value,param:value ...]

@@ -1,4 +1,4 @@
-"""Closed-loop stop study (issue 11): can rows of the policy's own state, judged stop-here or go-on by reference
+"""Closed-loop stop study: can rows of the policy's own state, judged stop-here or go-on by reference
 paths of other buildings, tell the built-in policy where to stop? Such a row holds no caption, so it cannot
 depend on the building.
 
@@ -345,7 +345,7 @@ def _here_probs(zl: Any, xt: np.ndarray, n: int, k: int = 256) -> tuple[np.ndarr
 
 
 def cmd_radius(learn: str, test: str, sizes: list[int]) -> None:
-    """Session 11's rule (fixed scales, 256 nearest, decided only where the farthest of them lies within a
+    """The nearest-states rule (fixed scales, 256 nearest, decided only where the farthest of them lies within a
     squared scaled distance R, else the policy's own rule), by learn episodes, for R 0.5 and none."""
     zl, zt = np.load(learn), np.load(test)
     xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]

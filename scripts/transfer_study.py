@@ -1,4 +1,4 @@
-"""Teacher-forced study of what option judgments carry to buildings never seen (issue 11), on `r2r:train` split by
+"""Teacher-forced study of what option judgments carry to buildings never seen, on `r2r:train` split by
 building: judgments from the train scans of one half, decisions in the other half, so nothing is tuned on
 `val_seen` (which shares train's buildings) or on `val_unseen`.
 

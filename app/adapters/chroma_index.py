@@ -29,9 +29,9 @@ from app.core.ports import StoreUnavailable
 
 COLLECTION_PREFIX = "sevln-exp-"
 # How many records Chroma's HNSW index takes before it persists them. Until then its local writer reads back every
-# record not yet persisted on each write: at Chroma's default (1,000) a one-record write into a 3,650-record
-# collection costs 13.8 ms p50, at 100 it costs 5.5 (benchmarks.md, "Session 19"); persisting 100 records at a
-# time is incremental, so the bulk load is no slower.
+# record not yet persisted on each write: at Chroma's default (1,000) a one-record write into a few thousand records
+# costs more than twice what it does at 100 (docs/results.md, docs/history/); persisting 100 records at a time is
+# incremental, so the bulk load is no slower.
 SYNC_THRESHOLD = 100
 
 log = logging.getLogger(__name__)

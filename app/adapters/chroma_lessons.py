@@ -7,7 +7,7 @@ search into a scan, and their keys differ in width; the store holds tens of less
 collections are the large ones. A record's body is the lesson's JSON (a few hundred bytes: a vector store's
 write cost grows with what it holds), kept in its metadata (`body`), not its document: Chroma's local store
 full-text indexes every document, which no query here reads, and that costs an add more than the same string as
-metadata (benchmarks.md, "Session 18"); the stop-state judgments, never searched by vector, are an experience's
+metadata (docs/self-evolution.md, "Where they live"); the stop-state judgments, never searched by vector, are an experience's
 judgments together in few records (app/adapters/lesson_records.py). A record's metadata says which experience it
 belongs to, so an experience's lessons are replaced or removed together. Only lessons of `active` experiences are
 indexed.
@@ -190,7 +190,7 @@ class ChromaLessonIndex:
 
         RESIDENT_KIND's records, up to RESIDENT_MAX, are instead copied into the process (`ResidentIndex`), so
         that a step's option judgments are searched without a call into Chroma (~1 ms a call whatever the
-        collection holds, plus ~0.5 ms a query vector; docs/benchmarks.md, "Session 20")."""
+        collection holds, plus ~0.5 ms a query vector; docs/results.md)."""
         refuse_whole_kind(kind)
         if kind == RESIDENT_KIND:
             with self._lock, reachable():
@@ -243,8 +243,8 @@ class ChromaLessonIndex:
 
     def sync_resident(self) -> None:
         """Make the in-process copy hold what Chroma holds: drop the records Chroma no longer has, fetch the ones
-        it lacks (another process's writes). Lists the collection's ids under the lock: ~110 ms at 44,000
-        records on a 2-core machine (benchmarks.md, "Session 20"). Blocking."""
+        it lacks (another process's writes). Lists the collection's ids under the lock, which takes a
+        while for a large collection (about a tenth of a second at 44,000 records). Blocking."""
         resident = self._resident
         if resident is None:
             return

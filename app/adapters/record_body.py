@@ -2,8 +2,8 @@
 characters on.
 
 Chroma's local writer pays for a long string in a record by what it contains, not only its length: adding one
-experience's 5 kB retrieval-view JSON to 3,600 of them took 27.8 ms p50 as a metadata string and 11.7 ms
-compressed to 2 kB (8.1 with a 40-character digest in its place; benchmarks.md, "Session 18"). A lesson's
+experience's 5 kB retrieval-view JSON to a few thousand of them costs more than twice as much as a metadata string
+as compressed to 2 kB (docs/history/benchmarks-2026-12.md). A lesson's
 ~300-character JSON gains nothing (12 option judgments: 16.3 against 16.2 ms), so short bodies stay plain and
 readable. A stored body is JSON (it starts with `{` or `[`) or base64 of a zlib stream (it never does).
 """

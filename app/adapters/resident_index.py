@@ -1,7 +1,7 @@
 """An in-process copy of one lesson collection, searched without a call into Chroma: an HNSW graph (FAISS) over
 the records' keys, with their lessons parsed beside it. A step's option-judgment query through Chroma costs about
 1 ms a call and 0.5 ms a query vector inside Chroma's runtime whatever the collection holds; here the same search,
-built with Chroma's HNSW settings, takes about 0.15 ms a vector (docs/benchmarks.md, "Session 20"). Chroma stays the
+built with Chroma's HNSW settings, takes a fraction of that (docs/results.md). Chroma stays the
 index of record: this copy is filled from it, follows the writes of its own process at once and other processes'
 at the next check (ChromaLessonIndex.sync_resident, RESIDENT_SYNC_S)."""
 

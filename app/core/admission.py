@@ -1,4 +1,4 @@
-"""Which new experiences may be retrieved at once, by what their outcome rests on (issue 12's poisoning guard).
+"""Which new experiences may be retrieved at once, by what their outcome rests on (the poisoning guard).
 
 Reflection records an experience's provenance: whether the server scored the episode against a registered
 environment and reference path, or the outcome is self-reported (metrics a robot sent) or a person's verdict, and

@@ -178,8 +178,8 @@ class StopModel:
 class FlatTrees:
     """A fitted HistGradientBoostingRegressor's trees as lists, walked for one row in Python: the same
     comparisons and the same sum in the same order as its `predict` (bit for bit, tests/core/test_stopping.py),
-    without the OpenMP region `predict` opens for every tree, which made a step's estimate (~80 trees) 0.75 ms
-    p50 with torch on one thread and 3.45 beside torch's two, on two cores (benchmarks.md, "Session 19").
+    without the OpenMP region `predict` opens for every tree, which made a step's estimate (~80 trees) cost
+    several times more, and most beside torch's own threads (docs/self-evolution.md).
     Reads the regressor's fitted trees (`_predictors`, its private attribute); where they are not there as
     expected, StopModel predicts with scikit-learn."""
 

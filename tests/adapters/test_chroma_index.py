@@ -158,7 +158,7 @@ def test_every_collection_persists_every_sync_threshold_records_so_writes_read_b
     tmp_path: Path,
 ) -> None:
     """At Chroma's default (1,000) each write re-read up to 999 unpersisted records, so an experience's
-    one-record write cost more than twice what it does at SYNC_THRESHOLD (benchmarks.md, "Session 19")."""
+    one-record write cost more than twice what it does at SYNC_THRESHOLD (docs/self-evolution.md)."""
     from app.adapters.chroma_index import SYNC_THRESHOLD
     from app.adapters.chroma_lessons import ChromaLessonIndex
 

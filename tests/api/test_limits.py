@@ -1,4 +1,4 @@
-"""Limits and hygiene (issue 12, part 8): body limits that hold for chunked uploads, per-key rate limits with 429
+"""Limits and hygiene: body limits that hold for chunked uploads, per-key rate limits with 429
 and Retry-After, a cap on event streams per key, and open mode answering only loopback clients and names. Real
 uvicorn and real WebSockets where only they show the behaviour."""
 

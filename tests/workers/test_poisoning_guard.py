@@ -1,4 +1,4 @@
-"""The poisoning guard (issue 12, part 3): experience whose outcome the server did not score, or that carries a
+"""The poisoning guard: experience whose outcome the server did not score, or that carries a
 client's free text, lands quarantined and never reaches another session's retrieval or prompt until an admin
 approves it; approved, it is quoted in the prompt as fenced data."""
 
