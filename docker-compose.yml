@@ -1,6 +1,6 @@
 # The scaled topology (docs/deployment.md): two API processes, a reflection worker, a Chroma server, PostgreSQL
 # and Redis (arq job queue + event pub/sub). Every service has a health check and its data in a named volume.
-#   SEVLN_API_KEYS='robot-secret:robot,viewer-secret:viewer,admin-secret:admin' docker compose up --build
+#   SEVLN_API_KEYS='robot-secret-of-at-least-32-chars:robot,viewer-secret-of-at-least-32-chars:viewer,admin-secret-of-at-least-32-chars:admin' docker compose up --build
 # The APIs listen on 127.0.0.1:8001 and 127.0.0.1:8002 (put a load balancer in front of both).
 # SIGTERM (docker compose stop/down): an API drains in-flight requests for SEVLN_SHUTDOWN_GRACE_S (15 s) and its
 # worker hands running jobs back; stop_grace_period (compose's default is 10 s) leaves room for both before SIGKILL.

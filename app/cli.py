@@ -20,6 +20,19 @@ cli = typer.Typer(
 OPENAPI_PATH = Path("openapi/openapi.json")
 
 
+def load_settings(**overrides: Any) -> Settings:
+    """The settings from the environment; one refused is a sentence on stderr and exit code 2 (no traceback,
+    and never the refused value: a key)."""
+    from pydantic import ValidationError
+
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        for error in exc.errors():
+            typer.echo(f"sevln: {error['msg'].removeprefix('Value error, ')}", err=True)
+        raise typer.Exit(code=2) from None
+
+
 def check_bind(settings: Settings, host: str) -> None:
     """Refuse to listen beyond loopback when no API keys are configured."""
     if settings.open_mode and not is_loopback(host):
@@ -71,7 +84,7 @@ def serve(
         )
         if value is not None
     }
-    settings = Settings(**overrides)
+    settings = load_settings(**overrides)
     if settings.default_policy == "llm" and not settings.llm_configured:
         raise typer.BadParameter(
             "the llm default policy needs an LLM: pass --llm-base-url and --llm-model "
@@ -97,7 +110,7 @@ def worker(
     log_level: Annotated[str, typer.Option(help="logging level")] = "info",
 ) -> None:
     """Run reflection workers only (the scaled deployment, with a queue at SEVLN_QUEUE_URL)."""
-    settings = Settings()
+    settings = load_settings()
     if not settings.queue_url:
         typer.echo(
             "sevln worker runs workers against a shared queue and needs SEVLN_QUEUE_URL (e.g. redis://...); "
@@ -123,7 +136,7 @@ def reindex(
     where they differ from it (active ids the index lacks, entries SQL lacks or holds inactive, other versions,
     experiences whose lessons the lesson index holds otherwise)."""
     if check:
-        found = asyncio.run(_check_index(Settings()))
+        found = asyncio.run(_check_index(load_settings()))
         for kind, ids in (
             ("missing from the index", found.missing),
             ("in the index, not active in SQL", found.extra),
@@ -140,7 +153,7 @@ def reindex(
         if not found.consistent:
             raise typer.Exit(code=1)
         return
-    count = asyncio.run(_reindex(Settings()))
+    count = asyncio.run(_reindex(load_settings()))
     typer.echo(f"reindexed {count} experiences")
 
 

@@ -16,12 +16,18 @@ from app.core.observation import MAX_IMAGE
 Role = Literal["robot", "viewer", "admin", "operator"]
 ROLES: tuple[Role, ...] = ("robot", "viewer", "admin", "operator")
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "[::1]"})
+# A bootstrap key must be long enough that guessing is hopeless even where an address is not locked out
+# (a valid key keeps working while its address is): 32 characters of a random alphabet are well over 128 bits.
+MIN_KEY_CHARS = 32
 
 
 class Settings(BaseSettings):
     """Unset URLs mean the embedded default: SQLite + Chroma PersistentClient under `var_dir`, in-process bus."""
 
-    model_config = SettingsConfigDict(env_prefix="SEVLN_", env_file=".env", extra="ignore")
+    # hide_input_in_errors: a refused setting (SEVLN_API_KEYS, SEVLN_LLM_API_KEY) is never echoed in the error.
+    model_config = SettingsConfigDict(
+        env_prefix="SEVLN_", env_file=".env", extra="ignore", hide_input_in_errors=True
+    )
 
     var_dir: Path = Path("var")
     database_url: str | None = None
@@ -152,9 +158,11 @@ def default_embedder_workers() -> int:
 
 def _parse_keys(raw: str) -> dict[str, tuple[Role, str]]:
     keys: dict[str, tuple[Role, str]] = {}
+    number = 0
     for item in (part.strip() for part in raw.split(",")):
         if not item:
             continue
+        number += 1
         key, sep, grant = item.rpartition(":")
         role, _, fleet = grant.partition("@")
         fleet = fleet or DEFAULT_FLEET
@@ -163,8 +171,19 @@ def _parse_keys(raw: str) -> dict[str, tuple[Role, str]]:
                 "SEVLN_API_KEYS entries must look like key:role or key:role@fleet with role in "
                 f"{', '.join(ROLES)} and a fleet of lower-case letters, digits and dashes"
             )
+        if len(key) < MIN_KEY_CHARS:
+            raise ValueError(
+                f"SEVLN_API_KEYS: the key of the {_ordinal(number)} entry ({role}@{fleet}) has {len(key)} "
+                f"characters; bootstrap keys must have at least {MIN_KEY_CHARS} characters (generate one with "
+                "`python -c 'import secrets; print(secrets.token_urlsafe(32))'`)"
+            )
         keys[key] = (role, fleet)  # type: ignore[assignment]
     return keys
+
+
+def _ordinal(n: int) -> str:
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
 
 
 def is_loopback(host: str) -> bool:

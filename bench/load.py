@@ -85,7 +85,8 @@ class LoadConfig:
         """(fleet, robot key) of each fleet the robots use."""
         if self.fleets <= 1:
             return [("default", None)]
-        return [(f"load-{i}", f"load-robot-{i}") for i in range(self.fleets)]
+        # bootstrap keys need at least 32 characters (SEVLN_API_KEYS): fixed ones a benchmark can print and reuse
+        return [(f"load-{i}", f"load-robot-{i}-bench-key-of-32-characters") for i in range(self.fleets)]
 
 
 def bootstrap_keys(cfg: LoadConfig) -> str:

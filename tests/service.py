@@ -63,3 +63,18 @@ def error_of(response: httpx.Response) -> str:
 def resources_of(client: httpx.AsyncClient) -> Any:
     """The lifespan's resources of the app behind an in-process client (from `running`)."""
     return client._transport.app.state.resources  # type: ignore[attr-defined]
+
+
+KEY_PADDING = "-padded-to-thirty-two-characters"
+
+
+def strong_key(name: str) -> str:
+    """A bootstrap key that reads as `name` and is long enough for SEVLN_API_KEYS (at least 32 characters)."""
+    return name + KEY_PADDING
+
+
+def bootstrap_keys(grants: str) -> str:
+    """SEVLN_API_KEYS for `name:role[@fleet],...`, each key the `strong_key` of its name."""
+    return ",".join(
+        f"{strong_key(name)}:{grant}" for name, grant in (item.split(":", 1) for item in grants.split(","))
+    )

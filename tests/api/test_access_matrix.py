@@ -16,16 +16,20 @@ import httpx
 import pytest
 
 from tests import house
-from tests.service import AppFactory, running
+from tests.service import AppFactory, running, strong_key
 
 OPENAPI = json.loads((Path(__file__).parents[2] / "openapi" / "openapi.json").read_text())
 KEYS = {
-    "robot": "alpha-robot",
-    "viewer": "alpha-viewer",
-    "admin": "alpha-admin",
-    "operator": "the-operator",
+    "robot": strong_key("alpha-robot"),
+    "viewer": strong_key("alpha-viewer"),
+    "admin": strong_key("alpha-admin"),
+    "operator": strong_key("the-operator"),
 }
-OTHER = {"robot": "beta-robot", "viewer": "beta-viewer", "admin": "beta-admin"}
+OTHER = {
+    "robot": strong_key("beta-robot"),
+    "viewer": strong_key("beta-viewer"),
+    "admin": strong_key("beta-admin"),
+}
 BOOTSTRAP = ",".join(
     [f"{KEYS[r]}:{r}@alpha" for r in ("robot", "viewer", "admin")]
     + [f"{OTHER[r]}:{r}@beta" for r in ("robot", "viewer", "admin")]

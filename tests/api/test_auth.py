@@ -10,13 +10,15 @@ from starlette.websockets import WebSocketDisconnect
 from app.cli import check_bind
 from app.settings import Settings
 from tests import house
-from tests.service import AppFactory, error_of, running
+from tests.service import AppFactory, bootstrap_keys, error_of, running, strong_key
 
-KEYS = "robot-key:robot,viewer-key:viewer,admin-key:admin"
+# every key is the strong_key of its name (robot-key, ...): SEVLN_API_KEYS refuses short ones
+KEYS = bootstrap_keys("robot-key:robot,viewer-key:viewer,admin-key:admin")
 
 
 def _auth(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
+    """The header of the key named `key` (a name not in KEYS is an unknown key)."""
+    return {"Authorization": f"Bearer {strong_key(key)}"}
 
 
 async def test_keys_and_roles(app_factory: AppFactory) -> None:
@@ -57,7 +59,7 @@ async def test_keys_and_roles(app_factory: AppFactory) -> None:
         history = (
             await client.get(f"/v1/experiences/{created.json()['id']}/history", headers=_auth("viewer-key"))
         ).json()
-        assert history[0]["actor"].startswith("admin:") and "admin-key" not in history[0]["actor"]
+        assert history[0]["actor"].startswith("admin:") and strong_key("admin-key") not in history[0]["actor"]
         assert (await client.get("/v1/experiences/export", headers=_auth("viewer-key"))).status_code == 403
         assert (await client.get("/healthz")).status_code == 200
 
@@ -67,7 +69,7 @@ def test_websocket_token(app_factory: AppFactory) -> None:
         for url, code in [
             ("/v1/events", 4401),
             ("/v1/events?token=bad", 4401),
-            ("/v1/events?token=robot-key", 4403),
+            (f"/v1/events?token={strong_key('robot-key')}", 4403),
         ]:
             with pytest.raises(WebSocketDisconnect) as info, tc.websocket_connect(url) as ws:
                 ws.receive_json()
@@ -75,7 +77,7 @@ def test_websocket_token(app_factory: AppFactory) -> None:
         sid = tc.post(
             "/v1/sessions", json={"instruction": "go to the kitchen"}, headers=_auth("robot-key")
         ).json()["id"]
-        with tc.websocket_connect(f"/v1/sessions/{sid}/events?token=viewer-key") as ws:
+        with tc.websocket_connect(f"/v1/sessions/{sid}/events?token={strong_key('viewer-key')}") as ws:
             assert ws.receive_json()["type"] == "session.created"
         with tc.websocket_connect(f"/v1/sessions/{sid}/events", headers=_auth("admin-key")) as ws:
             assert ws.receive_json()["type"] == "session.created"
@@ -95,10 +97,36 @@ def test_malformed_keys_are_refused() -> None:
         Settings(_env_file=None, api_keys="k:superuser")  # type: ignore[call-arg]
 
 
+def test_a_bootstrap_key_shorter_than_32_characters_is_refused_without_being_echoed() -> None:
+    """A key that a robot could guess past the per-address limit (or that a valid key's address lock-out would
+    let through) is refused at settings load, with a sentence that names the setting and the rule."""
+    short = "only-31-characters-long-secret!"
+    assert len(short) == 31
+    with pytest.raises(ValueError) as info:
+        Settings(_env_file=None, api_keys=f"{'a' * 32}:admin,{short}:robot@north")  # type: ignore[call-arg]
+    text = str(info.value)
+    assert "SEVLN_API_KEYS" in text and "at least 32 characters" in text
+    assert "2nd entry" in text and "robot@north" in text
+    assert short not in text and "a" * 32 not in text
+    long_enough = Settings(_env_file=None, api_keys=f"{'b' * 32}:robot")  # type: ignore[call-arg]
+    assert long_enough.keys == {"b" * 32: ("robot", "default")}
+
+
+def test_serve_refuses_a_short_key_with_the_sentence_and_no_traceback() -> None:
+    from typer.testing import CliRunner
+
+    from app.cli import cli
+
+    result = CliRunner().invoke(cli, ["serve"], env={"SEVLN_API_KEYS": "tiny-key:admin"})
+    assert result.exit_code == 2
+    assert "at least 32 characters" in result.output and "tiny-key" not in result.output
+    assert "Traceback" not in result.output
+
+
 async def test_only_the_starting_key_or_an_admin_steps_and_finishes_a_session(
     app_factory: AppFactory,
 ) -> None:
-    keys = "robot-a:robot,robot-b:robot,admin-key:admin"
+    keys = bootstrap_keys("robot-a:robot,robot-b:robot,admin-key:admin")
     async with running(app_factory(api_keys=keys)) as client:
         made = await client.post(
             "/v1/sessions", json={"instruction": "go to the kitchen"}, headers=_auth("robot-a")
@@ -127,7 +155,7 @@ async def test_only_the_starting_key_or_an_admin_steps_and_finishes_a_session(
 
 async def test_ownership_is_read_from_sql_by_another_api_process(app_factory: AppFactory) -> None:
     """A second app on the same database (another API process) has no owner in memory: it reads created_by."""
-    keys = "robot-a:robot,robot-b:robot"
+    keys = bootstrap_keys("robot-a:robot,robot-b:robot")
     first = app_factory(api_keys=keys)
     async with running(first) as client:
         sid = (
@@ -140,3 +168,18 @@ async def test_ownership_is_read_from_sql_by_another_api_process(app_factory: Ap
         assert (
             await other.post(f"/v1/sessions/{sid}/steps", json=step, headers=_auth("robot-a"))
         ).status_code == 200
+
+
+def test_the_keys_the_tools_and_examples_start_servers_with_pass_the_rule() -> None:
+    """The benchmark's fleets, the dashboard harness and the compose check start real servers with their keys."""
+    from bench.load import LoadConfig
+    from bench.load import bootstrap_keys as load_keys
+    from tests.dashboard.harness import KEYS as HARNESS
+    from tests.deploy.compose_check import UP_ENV
+
+    for keys in (
+        load_keys(LoadConfig(fleets=3)),
+        ",".join(f"{key}:{role}" for role, key in HARNESS.items()),
+        UP_ENV["SEVLN_API_KEYS"],
+    ):
+        assert len(Settings(_env_file=None, api_keys=keys).keys) >= 3  # type: ignore[call-arg]

@@ -4,13 +4,15 @@ a past session's metrics name the graph they were computed on and it can be read
 from __future__ import annotations
 
 from tests import house
-from tests.service import AppFactory, error_of, running
+from tests.service import AppFactory, bootstrap_keys, error_of, running, strong_key
 
-KEYS = "r1:robot,r2:robot,v:viewer,a:admin"
+# every key is the strong_key of its name (r1, r2, v, a): SEVLN_API_KEYS refuses short ones
+KEYS = bootstrap_keys("r1:robot,r2:robot,v:viewer,a:admin")
 
 
 def auth(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
+    """The header of the bootstrap key named `key`."""
+    return {"Authorization": f"Bearer {strong_key(key)}"}
 
 
 async def test_replacing_a_graph_needs_admin_and_keeps_the_old_version(app_factory: AppFactory) -> None:

@@ -11,27 +11,52 @@ from sqlalchemy import select
 from starlette.websockets import WebSocketDisconnect
 
 from app.db.models import ApiKeyRow, EventRow, JobRow, SessionRow
+from app.services.fleets.service import KEY_PREFIX
 from app.settings import Settings
 from tests import house
-from tests.service import AppFactory, error_of, resources_of, running
+from tests.service import AppFactory, bootstrap_keys, error_of, resources_of, running, strong_key
 
-BOOTSTRAP = (
+# every key is the strong_key of its name (op, ra, ...): SEVLN_API_KEYS refuses short ones
+BOOTSTRAP = bootstrap_keys(
     "op:operator,ra:robot@alpha,va:viewer@alpha,aa:admin@alpha,rb:robot@beta,vb:viewer@beta,ab:admin@beta"
 )
 
 
 def auth(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
+    """The header of the bootstrap key named `key` (op, ra, ...), or of a key the API created (`sevln_...`)."""
+    return {"Authorization": f"Bearer {key if key.startswith(KEY_PREFIX) else strong_key(key)}"}
+
+
+def test_a_created_key_carries_at_least_128_random_bits() -> None:
+    """Keys must be strong: a valid key keeps working while its address is locked out for guessing."""
+    import string
+
+    from app.services.fleets.service import new_key_secret
+
+    alphabet = set(string.ascii_letters + string.digits + "-_")  # base64url: 6 bits a character
+    secrets = {new_key_secret() for _ in range(200)}
+    assert len(secrets) == 200
+    for secret in secrets:
+        assert secret.startswith(KEY_PREFIX)
+        random_part = secret.removeprefix(KEY_PREFIX)
+        assert set(random_part) <= alphabet
+        assert (
+            len(random_part) * 6 >= 128 + 6
+        )  # at least 128 bits, with room for the last character's padding
+    # the alphabet is really used (not, say, hex only): across 200 keys every kind of character shows up
+    seen = set().union(*(set(s.removeprefix(KEY_PREFIX)) for s in secrets))
+    assert seen & set(string.ascii_lowercase) and seen & set(string.ascii_uppercase) and seen & set("-_")
 
 
 def test_bootstrap_keys_name_their_fleet() -> None:
-    settings = Settings(_env_file=None, api_keys="a:robot,b:viewer@north-1,c:operator")  # type: ignore[call-arg]
+    a, b, c = strong_key("a"), strong_key("b"), strong_key("c")
+    settings = Settings(_env_file=None, api_keys=f"{a}:robot,{b}:viewer@north-1,{c}:operator")  # type: ignore[call-arg]
     assert settings.keys == {
-        "a": ("robot", "default"),
-        "b": ("viewer", "north-1"),
-        "c": ("operator", "default"),
+        a: ("robot", "default"),
+        b: ("viewer", "north-1"),
+        c: ("operator", "default"),
     }
-    for bad in ("a:robot@North", "a:robot@-x", "a:pilot@x", "a:robot@" + "x" * 25):
+    for bad in (f"{a}:robot@North", f"{a}:robot@-x", f"{a}:pilot@x", f"{a}:robot@" + "x" * 25):
         with pytest.raises(ValueError, match="key:role@fleet"):
             Settings(_env_file=None, api_keys=bad)  # type: ignore[call-arg]
 
@@ -168,11 +193,11 @@ def test_event_streams_carry_only_the_callers_fleet(app_factory: AppFactory) -> 
         sb = tc.post("/v1/sessions", json=body, headers=auth("rb")).json()["id"]
         with (
             pytest.raises(WebSocketDisconnect) as info,
-            tc.websocket_connect(f"/v1/sessions/{sa}/events?token=vb") as ws,
+            tc.websocket_connect(f"/v1/sessions/{sa}/events?token={strong_key('vb')}") as ws,
         ):
             ws.receive_json()
         assert info.value.code == 4404
-        with tc.websocket_connect("/v1/events?after_id=0&token=vb") as ws:
+        with tc.websocket_connect(f"/v1/events?after_id=0&token={strong_key('vb')}") as ws:
             first = ws.receive_json()
             assert first["session_id"] == sb and first["fleet_id"] == "beta"
             tc.post(f"/v1/sessions/{sa}/finish", json={}, headers=auth("ra"))

@@ -20,9 +20,10 @@ from app.settings import Settings
 from bench.processes import free_port
 from tests import house
 from tests.api.served import served
-from tests.service import AppFactory, error_of, running
+from tests.service import AppFactory, bootstrap_keys, error_of, running, strong_key
 
-KEYS = "robot-key:robot,robot-two:robot,viewer-key:viewer,admin-key:admin"
+# every key is the strong_key of its name (robot-key, ...): SEVLN_API_KEYS refuses short ones
+KEYS = bootstrap_keys("robot-key:robot,robot-two:robot,viewer-key:viewer,admin-key:admin")
 LIMIT = 64 * 1024
 
 
@@ -33,7 +34,8 @@ def sql_url_for():  # type: ignore[no-untyped-def]
 
 
 def _auth(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
+    """The header of the key named `key` (a name not in KEYS is an unknown key)."""
+    return {"Authorization": f"Bearer {strong_key(key)}"}
 
 
 # -- body limits -------------------------------------------------------------------------------------------
@@ -226,22 +228,22 @@ async def test_event_streams_are_capped_per_key(app_factory: AppFactory) -> None
     app = app_factory(api_keys=KEYS, ws_max_per_key=2)
     async with served(app) as url:
         ws_url = url.replace("http://", "ws://") + "/v1/events?token="
-        first = await websockets.connect(ws_url + "viewer-key")
-        second = await websockets.connect(ws_url + "viewer-key")
-        third = await websockets.connect(ws_url + "viewer-key")
+        first = await websockets.connect(ws_url + strong_key("viewer-key"))
+        second = await websockets.connect(ws_url + strong_key("viewer-key"))
+        third = await websockets.connect(ws_url + strong_key("viewer-key"))
         with pytest.raises(websockets.ConnectionClosed) as closed:
             await asyncio.wait_for(third.recv(), timeout=10)
         assert closed.value.rcvd is not None
         assert closed.value.rcvd.code == 4429
         assert "too many event streams for this key (at most 2)" in closed.value.rcvd.reason
         # another key has its own cap; a closed stream frees its place
-        admin = await websockets.connect(ws_url + "admin-key")
+        admin = await websockets.connect(ws_url + strong_key("admin-key"))
         await first.close()
         for _ in range(100):
-            if app.state.streams.open_for("key:" + _fp("viewer-key")) < 2:
+            if app.state.streams.open_for("key:" + _fp(strong_key("viewer-key"))) < 2:
                 break
             await asyncio.sleep(0.05)
-        again = await websockets.connect(ws_url + "viewer-key")
+        again = await websockets.connect(ws_url + strong_key("viewer-key"))
         async with httpx.AsyncClient(base_url=url, headers=_auth("robot-key")) as robot:
             made = await robot.post("/v1/sessions", json={"instruction": house.INSTRUCTION})
             assert made.status_code == 201

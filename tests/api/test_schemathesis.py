@@ -22,9 +22,10 @@ from schemathesis.checks import not_a_server_error
 from app.main import create_app
 from bench.processes import SOURCE_ROOT, free_port
 from tests import house
-from tests.service import make_settings
+from tests.service import make_settings, strong_key
 
-ADMIN = {"Authorization": "Bearer admin-key"}
+ADMIN_KEY = strong_key("admin-key")
+ADMIN = {"Authorization": f"Bearer {ADMIN_KEY}"}
 # Examples per operation; SCHEMATHESIS_EXAMPLES=200 SCHEMATHESIS_COVERAGE=1 makes a deeper (minutes-long) run.
 EXAMPLES = int(os.environ.get("SCHEMATHESIS_EXAMPLES", "15"))
 
@@ -100,7 +101,9 @@ def live_url(embedder: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterato
     import httpx
 
     var_dir: Path = tmp_path_factory.mktemp("schemathesis") / "var"
-    app = create_app(make_settings(var_dir, api_keys="admin-key:admin", rate_limit="off"), embedder=embedder)
+    app = create_app(
+        make_settings(var_dir, api_keys=f"{ADMIN_KEY}:admin", rate_limit="off"), embedder=embedder
+    )
     with ThreadedServer(app) as url:
         with httpx.Client(base_url=url, headers=ADMIN) as client:
             client.put("/v1/environments/house", json=house.environment()).raise_for_status()

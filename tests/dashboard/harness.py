@@ -22,6 +22,7 @@ from app.sim.world import Episode
 from bench.http_robot import HttpRobot
 from bench.server import EmbeddedServer
 from tests.robot import drive, register
+from tests.service import KEY_PADDING
 
 T = TypeVar("T")
 CHROMIUM = Path(os.environ.get("SEVLN_CHROMIUM", "/usr/bin/chromium"))
@@ -36,7 +37,8 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 AXE = Path(__file__).with_name("vendor") / "axe.min.js"
-KEYS = {"robot": "robot-secret", "viewer": "viewer-secret", "admin": "admin-secret"}
+# SEVLN_API_KEYS refuses keys shorter than 32 characters
+KEYS = {role: f"{role}-secret{KEY_PADDING}" for role in ("robot", "viewer", "admin")}
 WORLD = SyntheticWorld(seed=5, houses=2)
 
 

@@ -17,10 +17,10 @@ from app.services.overview.service import OverviewService, _evolution, percentil
 from app.services.principal import OPEN
 from app.sim.synthetic import SyntheticWorld
 from tests.robot import drive, register
-from tests.service import AppFactory, error_of, resources_of, running, wait_job
+from tests.service import AppFactory, bootstrap_keys, error_of, resources_of, running, strong_key, wait_job
 
 WORLD = SyntheticWorld(seed=5, houses=2)
-KEYS = "robot-secret:robot,viewer-secret:viewer,admin-secret:admin"
+KEYS = bootstrap_keys("robot-secret:robot,viewer-secret:viewer,admin-secret:admin")
 
 
 async def _episode(
@@ -147,13 +147,17 @@ async def test_overview_needs_a_viewer_key(app_factory: AppFactory) -> None:
     async with running(app_factory(api_keys=KEYS)) as client:
         none = await client.get("/v1/overview")
         assert none.status_code == 401 and error_of(none) == "Unauthorized"
-        robot = await client.get("/v1/overview", headers={"Authorization": "Bearer robot-secret"})
+        robot = await client.get(
+            "/v1/overview", headers={"Authorization": f"Bearer {strong_key('robot-secret')}"}
+        )
         assert robot.status_code == 403 and "robot role" in robot.json()["detail"]
         robot_list = await client.get(
-            "/v1/overview/sessions", headers={"Authorization": "Bearer robot-secret"}
+            "/v1/overview/sessions", headers={"Authorization": f"Bearer {strong_key('robot-secret')}"}
         )
         assert robot_list.status_code == 403
-        viewer = await client.get("/v1/overview", headers={"Authorization": "Bearer viewer-secret"})
+        viewer = await client.get(
+            "/v1/overview", headers={"Authorization": f"Bearer {strong_key('viewer-secret')}"}
+        )
         assert viewer.status_code == 200 and viewer.json()["caller"]["role"] == "viewer"
         assert re.fullmatch(r"viewer:[0-9a-f]{10}", viewer.json()["caller"]["actor"])
         # the page itself needs no key: it asks for one and then reads the API with it

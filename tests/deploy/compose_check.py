@@ -25,7 +25,12 @@ from pydantic import ValidationError
 REPO_ROOT = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
 # How docs/deployment.md starts the scaled topology.
-UP_ENV = {"SEVLN_API_KEYS": "robot-secret:robot,viewer-secret:viewer,admin-secret:admin"}
+# keys of at least 32 characters, as SEVLN_API_KEYS requires
+UP_ENV = {
+    "SEVLN_API_KEYS": ",".join(
+        f"{role}-secret-padded-to-thirty-two-characters:{role}" for role in ("robot", "viewer", "admin")
+    )
+}
 SCALED_SERVICES = ("api", "worker", "chroma", "postgres", "redis")
 URL_SETTINGS = ("SEVLN_DATABASE_URL", "SEVLN_CHROMA_URL", "SEVLN_QUEUE_URL", "SEVLN_EVENTS_URL")
 CONDITIONS = {"service_started", "service_healthy", "service_completed_successfully"}

@@ -28,6 +28,14 @@ from app.settings import Role
 
 CACHE_SIZE = 10_000
 KEY_PREFIX = "sevln_"
+# Random bytes of a created key: 256 bits, far past the 128 that make guessing hopeless even for an address that
+# is never locked out (a valid key keeps working while its address is).
+KEY_RANDOM_BYTES = 32
+
+
+def new_key_secret() -> str:
+    """A new key's secret: the prefix and KEY_RANDOM_BYTES from the OS's CSPRNG in base64url (43 characters)."""
+    return KEY_PREFIX + secrets.token_urlsafe(KEY_RANDOM_BYTES)
 
 
 def _fleet_out(row: FleetRow) -> FleetOut:
@@ -164,7 +172,7 @@ class FleetService:
         self._may_manage(principal, fleet_id)
         if body.role == "operator" and not principal.operator:
             raise Forbidden("Only an operator may create operator keys.")
-        secret = KEY_PREFIX + secrets.token_urlsafe(32)
+        secret = new_key_secret()
         row = ApiKeyRow(
             id=f"key_{uuid.uuid4().hex[:20]}",
             fleet_id=fleet_id,
@@ -192,7 +200,7 @@ class FleetService:
     async def rotate_key(self, fleet_id: str, key_id: str, principal: Principal) -> KeySecret:
         """A new secret for the same key id and role; the old secret stops working."""
         self._may_manage(principal, fleet_id)
-        secret = KEY_PREFIX + secrets.token_urlsafe(32)
+        secret = new_key_secret()
         async with self.db.begin() as db:
             row = await self._live_key(db, fleet_id, key_id, principal)
             row.key_hash = key_hash(secret)
