@@ -25,10 +25,11 @@ RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL
 USER sevln
 ENV SEVLN_VAR_DIR=/data \
     SEVLN_HOST=0.0.0.0 \
-    SEVLN_PORT=8000
+    SEVLN_PORT=8000 \
+    SEVLN_REQUIRE_KEYS=true
 VOLUME ["/data"]
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s \
   CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
-# Binding 0.0.0.0 needs API keys: the server refuses to run open beyond loopback (set SEVLN_API_KEYS).
+# The image refuses to start without API keys (SEVLN_REQUIRE_KEYS=true): set SEVLN_API_KEYS.
 CMD ["sevln", "serve"]

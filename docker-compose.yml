@@ -8,6 +8,7 @@
 #   SEVLN_API_KEYS=... docker compose --profile embedded up --build sevln
 x-sevln-env: &sevln-env
   SEVLN_API_KEYS: ${SEVLN_API_KEYS:?set SEVLN_API_KEYS to key:role or key:role@fleet entries (robot, viewer, admin, operator)}
+  SEVLN_REQUIRE_KEYS: "true"  # never open mode (everyone admin) in a container
   SEVLN_DATABASE_URL: postgresql+psycopg://sevln:${POSTGRES_PASSWORD:-sevln}@postgres:5432/sevln
   SEVLN_CHROMA_URL: http://chroma:8000
   SEVLN_QUEUE_URL: redis://redis:6379/0
@@ -113,6 +114,7 @@ services:
       - "127.0.0.1:${SEVLN_PORT:-8000}:8000"
     environment:
       SEVLN_API_KEYS: ${SEVLN_API_KEYS:?set SEVLN_API_KEYS to key:role or key:role@fleet entries (robot, viewer, admin, operator)}
+      SEVLN_REQUIRE_KEYS: "true"
       SEVLN_LLM_BASE_URL: ${SEVLN_LLM_BASE_URL:-}
       SEVLN_LLM_MODEL: ${SEVLN_LLM_MODEL:-}
       SEVLN_LLM_API_KEY: ${SEVLN_LLM_API_KEY:-}

@@ -38,7 +38,7 @@ from app.services.fleets.service import FleetService
 from app.services.jobs.queue import JobQueue
 from app.services.jobs.service import JobService
 from app.services.sessions.service import SessionService
-from app.settings import Settings
+from app.settings import OPEN_MODE_WARNING, Settings
 from app.workers.queue import LocalJobQueue
 
 log = logging.getLogger(__name__)
@@ -161,6 +161,8 @@ async def open_resources(
     (`sevln worker`, which serves no stream) writes and rings events but does not tail the log;
     `sync_index=False` leaves the experience outbox as it is (`sevln reindex`); `warm_options=False` (the
     worker, the CLI's index commands: no step to serve) leaves the option judgments to be fetched as met."""
+    if settings.open_mode:
+        log.warning(OPEN_MODE_WARNING)
     engine = create_engine(settings.sql_url)
     await upgrade_head(engine)
     db = Database(engine)

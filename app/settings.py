@@ -7,7 +7,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, ValidationInfo, field_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.core.fleet import DEFAULT_FLEET, valid_fleet_id
@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     data_dir: Path | None = None
 
     api_keys: str = ""
+    # Refuse to start without SEVLN_API_KEYS (open mode: every caller is admin and operator). The image and the
+    # compose file set it; a developer's `sevln serve` on loopback leaves it off.
+    require_keys: bool = False
     # How long a key created through the API is trusted after its last look-up in SQL: a revocation or rotation
     # reaches every other API process within this many seconds (this process at once).
     key_cache_s: float = Field(default=5.0, ge=0)
@@ -85,6 +88,16 @@ class Settings(BaseSettings):
     def _check_keys(cls, value: str) -> str:
         _parse_keys(value)
         return value
+
+    @model_validator(mode="after")
+    def _check_required_keys(self) -> Settings:
+        if self.require_keys and not self.keys:
+            raise ValueError(
+                "SEVLN_REQUIRE_KEYS is on but SEVLN_API_KEYS is empty: refusing to start in open mode, where "
+                "every caller is admin and operator (set SEVLN_API_KEYS='key:role,...' with keys of at least "
+                f"{MIN_KEY_CHARS} characters)"
+            )
+        return self
 
     @cached_property
     def keys(self) -> dict[str, tuple[Role, str]]:
@@ -184,6 +197,12 @@ def _parse_keys(raw: str) -> dict[str, tuple[Role, str]]:
 def _ordinal(n: int) -> str:
     suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
     return f"{n}{suffix}"
+
+
+OPEN_MODE_WARNING = (
+    "open mode: SEVLN_API_KEYS is not set, so every caller is admin of the default fleet and operator of all "
+    "fleets, and the server answers loopback only; set SEVLN_API_KEYS (and SEVLN_REQUIRE_KEYS=true) to serve others"
+)
 
 
 def is_loopback(host: str) -> bool:

@@ -22,6 +22,7 @@ router = APIRouter(prefix="/v1/overview", tags=["overview"])
 
 @router.get("")
 async def get_overview(
+    request: Request,
     service: OverviewDep,
     caller: ViewerCaller,
     window_s: Annotated[
@@ -32,8 +33,10 @@ async def get_overview(
     ] = 20,
 ) -> Overview:
     """Active robots, steps/s, step latency, the reflection backlog, the store and the self-evolution curve,
-    computed from SQL over a recent window; `caller` says which role the key has."""
-    return await service.overview(caller, window_s=window_s, evolution_window=evolution_window)
+    computed from SQL over a recent window; `caller` says which role the key has, `open_mode` whether the server
+    has no keys at all (the dashboard shows a banner)."""
+    overview = await service.overview(caller, window_s=window_s, evolution_window=evolution_window)
+    return overview.model_copy(update={"open_mode": request.app.state.settings.open_mode})
 
 
 @router.get("/sessions")

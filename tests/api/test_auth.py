@@ -183,3 +183,33 @@ def test_the_keys_the_tools_and_examples_start_servers_with_pass_the_rule() -> N
         UP_ENV["SEVLN_API_KEYS"],
     ):
         assert len(Settings(_env_file=None, api_keys=keys).keys) >= 3  # type: ignore[call-arg]
+
+
+def test_require_keys_refuses_to_run_without_keys() -> None:
+    with pytest.raises(ValueError) as info:
+        Settings(_env_file=None, require_keys=True)  # type: ignore[call-arg]
+    assert "SEVLN_REQUIRE_KEYS" in str(info.value) and "SEVLN_API_KEYS" in str(info.value)
+    assert Settings(_env_file=None, require_keys=True, api_keys=KEYS).keys  # type: ignore[call-arg]
+    assert Settings(_env_file=None).require_keys is False  # type: ignore[call-arg]
+
+
+async def test_open_mode_says_so_in_the_log_and_to_the_page(
+    app_factory: AppFactory, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Without keys every caller is admin and operator: the start-up log warns, and the overview the dashboard
+    reads on load carries `open_mode` for its banner."""
+    with caplog.at_level("WARNING", logger="app.bootstrap"):
+        async with running(app_factory()) as client:
+            overview = (await client.get("/v1/overview")).json()
+    assert overview["open_mode"] is True
+    warned = [
+        r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "open mode" in r.getMessage()
+    ]
+    assert warned and "admin" in warned[0] and "operator" in warned[0] and "SEVLN_API_KEYS" in warned[0]
+
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="app.bootstrap"):
+        async with running(app_factory(api_keys=KEYS)) as client:
+            keyed = (await client.get("/v1/overview", headers=_auth("viewer-key"))).json()
+    assert keyed["open_mode"] is False
+    assert not [r for r in caplog.records if "open mode" in r.getMessage()]

@@ -374,3 +374,20 @@ def test_nothing_from_the_api_is_rendered_as_html(server: Server, page: Any) -> 
     assert page.locator(".instruction").inner_text() == hostile
     assert page.locator("#injected").count() == 0
     assert page.evaluate("() => window.__pwned") is None
+
+
+def test_open_mode_shows_a_banner_and_a_keyed_server_none(
+    server: Server, page: Any, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    """Without keys everyone who reaches the server is admin and operator: the page says so on every view."""
+    sign_in(page, server.url, KEYS["viewer"])
+    assert page.locator("#banner").inner_text() == ""
+    var = tmp_path_factory.mktemp("dashboard-open-var")
+    with Server(open_mode=True, var_dir=var, log_path=Path(var) / "server.log") as open_server:
+        sign_in(page, open_server.url, None)
+        banner = page.locator("#banner [role=alert]")
+        expect(banner).to_contain_text("Open mode")
+        expect(banner).to_contain_text("everyone who reaches it is admin and operator")
+        page.goto(f"{open_server.url}/dashboard/#/experiences")
+        expect(banner).to_be_visible()
+        assert "every caller is admin" in (Path(var) / "server.log").read_text()

@@ -62,6 +62,13 @@ def test_compose_refuses_to_start_without_api_keys() -> None:
         load_compose(COMPOSE_FILE, env={})
 
 
+def test_the_compose_services_and_the_image_refuse_to_run_without_keys(compose: dict[str, Any]) -> None:
+    """Open mode (no keys: everyone is admin) only where someone asks for it, never in a container."""
+    for name in ("api", "worker", "sevln"):
+        assert compose["services"][name]["environment"]["SEVLN_REQUIRE_KEYS"] == "true", name
+    assert Dockerfile.parse((REPO_ROOT / "Dockerfile").read_text()).env["SEVLN_REQUIRE_KEYS"] == "true"
+
+
 def test_a_postgres_password_from_the_environment_reaches_both_sides() -> None:
     doc = load_compose(COMPOSE_FILE, env={**UP_ENV, "POSTGRES_PASSWORD": "s3cret"})
     assert "sevln:s3cret@postgres" in doc["services"]["api"]["environment"]["SEVLN_DATABASE_URL"]

@@ -109,6 +109,10 @@ class Overview(BaseModel):
     experiences: ExperienceCounts
     evolution: Evolution
     latest_event_id: int
+    open_mode: bool = Field(
+        default=False,
+        description="The server runs without API keys (SEVLN_API_KEYS unset): every caller is admin and operator.",
+    )
 
 
 class CurrentStep(BaseModel):

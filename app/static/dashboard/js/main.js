@@ -20,6 +20,7 @@ const SECTIONS = [
 const main = document.getElementById("main");
 const nav = document.getElementById("nav");
 const who = document.getElementById("who");
+const banner = document.getElementById("banner");
 let ctx = null;
 let unmount = null;
 let generation = 0;
@@ -63,6 +64,18 @@ function renderShell() {
   );
   const role = ctx.open ? `${ctx.role} (open mode: the server has no keys)` : ctx.role;
   replace(
+    banner,
+    ctx.open
+      ? h(
+          "p",
+          { class: "notice open-mode", role: "alert" },
+          h("strong", {}, "Open mode: "),
+          "the server runs without API keys, so everyone who reaches it is admin and operator. " +
+            "Set SEVLN_API_KEYS (and SEVLN_REQUIRE_KEYS=true) before it serves anyone else.",
+        )
+      : null,
+  );
+  replace(
     who,
     h("span", { class: "role", title: ctx.actor }, "Role: ", h("strong", {}, role), " · Fleet: ", h("strong", {}, ctx.fleet)),
     ctx.open
@@ -78,6 +91,7 @@ function signOut(message) {
   unmount = null;
   replace(nav);
   replace(who);
+  replace(banner);
   keyForm(message || "Enter the API key to use in this tab.");
 }
 
@@ -138,7 +152,8 @@ async function boot() {
   try {
     const overview = await api("/v1/overview?window_s=60");
     const { role, actor, fleet_id: fleet = "default" } = overview.caller;
-    ctx = { role, actor, fleet, open: actor === "admin:open", admin: role === "admin", overview };
+    const open = overview.open_mode ?? actor === "admin:open";
+    ctx = { role, actor, fleet, open, admin: role === "admin", overview };
   } catch (err) {
     if (err instanceof ApiError && (err.status === 401 || err.status === 403)) {
       setKey("");
