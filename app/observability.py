@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import re
 from typing import TYPE_CHECKING
+from urllib.parse import unquote_plus
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
@@ -86,14 +87,36 @@ class ServiceMetrics:
 
 
 # A WebSocket client may send its key as `?token=…` (browsers cannot set headers on a WebSocket); uvicorn logs
-# the request line with its query string.
-_TOKEN = re.compile(r"(token=)[^&\s\"']+")
+# the request line with its query string. A parameter is matched by its name as the server reads it (percent-
+# decoded) in any case, so `?%74oken=` or `&TOKEN=` is redacted too; the name is kept as sent, only the value goes.
+_PARAM = re.compile(r"(?<![^?&;\s\"'])([^=&;?#\s\"']+)=([^&;#\s\"']*)")
+SECRET_PARAMS = frozenset({"token", "access_token", "api_key", "apikey", "key"})
 SERVER_LOGGERS = ("uvicorn.access", "uvicorn.error")
 
 
+def _param_name(raw: str) -> str:
+    """A query parameter's name as a server decodes it (decoded until stable, so `%2574oken` counts too)."""
+    name = raw
+    for _ in range(3):
+        decoded = unquote_plus(name)
+        if decoded == name:
+            break
+        name = decoded
+    return name.strip().lower()
+
+
+def _redact_param(match: re.Match[str]) -> str:
+    if match.group(2) and _param_name(match.group(1)) in SECRET_PARAMS:
+        return f"{match.group(1)}=[redacted]"
+    return match.group(0)
+
+
 def redact(text: str) -> str:
-    """The text with every `token=` query value replaced."""
-    return _TOKEN.sub(r"\1[redacted]", text)
+    """The text with the value of every `token=` (or `api_key=`, `key=`, `access_token=`) query parameter
+    replaced, the name matched after percent-decoding and in any case."""
+    if "=" not in text:
+        return text
+    return _PARAM.sub(_redact_param, text)
 
 
 class TokenRedaction(logging.Filter):

@@ -105,6 +105,20 @@ def test_openapi_has_every_contract_route() -> None:
     assert expected <= {(m, p) for p, ops in paths.items() for m in ops}
 
 
+def test_a_token_is_redacted_by_its_decoded_name_in_any_case_and_position() -> None:
+    """The server reads `token` after percent-decoding the query, so the log must too: `%74oken=` is `token=`."""
+    from app.observability import redact
+
+    assert redact("GET /v1/events?%74oken=s3cret HTTP/1.1") == "GET /v1/events?%74oken=[redacted] HTTP/1.1"
+    assert redact("/v1/events?after_id=4&TOKEN=s3cret&x=1") == "/v1/events?after_id=4&TOKEN=[redacted]&x=1"
+    assert redact("/v1/events?after_id=4&t%6Fk%65n=s3cret") == "/v1/events?after_id=4&t%6Fk%65n=[redacted]"
+    assert redact("/v1/x?api_key=s3cret&key=s3cret") == "/v1/x?api_key=[redacted]&key=[redacted]"
+    assert redact('"/v1/events?token=s3cret"') == '"/v1/events?token=[redacted]"'
+    # the other parameters are kept as they are, even ones whose name merely contains a token's
+    kept = "/v1/events?after_id=4&tokens=3&monkey=1&sort=token"
+    assert redact(kept) == kept
+
+
 def test_websocket_tokens_never_reach_the_server_log(app_factory: AppFactory, caplog: Any) -> None:
     """uvicorn logs a WebSocket handshake's path with its query; the `token=` value is redacted on the way."""
     import logging
@@ -118,6 +132,15 @@ def test_websocket_tokens_never_reach_the_server_log(app_factory: AppFactory, ca
             '%s - "WebSocket %s" [accepted]', "127.0.0.1:5555", "/v1/events?token=s3cret-key&after_id=4"
         )
         logging.getLogger("uvicorn.access").info('"GET /dashboard?token=another HTTP/1.1" 200')
+        logging.getLogger("uvicorn.access").info(
+            '%s - "%s %s HTTP/%s" %d',
+            "127.0.0.1:5555",
+            "GET",
+            "/v1/events?after_id=1&%74oken=encoded",
+            "1.1",
+            101,
+        )
     text = caplog.text
-    assert "s3cret-key" not in text and "another" not in text
+    assert "s3cret-key" not in text and "another" not in text and "encoded" not in text
+    assert "/v1/events?after_id=1&%74oken=[redacted]" in text
     assert "/v1/events?token=[redacted]&after_id=4" in text and "?token=[redacted] HTTP/1.1" in text
