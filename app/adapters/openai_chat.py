@@ -27,6 +27,7 @@ import httpx
 from tenacity import AsyncRetrying, RetryCallState, retry_if_exception_type, stop_after_attempt
 
 from app.core.decision import TokenUsage
+from app.core.observation import is_image_data
 from app.core.ports import ChatMessage, Completion, ImagePart, LLMError, LLMTimeout
 
 SchemaMode = Literal["auto", "json_schema", "json_object_schema", "json_object", "none"]
@@ -189,7 +190,10 @@ class OpenAIChatModel:
         if not message.images or not self.supports_vision:
             return {"role": message.role, "content": message.text}
         content: list[dict[str, Any]] = [{"type": "text", "text": message.text}]
-        content.extend({"type": "image_url", "image_url": {"url": image_url(img)}} for img in message.images)
+        urls = [url for url in map(image_url, message.images) if url is not None]
+        if not urls:
+            return {"role": message.role, "content": message.text}
+        content.extend({"type": "image_url", "image_url": {"url": url}} for url in urls)
         return {"role": message.role, "content": content}
 
     def _wait(self, state: RetryCallState) -> float:
@@ -328,10 +332,14 @@ def with_format(body: dict[str, Any], mode: ResolvedMode, schema: dict[str, Any]
     return out
 
 
-def image_url(image: ImagePart) -> str:
-    """An http(s)/data URL as given; bare base64 becomes a data URL (type sniffed, JPEG by default)."""
+def image_url(image: ImagePart) -> str | None:
+    """A data URL for the image: a `data:image/...;base64,` URL as given, bare base64 as one (type sniffed, JPEG by
+    default). None for anything else (a URL to fetch, from an observation stored before the schema refused them):
+    the client never hands the LLM server a URL it might fetch."""
     data = image.data.strip()
-    if data.startswith(("http://", "https://", "data:")):
+    if not is_image_data(data):
+        return None
+    if data[:5].lower() == "data:":
         return data
     mime = "image/jpeg"
     for prefix, kind in (("iVBORw0KGgo", "image/png"), ("R0lGOD", "image/gif"), ("UklGR", "image/webp")):

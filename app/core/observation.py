@@ -3,13 +3,36 @@
 from __future__ import annotations
 
 import math
+import re
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 MAX_TEXT = 4000
-# The longest image a schema admits (base64 or a data/http URL; ~6 MB of JPEG); SEVLN_MAX_IMAGE_CHARS sets a lower
-# limit per deployment (2,000,000 by default).
+# The longest image a schema admits (base64 or a data:image URL; ~6 MB of JPEG); SEVLN_MAX_IMAGE_CHARS sets a
+# lower limit per deployment (2,000,000 by default).
 MAX_IMAGE = 8_000_000
+# An image is data, never a place to fetch it from: bare base64 (standard or URL-safe alphabet, line breaks
+# allowed) or a `data:image/<type>[;param];base64,` URL. Anything else with a scheme (http, https, file, ...) is
+# refused: an LLM server that fetches image URLs would fetch whatever a robot names.
+_BASE64 = r"[A-Za-z0-9+/_\-\s]*=*\s*"
+_IMAGE_DATA = re.compile(
+    rf"(?:data:image/[A-Za-z0-9.+-]+(?:;[A-Za-z0-9._=-]+)*;base64,)?{_BASE64}", re.IGNORECASE
+)
+IMAGE_RULE = (
+    "an image must be base64 data or a data:image/...;base64, URL; the server never fetches images, so a URL "
+    "(http, https, file or any other scheme) is refused"
+)
+
+
+def is_image_data(value: str) -> bool:
+    """True for base64 image data or a `data:image/...;base64,` URL, never for a URL to fetch."""
+    return _IMAGE_DATA.fullmatch(value) is not None
+
+
+def _image_data(value: str | None) -> str | None:
+    if value is not None and not is_image_data(value):
+        raise ValueError(IMAGE_RULE)
+    return value
 
 
 def _finite(value: float) -> float:
@@ -31,6 +54,7 @@ class View(_Frozen):
     image: str | None = Field(default=None, max_length=MAX_IMAGE)
 
     _check = field_validator("heading", "elevation")(_finite)
+    _image = field_validator("image")(_image_data)
 
 
 class SeenObject(_Frozen):
@@ -58,6 +82,7 @@ class Candidate(_Frozen):
     position: tuple[float, float, float] | None = None
 
     _check = field_validator("heading", "elevation")(_finite)
+    _image = field_validator("image")(_image_data)
 
     @field_validator("distance")
     @classmethod

@@ -48,7 +48,7 @@ class ExperienceIndex(Protocol):
 
 @dataclass(frozen=True)
 class ImagePart:
-    """An image for a vision-capable model: base64 data (no prefix) or an http(s)/data URL."""
+    """An image for a vision-capable model: base64 data (no prefix) or a data:image URL (never a URL to fetch)."""
 
     data: str
 

@@ -262,7 +262,13 @@ async def test_fixed_schema_modes(server: tuple[str, Recorder], mode: Any, expec
 
 async def test_images_as_content_parts_only_for_vision(server: tuple[str, Recorder]) -> None:
     msg = ChatMessage(
-        "user", "What is here?", [ImagePart("/9j/4AAQSkZJRg"), ImagePart("https://x.org/a.png")]
+        "user",
+        "What is here?",
+        [
+            ImagePart("/9j/4AAQSkZJRg"),
+            ImagePart("data:image/png;base64,iVBORw0KGgo="),
+            ImagePart("https://x.org/a.png"),
+        ],
     )
     seeing, seen = _client(server, "ok", supports_vision=True)
     async with seeing:
@@ -272,8 +278,8 @@ async def test_images_as_content_parts_only_for_vision(server: tuple[str, Record
     assert user["content"] == [
         {"type": "text", "text": "What is here?"},
         {"type": "image_url", "image_url": {"url": "data:image/jpeg;base64,/9j/4AAQSkZJRg"}},
-        {"type": "image_url", "image_url": {"url": "https://x.org/a.png"}},
-    ]
+        {"type": "image_url", "image_url": {"url": "data:image/png;base64,iVBORw0KGgo="}},
+    ]  # the remote URL is never forwarded (the LLM server might fetch it)
     blind, seen2 = _client(server, "ok", supports_vision=False)
     async with blind:
         await blind.complete([msg])
