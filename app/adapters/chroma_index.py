@@ -11,6 +11,7 @@ filter, which in Chroma turns the HNSW search into a scan (368 ms instead of ~2 
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 from collections.abc import Iterator, Sequence
@@ -33,6 +34,8 @@ COLLECTION_PREFIX = "sevln-exp-"
 # collection costs 13.8 ms p50, at 100 it costs 5.5 (benchmarks.md, "Session 19"); persisting 100 records at a
 # time is incremental, so the bulk load is no slower.
 SYNC_THRESHOLD = 100
+# Hex characters of the fleet id's SHA-256 in a non-default fleet's collection names (fleet_collection).
+FLEET_TAG_CHARS = 16
 
 log = logging.getLogger(__name__)
 
@@ -42,23 +45,48 @@ def collection_name(model_name: str, fleet: str = DEFAULT_FLEET) -> str:
     return fleet_collection(f"{COLLECTION_PREFIX}{collection_safe(model_name)}", fleet)
 
 
+def fleet_tag(fleet: str) -> str:
+    """What a non-default fleet's collection names end in: 16 hex of the SHA-256 of its id (64 bits)."""
+    return hashlib.sha256(fleet.encode()).hexdigest()[:FLEET_TAG_CHARS]
+
+
 def fleet_collection(name: str, fleet: str) -> str:
-    """`name` for the default fleet (the collections from before fleets), `name--fleet` for the others: each
-    fleet searches only its own collections, with no metadata filter (which would turn HNSW into a scan)."""
+    """`name` for the default fleet (the collections from before fleets), `name--<fleet_tag>` for the others: each
+    fleet searches only its own collections, with no metadata filter (which would turn HNSW into a scan). The tag
+    has a fixed length, so no cut of `name` can make two fleets meet in one collection."""
+    if fleet == DEFAULT_FLEET:
+        return name[:63]
+    return f"{name[: 63 - 2 - FLEET_TAG_CHARS]}--{fleet_tag(fleet)}"
+
+
+def legacy_fleet_collection(name: str, fleet: str) -> str:
+    """The name a fleet's collection had before `fleet_collection` hashed the fleet id: `name--fleet`, `name` cut
+    to fit, so that two fleet ids could meet in one (opening a fleet's collections renames these)."""
     if fleet == DEFAULT_FLEET:
         return name[:63]
     return f"{name[: 63 - len(fleet) - 2]}--{fleet}"
 
 
-def open_collection(client: Any, name: str, *, space: str, metadata: dict[str, Any]) -> Any:
-    """Open (or create) the collection `name`: our own vectors in `space`, persisted every SYNC_THRESHOLD
-    records. A collection made before with another threshold is changed to it, which Chroma applies from the
-    next time a process opens the store."""
+def open_collection(
+    client: Any,
+    name: str,
+    *,
+    space: str,
+    metadata: dict[str, Any],
+    fleet: str = DEFAULT_FLEET,
+    legacy: str | None = None,
+) -> Any:
+    """Open (or create) the collection `name` of `fleet`: our own vectors in `space`, persisted every
+    SYNC_THRESHOLD records, the fleet recorded in its metadata. When `name` does not exist but `legacy` (its name
+    before) does, that one is renamed to `name` first, records and all. A collection made before with another
+    threshold is changed to it, which Chroma applies from the next time a process opens the store."""
+    if legacy is not None and legacy != name:
+        adopt_legacy(client, name, legacy, fleet)
     collection = client.get_or_create_collection(
         name,
         embedding_function=None,
         configuration={"hnsw": {"space": space, "sync_threshold": SYNC_THRESHOLD}},
-        metadata=metadata,
+        metadata={**metadata, "fleet": fleet},
     )
     hnsw = (getattr(collection, "configuration_json", None) or {}).get("hnsw") or {}
     if hnsw.get("sync_threshold") != SYNC_THRESHOLD:
@@ -67,6 +95,39 @@ def open_collection(client: Any, name: str, *, space: str, metadata: dict[str, A
         except Exception:  # noqa: BLE001 - a store that keeps its threshold still works, only writes slower
             log.warning("could not set %s's sync threshold to %d", name, SYNC_THRESHOLD, exc_info=True)
     return collection
+
+
+def adopt_legacy(client: Any, name: str, legacy: str, fleet: str) -> None:
+    """Rename the collection `legacy` to `name` when `name` does not exist yet, unless its metadata says it
+    belongs to another fleet; the fleet id is then recorded in its metadata."""
+    from chromadb.errors import NotFoundError
+
+    try:
+        client.get_collection(name, embedding_function=None)
+        return  # already there: nothing to migrate
+    except NotFoundError:
+        pass
+    try:
+        old = client.get_collection(legacy, embedding_function=None)
+    except NotFoundError:
+        return
+    owner = (old.metadata or {}).get("fleet")
+    if owner is not None and owner != fleet:
+        log.warning("collection %s belongs to fleet %s, not %s: left as it is", legacy, owner, fleet)
+        return
+    old.modify(name=name)
+    log.info("renamed fleet %s's collection %s to %s", fleet, legacy, name)
+    if len(legacy) == 63:  # cut to fit: another fleet id may have been cut to the same name and shared it
+        log.warning(
+            "%s was cut to Chroma's 63 characters, so another fleet may have written into it too; "
+            "`sevln reindex` rebuilds every fleet's index from SQL",
+            legacy,
+        )
+    try:
+        renamed = client.get_collection(name, embedding_function=None)
+        renamed.modify(metadata={**(renamed.metadata or {}), "fleet": fleet})
+    except Exception:  # noqa: BLE001 - the name is what keeps fleets apart; the metadata only records it
+        log.warning("could not record fleet %s in %s's metadata", fleet, name, exc_info=True)
 
 
 @contextmanager
@@ -109,6 +170,8 @@ class ChromaExperienceIndex:
         # Asked once: for a `chroma run` server the answer is a round trip.
         self._batch = max(int(getattr(client, "get_max_batch_size", lambda: 5000)()), 1)
         self.name = collection_name(model_name, fleet)
+        self.fleet = fleet
+        self._legacy = legacy_fleet_collection(collection_name(model_name), fleet)
         # As recorded before fleets: the model part of the default fleet's (63-character) name.
         self.model_name = collection_name(model_name)[len(COLLECTION_PREFIX) :]
         self.dimension = dimension
@@ -121,6 +184,8 @@ class ChromaExperienceIndex:
             self.name,
             space="cosine",
             metadata={"embedding_model": self.model_name, "dimension": self.dimension},
+            fleet=self.fleet,
+            legacy=self._legacy,
         )
 
     def upsert(self, experiences: Sequence[Experience], vectors: np.ndarray) -> None:

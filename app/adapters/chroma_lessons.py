@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from cachetools import LRUCache
 
-from app.adapters.chroma_index import fleet_collection, open_collection, reachable
+from app.adapters.chroma_index import fleet_collection, legacy_fleet_collection, open_collection, reachable
 from app.adapters.embedder import collection_safe
 from app.adapters.lesson_records import (
     EUCLIDEAN_KINDS,
@@ -95,6 +95,8 @@ class ChromaLessonIndex:
                 "dimension": key_dimension(kind, self.dimension),
                 "kind": kind,
             },
+            fleet=self.fleet,
+            legacy=legacy_fleet_collection(lesson_collection_name(kind, self.model_name), self.fleet),
         )
 
     def upsert(

@@ -8,7 +8,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.adapters.chroma_index import ChromaExperienceIndex, collection_name, make_client
+from app.adapters.chroma_index import (
+    ChromaExperienceIndex,
+    collection_name,
+    fleet_collection,
+    fleet_tag,
+    legacy_fleet_collection,
+    make_client,
+)
 from app.adapters.memory_index import InMemoryExperienceIndex
 from app.adapters.record_body import pack_body, unpack_body
 from app.core.experience import Experience
@@ -83,9 +90,9 @@ def test_each_fleet_has_its_own_collections(tmp_path: Path, embedder: Any) -> No
     long_model = "sentence-transformers/" + "x" * 80
     assert collection_name(long_model) == collection_name(long_model, "default")
     north = collection_name(long_model, "north-1")
-    assert north.endswith("--north-1") and len(north) <= 63
+    assert north.endswith("--" + fleet_tag("north-1")) and len(north) <= 63
     assert len(collection_name(long_model, "z" * 24)) <= 63
-    assert lesson_collection_name("move", "m", "north-1") == "sevln-lessons-move-m--north-1"
+    assert lesson_collection_name("move", "m", "north-1") == "sevln-lessons-move-m--" + fleet_tag("north-1")
 
     client = make_client(path=tmp_path / "c")
     default = ChromaExperienceIndex(client, model_name=embedder.model_name, dimension=embedder.dimension)
@@ -222,3 +229,61 @@ def test_a_collection_made_with_chromas_default_threshold_is_changed_on_open(
     assert "could not set" in caplog.text and name in caplog.text
     kept.upsert([Experience(id="e1", landmarks=["x"], instruction="go")], np.ones((1, 8), dtype=np.float32))
     assert kept.ids() == ["e1"]
+
+
+def test_two_fleet_ids_never_share_a_collection() -> None:
+    """Names used to be cut to fit Chroma's 63 characters before `--fleet`, so `b` and `x--b` met in one
+    collection where the cut name held `--x` at the cut (one fleet's stop model and experience in the other's).
+    A non-default fleet's name now ends in 16 hex of the SHA-256 of its id."""
+    name = "n" * 57 + "--x" + "zzzz"
+    assert legacy_fleet_collection(name, "b") == legacy_fleet_collection(name, "x--b")  # the old collision
+    assert fleet_collection(name, "b") != fleet_collection(name, "x--b")
+    assert fleet_collection(name, "b") == f"{name[:45]}--{fleet_tag('b')}" and len(fleet_tag("b")) == 16
+    assert fleet_collection(name, "default") == name[:63]  # the default fleet keeps the names from before
+    ids = [f"f{i}" for i in range(500)] + ["z" * 24, "a--b", "a-b"]
+    assert len({fleet_collection(name, f) for f in ids}) == len(ids)
+
+
+def test_a_fleets_collections_under_the_old_names_are_renamed_on_open_with_their_records(
+    tmp_path: Path,
+) -> None:
+    from app.adapters.chroma_lessons import ChromaLessonIndex, lesson_collection_name
+    from app.adapters.lesson_records import KINDS
+
+    client = make_client(path=tmp_path / "c")
+    old_exp = legacy_fleet_collection(collection_name("test-model"), "north")
+    assert old_exp == "sevln-exp-test-model--north"
+    before = client.get_or_create_collection(
+        old_exp, embedding_function=None, metadata={"embedding_model": "m"}
+    )
+    before.add(ids=["e1", "e2"], embeddings=np.ones((2, 8), dtype=np.float32), metadatas=[{"v": 1}, {"v": 2}])
+    old_lessons = {
+        kind: legacy_fleet_collection(lesson_collection_name(kind, "test-model"), "north") for kind in KINDS
+    }
+    client.get_or_create_collection(old_lessons["stop"], embedding_function=None).add(
+        ids=["s1"], embeddings=np.ones((1, 4), dtype=np.float32)
+    )
+    # a collection under the old name that says it is another fleet's is left alone
+    south_old = legacy_fleet_collection(collection_name("test-model"), "south")
+    client.get_or_create_collection(south_old, embedding_function=None, metadata={"fleet": "elsewhere"})
+
+    index = ChromaExperienceIndex(client, model_name="test-model", dimension=8, fleet="north")
+    names = {c.name for c in client.list_collections()}
+    assert (
+        old_exp not in names and index.name in names and index.name == collection_name("test-model", "north")
+    )
+    assert sorted(index.ids()) == ["e1", "e2"]
+    assert client.get_collection(index.name).metadata["fleet"] == "north"
+    lessons = ChromaLessonIndex(client, model_name="test-model", dimension=8, fleet="north")
+    renamed = client.get_collection(lesson_collection_name("stop", "test-model", "north"))
+    assert renamed.get()["ids"] == ["s1"] and old_lessons["stop"] not in {
+        c.name for c in client.list_collections()
+    }
+    assert lessons._collections["stop"].count() == 1
+
+    south = ChromaExperienceIndex(client, model_name="test-model", dimension=8, fleet="south")
+    assert south.count() == 0 and south_old in {c.name for c in client.list_collections()}
+    # new collections record their fleet; opening again changes nothing
+    again = ChromaExperienceIndex(client, model_name="test-model", dimension=8, fleet="north")
+    assert sorted(again.ids()) == ["e1", "e2"]
+    assert client.get_collection(south.name).metadata["fleet"] == "south"
