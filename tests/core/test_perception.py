@@ -242,5 +242,7 @@ def test_whitespace_only_view_caption_is_skipped() -> None:
 def test_has_images() -> None:
     assert not has_images(make.observation("v", views=[make.view(0.0, "t")]))
     assert has_images(make.observation("v", views=[make.view(text=None, image="aGVsbG8=")]))
-    assert has_images(make.observation("v", candidates=[make.candidate("c", 0.0, image="data:image/jpeg;base64,/9j/")]))
+    assert has_images(
+        make.observation("v", candidates=[make.candidate("c", 0.0, image="data:image/jpeg;base64,/9j/")])
+    )
     assert not has_images(make.observation("v", candidates=[make.candidate("c", 0.0)]))
