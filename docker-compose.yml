@@ -1,6 +1,6 @@
 # The scaled topology (docs/deployment.md): two API processes, a reflection worker, a Chroma server, PostgreSQL
 # and Redis (arq job queue + event pub/sub). Every service has a health check and its data in a named volume.
-#   SEVLN_API_KEYS='robot-secret:robot,viewer-secret:viewer,admin-secret:admin' docker compose up --build
+#   SEVLN_API_KEYS='robot-secret-of-at-least-32-chars:robot,viewer-secret-of-at-least-32-chars:viewer,admin-secret-of-at-least-32-chars:admin' docker compose up --build
 # The APIs listen on 127.0.0.1:8001 and 127.0.0.1:8002 (put a load balancer in front of both).
 # SIGTERM (docker compose stop/down): an API drains in-flight requests for SEVLN_SHUTDOWN_GRACE_S (15 s) and its
 # worker hands running jobs back; stop_grace_period (compose's default is 10 s) leaves room for both before SIGKILL.
@@ -8,6 +8,7 @@
 #   SEVLN_API_KEYS=... docker compose --profile embedded up --build sevln
 x-sevln-env: &sevln-env
   SEVLN_API_KEYS: ${SEVLN_API_KEYS:?set SEVLN_API_KEYS to key:role or key:role@fleet entries (robot, viewer, admin, operator)}
+  SEVLN_REQUIRE_KEYS: "true"  # never open mode (everyone admin) in a container
   SEVLN_DATABASE_URL: postgresql+psycopg://sevln:${POSTGRES_PASSWORD:-sevln}@postgres:5432/sevln
   SEVLN_CHROMA_URL: http://chroma:8000
   SEVLN_QUEUE_URL: redis://redis:6379/0
@@ -113,6 +114,7 @@ services:
       - "127.0.0.1:${SEVLN_PORT:-8000}:8000"
     environment:
       SEVLN_API_KEYS: ${SEVLN_API_KEYS:?set SEVLN_API_KEYS to key:role or key:role@fleet entries (robot, viewer, admin, operator)}
+      SEVLN_REQUIRE_KEYS: "true"
       SEVLN_LLM_BASE_URL: ${SEVLN_LLM_BASE_URL:-}
       SEVLN_LLM_MODEL: ${SEVLN_LLM_MODEL:-}
       SEVLN_LLM_API_KEY: ${SEVLN_LLM_API_KEY:-}

@@ -7,7 +7,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, ValidationInfo, field_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.core.fleet import DEFAULT_FLEET, valid_fleet_id
@@ -16,12 +16,18 @@ from app.core.observation import MAX_IMAGE
 Role = Literal["robot", "viewer", "admin", "operator"]
 ROLES: tuple[Role, ...] = ("robot", "viewer", "admin", "operator")
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "[::1]"})
+# A bootstrap key must be long enough that guessing is hopeless even where an address is not locked out
+# (a valid key keeps working while its address is): 32 characters of a random alphabet are well over 128 bits.
+MIN_KEY_CHARS = 32
 
 
 class Settings(BaseSettings):
     """Unset URLs mean the embedded default: SQLite + Chroma PersistentClient under `var_dir`, in-process bus."""
 
-    model_config = SettingsConfigDict(env_prefix="SEVLN_", env_file=".env", extra="ignore")
+    # hide_input_in_errors: a refused setting (SEVLN_API_KEYS, SEVLN_LLM_API_KEY) is never echoed in the error.
+    model_config = SettingsConfigDict(
+        env_prefix="SEVLN_", env_file=".env", extra="ignore", hide_input_in_errors=True
+    )
 
     var_dir: Path = Path("var")
     database_url: str | None = None
@@ -32,6 +38,9 @@ class Settings(BaseSettings):
     data_dir: Path | None = None
 
     api_keys: str = ""
+    # Refuse to start without SEVLN_API_KEYS (open mode: every caller is admin and operator). The image and the
+    # compose file set it; a developer's `sevln serve` on loopback leaves it off.
+    require_keys: bool = False
     # How long a key created through the API is trusted after its last look-up in SQL: a revocation or rotation
     # reaches every other API process within this many seconds (this process at once).
     key_cache_s: float = Field(default=5.0, ge=0)
@@ -79,6 +88,16 @@ class Settings(BaseSettings):
     def _check_keys(cls, value: str) -> str:
         _parse_keys(value)
         return value
+
+    @model_validator(mode="after")
+    def _check_required_keys(self) -> Settings:
+        if self.require_keys and not self.keys:
+            raise ValueError(
+                "SEVLN_REQUIRE_KEYS is on but SEVLN_API_KEYS is empty: refusing to start in open mode, where "
+                "every caller is admin and operator (set SEVLN_API_KEYS='key:role,...' with keys of at least "
+                f"{MIN_KEY_CHARS} characters)"
+            )
+        return self
 
     @cached_property
     def keys(self) -> dict[str, tuple[Role, str]]:
@@ -152,9 +171,11 @@ def default_embedder_workers() -> int:
 
 def _parse_keys(raw: str) -> dict[str, tuple[Role, str]]:
     keys: dict[str, tuple[Role, str]] = {}
+    number = 0
     for item in (part.strip() for part in raw.split(",")):
         if not item:
             continue
+        number += 1
         key, sep, grant = item.rpartition(":")
         role, _, fleet = grant.partition("@")
         fleet = fleet or DEFAULT_FLEET
@@ -163,8 +184,25 @@ def _parse_keys(raw: str) -> dict[str, tuple[Role, str]]:
                 "SEVLN_API_KEYS entries must look like key:role or key:role@fleet with role in "
                 f"{', '.join(ROLES)} and a fleet of lower-case letters, digits and dashes"
             )
+        if len(key) < MIN_KEY_CHARS:
+            raise ValueError(
+                f"SEVLN_API_KEYS: the key of the {_ordinal(number)} entry ({role}@{fleet}) has {len(key)} "
+                f"characters; bootstrap keys must have at least {MIN_KEY_CHARS} characters (generate one with "
+                "`python -c 'import secrets; print(secrets.token_urlsafe(32))'`)"
+            )
         keys[key] = (role, fleet)  # type: ignore[assignment]
     return keys
+
+
+def _ordinal(n: int) -> str:
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
+OPEN_MODE_WARNING = (
+    "open mode: SEVLN_API_KEYS is not set, so every caller is admin of the default fleet and operator of all "
+    "fleets, and the server answers loopback only; set SEVLN_API_KEYS (and SEVLN_REQUIRE_KEYS=true) to serve others"
+)
 
 
 def is_loopback(host: str) -> bool:
