@@ -13,12 +13,20 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 ARG TORCH_INDEX_URL=""
 WORKDIR /srv
 
+# The service's packages at the lock's versions (requirements/runtime.txt, written by scripts/lock.sh), the same
+# ones scripts/install.sh and CI install: torch's CPU build first, then the lock, then the project itself without
+# resolving anything more. Without TORCH_INDEX_URL pip takes PyPI's torch 2.13.0 (the CUDA build, whose nvidia-*
+# packages the lock does not pin).
+COPY requirements/runtime.txt ./requirements/runtime.txt
+RUN if [ -n "$TORCH_INDEX_URL" ]; then \
+      pip install --index-url "$TORCH_INDEX_URL" "torch==2.13.0" -c requirements/runtime.txt; \
+    else pip install "torch==2.13.0" -c requirements/runtime.txt; fi \
+ && pip install -r requirements/runtime.txt
 COPY pyproject.toml README.md ./
 COPY app ./app
 COPY bench ./bench
-RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL" "torch==2.13.0"; \
-    else pip install "torch==2.13.0"; fi \
- && pip install . \
+RUN pip install --no-deps . \
+ && pip check \
  && useradd --system --uid 10001 --home-dir /srv sevln \
  && mkdir -p /data && chown sevln /data
 
