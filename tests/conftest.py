@@ -16,7 +16,7 @@ import pytest
 from fastapi import FastAPI
 
 from app.main import create_app
-from tests.servers import PostgresServer, postgres_server
+from tests.servers import PostgresServer, postgres_server, unavailable
 from tests.service import AppFactory, SqlUrlFor, make_settings, running
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -67,7 +67,7 @@ def postgres() -> PostgresServer:
     """The PostgreSQL server for the `postgresql` variant (skips it, with the reason, when unreachable)."""
     server, why = postgres_server(TEST_DATABASE_URL)
     if server is None:
-        pytest.skip(why)
+        unavailable(why)
     return server
 
 

@@ -1,18 +1,48 @@
-"""Real servers for the tests: the local PostgreSQL (a schema per test) and `chroma run` on a free loopback port."""
+"""Real servers for the tests: the local PostgreSQL (a schema per test) and `chroma run` on a free loopback port;
+`unavailable`, what a test does when its service is missing."""
 
 from __future__ import annotations
 
+import importlib
+import os
 import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import NoReturn
 
 import httpx
+import pytest
 from sqlalchemy.engine import URL, make_url
 
 from bench.processes import chroma_executable, free_port
 
 LOCAL_POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+
+
+def in_ci() -> bool:
+    """CI=true (`.ci/run` sets it): every service-backed test must run."""
+    return os.environ.get("CI", "").strip().lower() in {"true", "1"}
+
+
+def unavailable(why: str) -> NoReturn:
+    """A service the test needs (PostgreSQL, Redis, `chroma run`, the browser) is missing: skip with the reason,
+    or with CI=true fail with it, so that CI cannot pass by skipping the tests that need a service."""
+    if in_ci():
+        pytest.fail(
+            f"{why}; CI=true runs every service-backed test, so this one fails instead of skipping",
+            pytrace=False,
+        )
+    pytest.skip(why, allow_module_level=True)
+
+
+def import_or_unavailable(name: str, why: str) -> ModuleType:
+    """`pytest.importorskip`, but failing under CI=true (see `unavailable`)."""
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        unavailable(why)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from app.services.events.bus import Subscription
 from app.sim.synthetic import SyntheticWorld
 from tests.robot import drive, register
 from tests.scaled.redis_server import RedisServer, require_redis_server
+from tests.servers import unavailable
 from tests.service import AppFactory, resources_of, running, wait_job
 
 WORLD = SyntheticWorld(seed=5, houses=2)
@@ -30,7 +31,7 @@ def redis_url() -> str:
     try:
         client.ping()
     except redis.exceptions.ConnectionError as exc:
-        pytest.skip(f"Redis at 127.0.0.1:6379 is unreachable ({exc}); start redis-server")
+        unavailable(f"Redis at 127.0.0.1:6379 is unreachable ({exc}); start redis-server")
     finally:
         client.close()
     return REDIS_URL

@@ -14,14 +14,14 @@ import httpx
 import pytest
 
 from bench.processes import chroma_executable
-from tests.servers import ChromaServer
+from tests.servers import ChromaServer, unavailable
 from tests.service import AppFactory, error_of, resources_of, running
 
 
 @pytest.fixture(scope="module")
 def chroma_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ChromaServer]:
     if chroma_executable() is None:
-        pytest.skip("the chroma CLI (from the chromadb package) is not installed")
+        unavailable("the chroma CLI (from the chromadb package) is not installed")
     server = ChromaServer(tmp_path_factory.mktemp("chroma-server") / "data").start()
     try:
         yield server

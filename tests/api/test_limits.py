@@ -20,6 +20,7 @@ from app.settings import Settings
 from bench.processes import free_port
 from tests import house
 from tests.api.served import served
+from tests.servers import unavailable
 from tests.service import AppFactory, error_of, running
 
 KEYS = "robot-key:robot,robot-two:robot,viewer-key:viewer,admin-key:admin"
@@ -202,7 +203,7 @@ def _redis_url() -> str | None:
 async def test_two_processes_share_the_limit_through_redis() -> None:
     url = _redis_url()
     if url is None:
-        pytest.skip("Redis is not running at 127.0.0.1:6379")
+        unavailable("Redis is not running at 127.0.0.1:6379")
     bucket = f"key:test-{uuid.uuid4().hex}"
     one, two = (RequestRateLimit(parse_limits("4/minute"), redis_url=url) for _ in range(2))
     assert [await one.retry_after(bucket) for _ in range(2)] == [None, None]

@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 
 from tests.dashboard.harness import KEYS, Robots, Server, chromium, missing_browser
+from tests.servers import unavailable
 
 # Test instrumentation only: remembers every WebSocket the page opens, so a test can drop them (a network
 # failure that Chromium's offline emulation does not cause on loopback).
@@ -27,7 +28,7 @@ TRACK_SOCKETS = """
 def browser() -> Iterator[Any]:
     why = missing_browser()
     if why:
-        pytest.skip(why)
+        unavailable(why)
     with chromium() as b:
         yield b
 

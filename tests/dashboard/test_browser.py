@@ -9,13 +9,13 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import pytest
 
 from app.services.principal import fingerprint
 from tests.dashboard.harness import KEYS, Robots, Server, Stepper, run_axe, sign_in
+from tests.servers import import_or_unavailable
 
-expect = pytest.importorskip(
-    "playwright.sync_api", reason="the playwright package is not installed (pip install -e '.[dev]')"
+expect = import_or_unavailable(
+    "playwright.sync_api", "the playwright package is not installed (pip install -e '.[dev]')"
 ).expect
 
 

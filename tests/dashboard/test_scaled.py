@@ -13,11 +13,12 @@ import pytest
 
 from bench.topology import LOCAL_POSTGRES, ScaledTopology, missing_requirements
 from tests.dashboard.harness import Robots, Stepper
+from tests.servers import import_or_unavailable, unavailable
 
 pytestmark = pytest.mark.scaled
 REDIS_URL = "redis://127.0.0.1:6379/13"  # a database of the local Redis of its own (flushed)
-expect = pytest.importorskip(
-    "playwright.sync_api", reason="the playwright package is not installed (pip install -e '.[dev]')"
+expect = import_or_unavailable(
+    "playwright.sync_api", "the playwright package is not installed (pip install -e '.[dev]')"
 ).expect
 
 
@@ -25,7 +26,7 @@ expect = pytest.importorskip(
 def topology(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ScaledTopology]:
     why = missing_requirements(LOCAL_POSTGRES, REDIS_URL)
     if why:
-        pytest.skip(why)
+        unavailable(why)
     topo = ScaledTopology(
         Path(tmp_path_factory.mktemp("topology")), redis_url=REDIS_URL, embedder_processes=0
     )

@@ -8,9 +8,8 @@ import subprocess
 import time
 from pathlib import Path
 
-import pytest
-
 from bench.processes import free_port
+from tests.servers import unavailable
 
 
 class RedisServer:
@@ -48,4 +47,4 @@ class RedisServer:
 
 def require_redis_server() -> None:
     if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed (Debian package redis-server)")
+        unavailable("redis-server is not installed (Debian package redis-server)")

@@ -28,7 +28,7 @@ from bench.http_robot import CONTRACT_MAX_STEPS, HttpRobot
 from bench.processes import chroma_executable, free_port, uvicorn_command
 from tests.robot import register
 from tests.scaled.redis_server import RedisServer, require_redis_server
-from tests.servers import ChromaServer, postgres_server
+from tests.servers import ChromaServer, postgres_server, unavailable
 
 pytestmark = pytest.mark.scaled
 WORLD = SyntheticWorld(seed=23, houses=3)
@@ -74,9 +74,9 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
 def stack(tmp_path: Path) -> Iterator[Stack]:
     pg, why = postgres_server(os.environ.get("SEVLN_TEST_DATABASE_URL"))
     if pg is None:
-        pytest.skip(why)
+        unavailable(why)
     if chroma_executable() is None:
-        pytest.skip("the chroma CLI (from the chromadb package) is not installed")
+        unavailable("the chroma CLI (from the chromadb package) is not installed")
     require_redis_server()
     redis = RedisServer(tmp_path / "redis").start()
     db_name = f"sevln_events_{uuid.uuid4().hex[:10]}"

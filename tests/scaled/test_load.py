@@ -8,6 +8,7 @@ import pytest
 
 from bench.load import LoadConfig, bootstrap_keys, markdown, run_load
 from bench.topology import LOCAL_POSTGRES, ScaledTopology, missing_requirements
+from tests.servers import unavailable
 
 pytestmark = pytest.mark.scaled
 REDIS_URL = "redis://127.0.0.1:6379/14"  # a database of the local Redis of its own (flushed)
@@ -16,7 +17,7 @@ REDIS_URL = "redis://127.0.0.1:6379/14"  # a database of the local Redis of its 
 async def test_short_load_run_loses_nothing(tmp_path: Path) -> None:
     why = missing_requirements(LOCAL_POSTGRES, REDIS_URL)
     if why:
-        pytest.skip(why)
+        unavailable(why)
     cfg = LoadConfig(robots=8, duration_s=10.0, reflection_timeout_s=90.0, progress_every_s=5.0, fleets=2)
     topo = ScaledTopology(
         tmp_path / "topology",

@@ -25,7 +25,7 @@ from app.sim.synthetic import SyntheticWorld
 from bench.processes import chroma_executable
 from tests.robot import drive, register
 from tests.scaled.redis_server import RedisServer, require_redis_server
-from tests.servers import ChromaServer
+from tests.servers import ChromaServer, unavailable
 from tests.service import make_settings, running
 
 pytestmark = pytest.mark.scaled
@@ -90,7 +90,7 @@ async def _drain_until(sub: Any, count: int, timeout: float) -> list[dict[str, A
 @pytest.fixture
 def chroma(tmp_path: Path) -> Iterator[ChromaServer]:
     if chroma_executable() is None:
-        pytest.skip("the chroma CLI (from the chromadb package) is not installed")
+        unavailable("the chroma CLI (from the chromadb package) is not installed")
     server = ChromaServer(tmp_path / "chroma").start()
     yield server
     server.stop()

@@ -22,7 +22,7 @@ import pytest
 from app.sim.synthetic import SyntheticWorld
 from bench.processes import chroma_executable, free_port
 from tests.robot import drive, register
-from tests.servers import ChromaServer, PostgresServer, postgres_server
+from tests.servers import ChromaServer, PostgresServer, postgres_server, unavailable
 
 pytestmark = pytest.mark.scaled
 WORLD = SyntheticWorld(seed=5, houses=2)
@@ -54,15 +54,15 @@ def _requirements() -> tuple[PostgresServer, str]:
 
     server, why = postgres_server(os.environ.get("SEVLN_TEST_DATABASE_URL"))
     if server is None:
-        pytest.skip(why)
+        unavailable(why)
     if chroma_executable() is None:
-        pytest.skip("the chroma CLI (from the chromadb package) is not installed")
+        unavailable("the chroma CLI (from the chromadb package) is not installed")
     client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
     try:
         client.ping()
         client.flushdb()
     except redis.exceptions.ConnectionError as exc:
-        pytest.skip(f"Redis at 127.0.0.1:6379 is unreachable ({exc}); start redis-server")
+        unavailable(f"Redis at 127.0.0.1:6379 is unreachable ({exc}); start redis-server")
     finally:
         client.close()
     return server, REDIS_URL

@@ -22,6 +22,7 @@ from app.sim.synthetic import SyntheticWorld
 from app.workers.arq_worker import backoff_s, build_worker
 from tests.robot import drive, register
 from tests.scaled.redis_server import RedisServer, require_redis_server
+from tests.servers import unavailable
 from tests.service import AppFactory, resources_of, running, wait_job
 
 WORLD = SyntheticWorld(seed=5, houses=2)
@@ -40,7 +41,7 @@ def redis_url() -> Iterator[str]:
     try:
         client.ping()
     except redis.exceptions.ConnectionError as exc:
-        pytest.skip(f"Redis at 127.0.0.1:6379 is unreachable ({exc}); start redis-server")
+        unavailable(f"Redis at 127.0.0.1:6379 is unreachable ({exc}); start redis-server")
     client.flushdb()
     try:
         yield _redis_url()
