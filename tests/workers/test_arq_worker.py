@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from app.services.jobs import repository as jobs_repo
 from app.settings import Settings
 from app.sim.synthetic import SyntheticWorld
 from app.workers.arq_worker import backoff_s, build_worker
+from app.workers.queue import JOB_FUNCTION
 from tests.robot import drive, register
 from tests.scaled.redis_server import RedisServer, require_redis_server
 from tests.servers import unavailable
@@ -51,9 +53,22 @@ def redis_url() -> Iterator[str]:
 
 
 @contextlib.asynccontextmanager
-async def arq_worker(settings: Settings, embedder: Any) -> AsyncIterator[Any]:
-    """An arq worker with the app's settings, in this event loop (as `sevln worker` runs it in its own)."""
+async def arq_worker(
+    settings: Settings, embedder: Any, deliveries: asyncio.Queue[tuple[str, str]] | None = None
+) -> AsyncIterator[Any]:
+    """An arq worker with the app's settings, in this event loop (as `sevln worker` runs it in its own).
+    With `deliveries`, each reflection job the worker ran and finished puts (job id, what it returned) there."""
     worker = build_worker(settings, embedder=embedder, handle_signals=False)
+    if deliveries is not None:
+        function = worker.functions[JOB_FUNCTION]
+        run = function.coroutine
+
+        async def recorded(ctx: dict[str, Any], job_id: str) -> Any:
+            outcome = await run(ctx, job_id)
+            deliveries.put_nowait((job_id, outcome))
+            return outcome
+
+        worker.functions[JOB_FUNCTION] = dataclasses.replace(function, coroutine=recorded)
     task = asyncio.create_task(worker.async_run())
     try:
         yield worker
@@ -63,6 +78,19 @@ async def arq_worker(settings: Settings, embedder: Any) -> AsyncIterator[Any]:
         await worker.close()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+async def _outcome_of(deliveries: asyncio.Queue[tuple[str, str]], job_id: str, timeout: float = 30.0) -> str:
+    """What the worker returned the next time it ran `job_id` (another run's jobs on the same Redis database,
+    unknown to this test's SQL, are passed over)."""
+
+    async def next_run() -> str:
+        while True:
+            delivered, outcome = await deliveries.get()
+            if delivered == job_id:
+                return outcome
+
+    return await asyncio.wait_for(next_run(), timeout)
 
 
 async def _finish(client: httpx.AsyncClient) -> tuple[str, str]:
@@ -97,13 +125,15 @@ async def test_queue_worker_reflects_exactly_once(
         settings = resources_of(client).settings
         sid, job_id = await _finish(client)
         assert (await client.get(f"/v1/jobs/{job_id}")).json()["status"] == "queued"  # no embedded worker
-        async with arq_worker(settings, embedder):
+        deliveries: asyncio.Queue[tuple[str, str]] = asyncio.Queue()
+        async with arq_worker(settings, embedder, deliveries):
             job = await wait_job(client, job_id)
             assert job["status"] == "done" and job["attempts"] == 1
             (exp_id,) = job["result"]["experience_ids"]
-            # A second delivery of the same id finds the job done and changes nothing.
+            assert await _outcome_of(deliveries, job_id) == "done"
+            # A second delivery of the same id: the worker picks it up, finds the job done and changes nothing.
             await resources_of(client).queue.submit(job_id)
-            await asyncio.sleep(1.0)
+            assert await _outcome_of(deliveries, job_id) == "nothing to do"
         assert (await client.get(f"/v1/jobs/{job_id}")).json()["attempts"] == 1
         assert await _count(client, ExperienceRow) == 1
         assert await _count(client, ExperienceHistoryRow, ExperienceHistoryRow.experience_id == exp_id) == 1
