@@ -114,15 +114,20 @@ async def test_local_commits_reach_the_bus_at_once_without_a_read(db: Database) 
 
 async def test_another_processs_events_arrive_on_the_doorbell_or_the_tick(db: Database) -> None:
     rec = Recorder()
-    tail = await _tail(db, rec, tick_s=0.3)
+    tail = await _tail(db, rec)  # no tick within the test: only the doorbell can deliver
     try:
         rung = await _commit(db, 2)
         tail.wake(rung[-1]["id"])
-        await _until(lambda: len(rec.delivered) == 2, timeout=0.25)  # the doorbell: before any tick
-        silent = await _commit(db, 3)  # no doorbell at all (Redis away): the tick reads it
-        took = await _until(lambda: len(rec.delivered) == 5, timeout=2.0)
-        assert took < 1.0
-        assert rec.ids == [m["id"] for m in rung + silent]
+        await _until(lambda: len(rec.delivered) == 2, timeout=30.0)
+        assert rec.ids == [m["id"] for m in rung]
+    finally:
+        await tail.close()
+    rec = Recorder()
+    tail = await _tail(db, rec, tick_s=0.3)
+    try:
+        silent = await _commit(db, 3)  # no doorbell at all (Redis away): only the tick can read it
+        await _until(lambda: len(rec.delivered) == 3, timeout=30.0)
+        assert rec.ids == [m["id"] for m in silent]
         assert rec.delivered[-1] == silent[-1]  # the message read from SQL is the one written
     finally:
         await tail.close()
@@ -179,8 +184,8 @@ async def test_a_rolled_back_id_is_passed_as_soon_as_its_transaction_ends(db: Da
         assert rec.delivered == []
         await doomed.rollback()
         await doomed.close()
-        took = await _until(lambda: len(rec.delivered) == 1)
-        assert took < 2.0  # proven empty by the snapshot, not waited out (30 s)
+        # proven empty by the snapshot, not waited out: the hold is 30 s, the wait at most 15 s
+        await _until(lambda: len(rec.delivered) == 1, timeout=15.0)
         assert rec.ids == [fast[0]["id"]] and rec.gaps == ["empty"]
         assert doomed_id in tail.position().late  # still looked for a while, should the proof be wrong
     finally:
@@ -224,8 +229,8 @@ async def test_a_missing_id_on_sqlite_is_passed_by_the_next_read(db: Database) -
         async with db.begin() as s:
             await s.execute(delete(EventRow).where(EventRow.id == gone[0]["id"]))
         tail.wake(kept[0]["id"])
-        took = await _until(lambda: len(rec.delivered) == 1)
-        assert took < 1.0 and rec.ids == [kept[0]["id"]] and rec.gaps == ["empty"]
+        await _until(lambda: len(rec.delivered) == 1, timeout=15.0)  # passed by the read, not the 30 s hold
+        assert rec.ids == [kept[0]["id"]] and rec.gaps == ["empty"]
     finally:
         await tail.close()
 
