@@ -51,13 +51,6 @@ class BuiltinParams:
     lesson_text_floor: float = 0.5
     lesson_direction: float = 0.5
     lesson_wrong: float = 1.0
-    # > 0: a lesson's text vote is normalised by the lessons that match the candidate (a calibrated "was right"
-    # rate for options like this one) plus this much, instead of by all the lessons retrieved.
-    lesson_matched: float = 0.0
-    # Direction lessons: where the right way lay relative to the agent for sub-goals worded like this one, and
-    # where this policy went wrong instead (its own biases), at the first move or later; building-independent.
-    w_lesson_dir: float = 0.0
-    lesson_dir_prior: float = 1.0
     # Option judgments: every listed option of places on reference paths, judged the way or not under the
     # sub-instruction due there; the k nearest by (goal, option) vote on a candidate by their verdicts, weighted
     # by trust and a softmax of their similarity (sharpness). Chosen teacher-forced on train/val_seen.
@@ -514,11 +507,7 @@ class BuiltinPolicy:
         direction of) a lesson's right way, against those like the way it says was wrong. Each lesson counts by
         its trust and how closely its goal reads like this sub-instruction; the vote is their weighted mean."""
         p = self.params
-        if (
-            (p.w_lesson <= 0.0 and p.w_lesson_dir <= 0.0)
-            or progress.index >= len(ctx.lessons.move)
-            or not scored
-        ):
+        if p.w_lesson <= 0.0 or progress.index >= len(ctx.lessons.move) or not scored:
             return
         hits = ctx.lessons.move[progress.index][: p.lesson_shots]
         if not hits:
@@ -527,11 +516,7 @@ class BuiltinPolicy:
         if weights.sum() <= 0.0:
             return
         dirs = np.array([s.line.direction for s in scored])  # `scored` is still in the order of view.lines
-        votes = np.zeros(len(scored))
-        if p.w_lesson > 0.0:
-            votes += self._text_votes(view.cand_vecs, hits, weights, dirs)
-        if p.w_lesson_dir > 0.0:
-            votes += self._direction_votes(ctx, hits, weights, dirs)
+        votes = self._text_votes(view.cand_vecs, hits, weights, dirs)
         for s, vote in zip(scored, votes, strict=True):
             if abs(vote) >= 1e-6:
                 s.parts["lesson"] = float(vote)
@@ -599,10 +584,6 @@ class BuiltinPolicy:
         k_right = k_right * (1.0 + p.lesson_direction * same_right)
         k_wrong = k_wrong * (1.0 + p.lesson_direction * same_wrong)
         net = (k_right - p.lesson_wrong * k_wrong) @ weights
-        if p.lesson_matched > 0.0:
-            return np.asarray(
-                p.w_lesson * net / ((k_right + k_wrong) @ weights + p.lesson_matched * weights.sum())
-            )
         return np.asarray(p.w_lesson * net / weights.sum())
 
     def _look_vectors(self, hits: list[LessonHit]) -> tuple[np.ndarray, np.ndarray]:
@@ -617,25 +598,6 @@ class BuiltinPolicy:
                 looks[i] = vecs
         stacked = np.stack([vecs for vecs in looks if vecs is not None])
         return stacked[:, 0], stacked[:, 1]
-
-    def _direction_votes(
-        self, ctx: DecisionContext, hits: list[LessonHit], weights: np.ndarray, dirs: np.ndarray
-    ) -> np.ndarray:
-        """For each candidate's direction word: how often lessons about like-worded sub-goals, taken at the same
-        phase (the first move, whose heading is the dataset's, or later ones), found the right way there, less
-        how often (times `lesson_dir_prior`) this policy chose it wrongly; a weighted rate in [-1, 1]."""
-        p = self.params
-        first = ctx.step_index == 0
-        phase = np.array([(h.lesson.step_index == 0) == first for h in hits], dtype=float)
-        w = weights * phase
-        total = float(w.sum())
-        if total <= 0.0:
-            return np.zeros(len(dirs))
-        right = np.array([h.lesson.right_direction for h in hits])
-        wrong = np.array([h.lesson.wrong_direction for h in hits])
-        pos = (dirs[:, None] == right[None, :]).astype(float) @ w
-        neg = (dirs[:, None] == wrong[None, :]).astype(float) @ w
-        return np.asarray(p.w_lesson_dir * (pos - p.lesson_dir_prior * neg) / total)
 
     def _lesson_stop(self, ctx: DecisionContext, view: _View, notes: list[str]) -> float:
         """Stop lessons about places like this one under a like-worded final target: positive when they say it

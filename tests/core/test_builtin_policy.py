@@ -436,39 +436,6 @@ def test_lessons_about_an_unrelated_sub_goal_change_nothing(policy: BuiltinPolic
     assert policy.decide_sync(ctx).action == Action.move("sink")
 
 
-def _direction_hit(goal: str, right: str, wrong: str, step_index: int = 1) -> LessonHit:
-    lesson = Lesson(
-        kind="move", goal=goal, step_index=step_index, right_direction=right, wrong_direction=wrong
-    )
-    return LessonHit(lesson=lesson, similarity=0.9, experience_id="exp_elsewhere", environment_id="other")
-
-
-def test_direction_lessons_turn_the_agent_where_like_worded_sub_goals_went(embedder) -> None:
-    """Two doorways alike but for colour: lessons from another building say that for 'walk forward' sub-goals
-    the right way lay front-right and this policy wrongly took front-left; the direction vote follows them,
-    only at the phase (later moves) the lessons were taken at, and not at all with the vote off."""
-    instruction = "Walk forward through the hallway. Stop next to the piano."
-    obs = make.observation(
-        "here",
-        description="a hallway with two doorways",
-        candidates=[
-            make.candidate("blue", 0.5, distance=2.0, text=BLUE),  # front-right
-            make.candidate("green", -0.5, distance=2.0, text=GREEN),  # front-left
-        ],
-    )
-    hits = [_direction_hit("Walk to the piano", "front-right", "front-left") for _ in range(3)]
-    on = BuiltinPolicy(embedder, replace(BuiltinPolicy(embedder).params, w_lesson=1e-9, w_lesson_dir=2.0))
-    off = BuiltinPolicy(embedder, replace(on.params, w_lesson_dir=0.0))
-    ctx = replace(_ctx(obs, instruction, prev=[_previous()]), lessons=LessonContext(move=[hits, hits]))
-    plain = off.decide_sync(replace(ctx, policy_state={}))
-    taught = on.decide_sync(replace(ctx, policy_state={}))
-    assert plain.action == Action.move("green")
-    assert taught.action == Action.move("blue")
-    first_move = [_direction_hit("Walk to the piano", "front-right", "front-left", 0)]
-    ctx0 = replace(ctx, lessons=LessonContext(move=[first_move, first_move]), policy_state={})
-    assert on.decide_sync(ctx0).action == plain.action  # a first-move lesson says nothing about a later move
-
-
 def _judged_elsewhere(embedder, *judgments: tuple[str, str, str]) -> SessionOptionJudgments:
     """Option judgments (goal, option caption, verdict) from another building, in a real in-memory index."""
     lessons = [
