@@ -10,6 +10,7 @@ from fastapi.responses import StreamingResponse
 from app.api.auth import AdminCaller, ViewerCaller
 from app.core.experience import Experience, ExperienceStatus
 from app.services.errors import Invalid, PayloadTooLarge
+from app.services.experiences.imports import ImportLimits
 from app.services.experiences.schemas import (
     ExperienceCreate,
     ExperiencePatch,
@@ -18,7 +19,7 @@ from app.services.experiences.schemas import (
     SearchHit,
     SearchIn,
 )
-from app.services.experiences.service import ExperienceService, ImportLimits
+from app.services.experiences.service import ExperienceService
 from app.services.paging import Page
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from app.services.experiences.service import LineReader
+from app.services.experiences.imports import LineReader
 
 
 def test_lines_split_across_chunks_come_out_whole_and_numbered() -> None:
