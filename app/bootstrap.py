@@ -36,10 +36,10 @@ from app.services.events.tail import TICK_S
 from app.services.experiences.service import ExperienceService
 from app.services.fleets.service import FleetService
 from app.services.jobs.queue import JobQueue
+from app.services.jobs.queues import LocalJobQueue
 from app.services.jobs.service import JobService
 from app.services.sessions.service import SessionService
 from app.settings import Settings
-from app.workers.queue import LocalJobQueue
 
 log = logging.getLogger(__name__)
 WORKER_GRACE_S = 30.0
@@ -262,7 +262,7 @@ async def open_fanout(
 async def open_queue(settings: Settings, wakeup: asyncio.Event) -> JobQueue:
     """arq on Redis when SEVLN_QUEUE_URL is set, else the embedded worker's wake-up."""
     if settings.queue_url:
-        from app.workers.queue import ArqJobQueue
+        from app.services.jobs.queues import ArqJobQueue
 
         return await ArqJobQueue.connect(settings.queue_url)
     return LocalJobQueue(wakeup)

@@ -187,7 +187,7 @@ class ScaledTopology:
     def _health_key(self) -> str:
         from arq.constants import health_check_key_suffix
 
-        from app.workers.queue import QUEUE_NAME
+        from app.services.jobs.queues import QUEUE_NAME
 
         return QUEUE_NAME + health_check_key_suffix
 

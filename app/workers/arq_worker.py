@@ -23,8 +23,8 @@ from app.bootstrap import close_resources, freeze_startup_objects, open_resource
 from app.core.ports import Embedder
 from app.observability import ServiceMetrics
 from app.services.jobs import repository as jobs_repo
+from app.services.jobs.queues import JOB_FUNCTION, QUEUE_NAME, ArqJobQueue, redis_settings
 from app.settings import Settings
-from app.workers.queue import JOB_FUNCTION, QUEUE_NAME, ArqJobQueue, redis_settings
 from app.workers.reflection import job_runner
 
 log = logging.getLogger(__name__)

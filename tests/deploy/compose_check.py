@@ -490,7 +490,7 @@ def _check_sevln(svc: Service, services: dict[str, Service], problems: list[str]
     if svc.kind == "worker" and not svc.profiles:
         from arq.constants import health_check_key_suffix
 
-        from app.workers.queue import QUEUE_NAME
+        from app.services.jobs.queues import QUEUE_NAME
 
         key = QUEUE_NAME + health_check_key_suffix
         if key not in svc.healthcheck_text:

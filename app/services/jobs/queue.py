@@ -1,4 +1,5 @@
-"""The ports through which a committed reflection job reaches whoever runs it (implemented in app/workers)."""
+"""The ports through which a committed reflection job reaches whoever runs it (the queues are in
+app.services.jobs.queues; app/workers runs the jobs)."""
 
 from __future__ import annotations
 

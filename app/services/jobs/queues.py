@@ -1,5 +1,6 @@
-"""Where a finished session's reflection job id goes (services.jobs.queue.JobQueue): the embedded worker's
-wake-up, or an arq queue on Redis.
+"""The two JobQueue implementations (app.services.jobs.queue): where a finished session's reflection job id goes,
+the embedded worker's wake-up or an arq queue on Redis. Here, below the composition root, so that bootstrap opens
+a queue without importing the workers that import bootstrap.
 
 The SQL job row is the system of record for a job's status; a queue only carries the job id. Why arq (over SAQ,
 Dramatiq, Celery): it is asyncio-native like the service (the job function is the embedded worker's own
