@@ -1,10 +1,10 @@
-"""The teacher-forced judgments the lesson studies learn from: what reflection's judge writes for an agent on
+"""The teacher-forced judgments the studies (research/) learn from: what reflection's judge writes for an agent on
 course, at every place of a reference path."""
 
 from __future__ import annotations
 
 from app.sim.synthetic import SyntheticWorld
-from bench.teacher_forced import reference_judgments, split_by_building
+from research.teacher_forced import reference_judgments, split_by_building
 
 
 def test_every_place_of_the_reference_path_judges_all_its_options_and_names_at_most_one_the_way() -> None:
@@ -33,3 +33,12 @@ def test_the_building_split_never_puts_one_building_in_both_halves() -> None:
     learn, decide = split_by_building(episodes)
     assert len(learn) + len(decide) == len(episodes) and learn and decide
     assert not {e.scan for e in learn} & {e.scan for e in decide}
+
+
+def test_the_studies_import_without_running() -> None:
+    """The studies are modules run with `python -m research.…`: importing one runs nothing, and what it uses of
+    the product still exists."""
+    import research.option_study
+    import research.stop_study
+
+    assert callable(research.option_study.main) and callable(research.stop_study.main)

@@ -1,6 +1,6 @@
-"""Teacher forcing for the lesson studies (scripts/lesson_study.py, scripts/option_study.py): a policy decides at
-every place of an episode's reference path, but the walk always follows the path, so each decision can be scored
-against the next reference viewpoint."""
+"""Teacher forcing for the studies (research/option_study.py; the building split for research/stop_study.py too):
+a policy decides at every place of an episode's reference path, but the walk always follows the path, so each
+decision can be scored against the next reference viewpoint."""
 
 from __future__ import annotations
 

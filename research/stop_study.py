@@ -1,11 +1,13 @@
-"""Closed-loop stop study (issue 11): can rows of the policy's own state, judged stop-here or go-on by reference
-paths of other buildings, tell the built-in policy where to stop? Such a row holds no caption, so it cannot
-depend on the building.
+"""Closed-loop stop study: can rows of the policy's own state, judged stop-here or go-on by reference paths of other
+buildings, tell the built-in policy where to stop? Such a row holds no caption, so it cannot depend on the
+building. It chose the shipped stop model (app/core/stopping.py; research/README.md).
 
-usage: PYTHONPATH=. python scripts/stop_study.py walk SPLIT N OUT.npz [HALF SCANS]  # stop disabled
-(HALF a or b of r2r:train by building, its first SCANS buildings; all, 0 for a val split)
-       PYTHONPATH=. python scripts/stop_study.py eval LEARN.npz TEST.npz [k=..,tau=..] ...   # threshold rules
-       PYTHONPATH=. python scripts/stop_study.py ahead LEARN.npz TEST.npz COLS K            # the look-ahead
+usage (from the repository root):
+    python -m research.stop_study walk SPLIT N OUT.npz [HALF SCANS]   # stop disabled; HALF a or b of r2r:train
+                                                                      # by building, its first SCANS buildings
+    python -m research.stop_study eval LEARN.npz TEST.npz [k=..,tau=..] ...    # threshold rules
+    python -m research.stop_study ahead LEARN.npz TEST.npz COLS K             # the look-ahead
+    python -m research.stop_study radius|back|horizon|sizes|gb|scaled|past|cost ...   # see each cmd_*
 A walk lets the policy choose its moves as usual but never stop (until the last allowed step), recording at every
 place the state the stop rule reads and whether the place lies within 3 m of the goal. Moves do not depend on the
 stop rule, so any stop rule's trajectory is a prefix of the walk and its SR is exact offline; the default rule's
@@ -14,72 +16,42 @@ SR on the walk equals the benchmark's no-experience SR.
 
 from __future__ import annotations
 
+import copy
 import random
 import sys
 import time
-from types import SimpleNamespace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
-from app.core.builtin_policy import BuiltinParams, BuiltinPolicy, _Scored
-from app.core.decision import Decision
+from app.adapters.embedder import SentenceTransformerEmbedder
+from app.core.builtin_policy import BuiltinParams, BuiltinPolicy
 from app.core.perception import scene_description
 from app.core.policy import DecisionContext
-from app.core.stopping import STOP_FEATURES, stop_regressor
+from app.core.stopping import STATE_POLICY_KEY, STOP_FEATURES, stop_regressor
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.worlds import open_world
-from bench.harness import load_embedder
-from bench.teacher_forced import split_by_building
+from research.teacher_forced import split_by_building
 
 FEATURES = STOP_FEATURES  # the columns of a walk's rows
 
 
-class Walker(BuiltinPolicy):
-    """The built-in policy that records the stop rule's inputs and its verdict, then moves anyway."""
-
-    def __init__(self, embedder: Any) -> None:
-        super().__init__(embedder, BuiltinParams())
-        self.row: list[float] = []
-        self.default_stop = False
-
-    @staticmethod
-    def _here_texts_of(obs: Any) -> list[str]:
-        """What the policy compares the targets with at a place (BuiltinPolicy._here_texts of a bare context)."""
-        return BuiltinPolicy._here_texts(SimpleNamespace(observation=obs))  # type: ignore[arg-type]
-
-    def decide_sync(self, ctx: DecisionContext) -> Decision:
-        view = self._look(ctx)
-        progress = self._progress(ctx, view)
-        sub = view.subs[progress.index]
-        scored: list[_Scored] = [
-            self._score(ctx, ln, view.cand_vecs[i], view.sub_vecs, progress.index, sub, progress.first_of_sub)
-            for i, ln in enumerate(view.lines)
-        ]
-        final_sim = float(view.here_sim[-1])
-        reason = self._stop_reason(
-            progress.moves, progress.index, len(view.subs), final_sim, 0.0, view.lines, ctx
-        )
-        state = self.stop_state_of(ctx, view, progress)  # what the product records and learns from
-        self.row = [state[name] for name in FEATURES]
-        self.default_stop = reason is not None
-        scored.sort(key=lambda s: (-s.score, s.line.viewpoint_id))
-        ctx.policy_state["sub_index"] = progress.index
-        ctx.policy_state["sub_started"] = progress.started
-        if not scored:
-            return self._stop(ctx, view, progress, "nowhere", final_sim, [])
-        return self._move(ctx, view, progress, scored, [])
-
-
 def walk(
-    world: Any, ep: Any, policy: Walker, max_steps: int = 15
+    world: Any, ep: Any, embedder: Any, max_steps: int = 15
 ) -> tuple[list[list[float]], list[int], list[int]]:
+    """One episode walked by the built-in policy that never stops before its last allowed step
+    (`BuiltinParams.walk_on`): per place, the stop state it recorded (STOP_FEATURES), whether the place lies
+    within 3 m of the goal, and whether the default policy would have stopped there (the same step decided
+    again on a copy of the session's state, so it changes nothing of the walk)."""
+    walker = BuiltinPolicy(embedder, replace(BuiltinParams(), walk_on=True))
+    default = BuiltinPolicy(embedder, BuiltinParams())
     vmap = VerbalTopologicalMap()
     state: dict[str, Any] = {}
     heading, here = ep.heading, ep.start
     graph = world.graph(ep.scan)
     goal = ep.path[-1]
-    rows, at_goal, default = [], [], []
+    rows, at_goal, stops = [], [], []
     for i in range(max_steps):
         obs = world.observe(ep.scan, here, heading)
         vmap.observe(obs, scene_description(obs))
@@ -93,18 +65,31 @@ def walk(
             policy_state=state,
             max_steps=max_steps,
         )
-        decision = policy.decide_sync(ctx)
+        before = copy.deepcopy(state)
+        decision = walker.decide_sync(ctx)
+        probe = default.decide_sync(replace(ctx, policy_state=before))
         state = ctx.policy_state
-        rows.append(policy.row)
+        row = state[STATE_POLICY_KEY][str(i)]
+        rows.append([row[name] for name in FEATURES])
         at_goal.append(int(graph.distance(here, goal) < 3.0))
-        default.append(int(policy.default_stop))
+        stops.append(int(probe.action.type == "stop"))
         if decision.action.type == "stop" or i == max_steps - 1:
             break
         vmap.record(decision)
         nxt = str(decision.action.viewpoint_id)
         heading = world.heading_after_move(ep.scan, here, nxt)
         here = nxt
-    return rows, at_goal, default
+    return rows, at_goal, stops
+
+
+def here_texts(obs: Any) -> list[str]:
+    """What the policy compares the targets with at a place: its views' texts, its description, its objects."""
+    texts = [v.text for v in obs.views if v.text]
+    if obs.description:
+        texts.append(obs.description)
+    if obs.objects:
+        texts.append(", ".join(dict.fromkeys(o.name for o in obs.objects)))
+    return texts
 
 
 def warm(world: Any, emb: Any, scans: list[str]) -> None:
@@ -114,7 +99,7 @@ def warm(world: Any, emb: Any, scans: list[str]) -> None:
     for scan in scans:
         for vp in world.graph(scan).graph.nodes:
             obs = world.observe(scan, vp, 0.0)
-            texts.update(Walker._here_texts_of(obs))
+            texts.update(here_texts(obs))
             texts.update(c.text.strip() for c in obs.candidates if c.text and c.text.strip())
     ordered = sorted(texts, key=len)
     for s in range(0, len(ordered), 512):
@@ -141,14 +126,13 @@ def cmd_walk(split: str, n: int, out: str, half: str = "all", scans: int = 0) ->
 
     torch.set_num_threads(1)
     t0 = time.time()
-    emb = load_embedder()
+    emb = SentenceTransformerEmbedder()
     world, eps = select(split, n, half, scans)
     warm(world, emb, sorted({e.scan for e in eps}))
     print(f"warmed {len({e.scan for e in eps})} scans in {time.time() - t0:.0f}s", flush=True)
-    policy = Walker(emb)
     X, Y, D, E = [], [], [], []
     for j, ep in enumerate(eps):
-        rows, y, d = walk(world, ep, policy)
+        rows, y, d = walk(world, ep, emb)
         X += rows
         Y += y
         D += d
@@ -174,11 +158,6 @@ def first_stop(stop: np.ndarray, e: np.ndarray) -> np.ndarray:
 
 def sr(stop: np.ndarray, y: np.ndarray, e: np.ndarray) -> float:
     return 100.0 * float(y[first_stop(stop, e)].mean())
-
-
-if __name__ == "__main__":
-    if sys.argv[1] == "walk":
-        cmd_walk(sys.argv[2], int(sys.argv[3]), sys.argv[4], *sys.argv[5:6], *(int(a) for a in sys.argv[6:7]))
 
 
 def knn_prob(xl: np.ndarray, yl: np.ndarray, xt: np.ndarray, k: int, cols: list[int]) -> np.ndarray:
@@ -222,10 +201,6 @@ def cmd_eval(learn: str, test: str, specs: list[str]) -> None:
                 stop = dt.astype(bool) & (p >= tau)
             steps = xt[first_stop(stop, et), 0].mean()
             print(f"  {spec} tau={tau}: SR {sr(stop, yt, et):.2f}  moves {steps:.2f}")
-
-
-if __name__ == "__main__" and sys.argv[1] == "eval":
-    cmd_eval(sys.argv[2], sys.argv[3], sys.argv[4:])
 
 
 def final_targets(split: str, half: str, scans: int) -> list[str]:
@@ -297,10 +272,6 @@ def cmd_ahead(learn: str, test: str, colset: str, k: int) -> None:
     )
 
 
-if __name__ == "__main__" and sys.argv[1] == "ahead":
-    cmd_ahead(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]))
-
-
 def cmd_sizes(learn: str, test: str, colset: str, k: int, sizes: list[int]) -> None:
     """Fig. 4 for the look-ahead: SR on TEST with rows from the first n learn episodes, for each n (0: the
     policy's own rule)."""
@@ -317,10 +288,6 @@ def cmd_sizes(learn: str, test: str, colset: str, k: int, sizes: list[int]) -> N
         ahead = knn_prob(xl, next_labels(yl, el), xt, k, cols)
         stop = (here >= ahead) & (xt[:, 0] >= 2)
         print(f"{n} episodes ({int(keep.sum())} rows): SR {sr(stop, yt, et):.2f}", flush=True)
-
-
-if __name__ == "__main__" and sys.argv[1] == "sizes":
-    cmd_sizes(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), [int(a) for a in sys.argv[6:]])
 
 
 def _here_probs(zl: Any, xt: np.ndarray, n: int, k: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -345,7 +312,7 @@ def _here_probs(zl: Any, xt: np.ndarray, n: int, k: int = 256) -> tuple[np.ndarr
 
 
 def cmd_radius(learn: str, test: str, sizes: list[int]) -> None:
-    """Session 11's rule (fixed scales, 256 nearest, decided only where the farthest of them lies within a
+    """The first shipped stop-state rule (fixed scales, 256 nearest, decided only where the farthest of them lies within a
     squared scaled distance R, else the policy's own rule), by learn episodes, for R 0.5 and none."""
     zl, zt = np.load(learn), np.load(test)
     xt, yt, et, dt = zt["x"], zt["y"], zt["e"], zt["d"]
@@ -356,10 +323,6 @@ def cmd_radius(learn: str, test: str, sizes: list[int]) -> None:
             ok = (far <= radius) & (xt[:, 0] >= 2)
             out.append(f"R {radius}: SR {sr(np.where(ok, here >= ahead, dt.astype(bool)), yt, et):.2f}")
         print(f"{n} episodes: " + "; ".join(out), flush=True)
-
-
-if __name__ == "__main__" and sys.argv[1] == "radius":
-    cmd_radius(sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]])
 
 
 def cmd_back(learn: str, test: str, n: int, margins: list[float], max_moves: int = 14) -> None:
@@ -397,10 +360,6 @@ def cmd_back(learn: str, test: str, n: int, margins: list[float], max_moves: int
         )
 
 
-if __name__ == "__main__" and sys.argv[1] == "back":
-    cmd_back(sys.argv[2], sys.argv[3], int(sys.argv[4]), [float(a) for a in sys.argv[5:]])
-
-
 def cmd_horizon(learn: str, test: str, n: int, horizons: list[int], max_moves: int = 14) -> None:
     """Walk `h` moves (or to the walk's end), then go back to the place of the walk the rows rate likeliest to
     be the goal (within the step budget). An upper-bound-like check of how well the rows rank places."""
@@ -422,10 +381,6 @@ def cmd_horizon(learn: str, test: str, n: int, horizons: list[int], max_moves: i
             f"{100 * (a - own).std() / np.sqrt(len(a)):.2f}",
             flush=True,
         )
-
-
-if __name__ == "__main__" and sys.argv[1] == "horizon":
-    cmd_horizon(sys.argv[2], sys.argv[3], int(sys.argv[4]), [int(a) for a in sys.argv[5:]])
 
 
 def _paired(a: np.ndarray, b: np.ndarray) -> str:
@@ -451,10 +406,6 @@ def cmd_gb(learn: str, test: str, colset: str, n: int, leaves: list[int]) -> Non
         print(f"{colset} n={n} leaf={leaf}: {_paired(yt[first_stop(stop, et)], own)}", flush=True)
 
 
-if __name__ == "__main__" and sys.argv[1] == "gb":
-    cmd_gb(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), [int(a) for a in sys.argv[6:]])
-
-
 def cmd_scaled(learn: str, test: str, n: int, specs: list[str], k: int = 256) -> None:
     """The shipped look-ahead (k nearest, squared scaled distance) over other states: each spec names
     features and the scale each is divided by, e.g. moves:4+words:12+final_sim:0.15+ahead_final:0.15."""
@@ -477,10 +428,6 @@ def cmd_scaled(learn: str, test: str, n: int, specs: list[str], k: int = 256) ->
             here[s : s + 256], ahead[s : s + 256] = yl[idx].mean(1), yn[idx].mean(1)
         stop = (here >= ahead) & (xt[:, 0] >= 2)
         print(f"{spec}: {_paired(yt[first_stop(stop, et)], own)}", flush=True)
-
-
-if __name__ == "__main__" and sys.argv[1] == "scaled":
-    cmd_scaled(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5:])
 
 
 def cmd_cost(learn: str, sizes: list[int]) -> None:
@@ -521,10 +468,6 @@ def cmd_cost(learn: str, sizes: list[int]) -> None:
         )
 
 
-if __name__ == "__main__" and sys.argv[1] == "cost":
-    cmd_cost(sys.argv[2], [int(a) for a in sys.argv[3:]])
-
-
 def cmd_past(learn: str, test: str, extras: list[int]) -> None:
     """The trees fitted on learn rows kept only up to where the policy's own rule stopped (as a closed-loop
     fill's judged states are) plus `extra` places past it (what --look-past-stop adds); SR on test."""
@@ -546,5 +489,36 @@ def cmd_past(learn: str, test: str, extras: list[int]) -> None:
         )
 
 
-if __name__ == "__main__" and sys.argv[1] == "past":
-    cmd_past(sys.argv[2], sys.argv[3], [int(a) for a in sys.argv[4:]])
+def main(argv: list[str]) -> None:
+    """Run one subcommand: `argv` is what follows `python -m research.stop_study`."""
+    cmd, args = argv[0], argv[1:]
+    if cmd == "walk":
+        half = args[3] if len(args) > 3 else "all"
+        scans = int(args[4]) if len(args) > 4 else 0
+        cmd_walk(args[0], int(args[1]), args[2], half, scans)
+    elif cmd == "eval":
+        cmd_eval(args[0], args[1], args[2:])
+    elif cmd == "ahead":
+        cmd_ahead(args[0], args[1], args[2], int(args[3]))
+    elif cmd == "sizes":
+        cmd_sizes(args[0], args[1], args[2], int(args[3]), [int(a) for a in args[4:]])
+    elif cmd == "radius":
+        cmd_radius(args[0], args[1], [int(a) for a in args[2:]])
+    elif cmd == "back":
+        cmd_back(args[0], args[1], int(args[2]), [float(a) for a in args[3:]])
+    elif cmd == "horizon":
+        cmd_horizon(args[0], args[1], int(args[2]), [int(a) for a in args[3:]])
+    elif cmd == "gb":
+        cmd_gb(args[0], args[1], args[2], int(args[3]), [int(a) for a in args[4:]])
+    elif cmd == "scaled":
+        cmd_scaled(args[0], args[1], int(args[2]), args[3:])
+    elif cmd == "cost":
+        cmd_cost(args[0], [int(a) for a in args[1:]])
+    elif cmd == "past":
+        cmd_past(args[0], args[1], [int(a) for a in args[2:]])
+    else:
+        raise SystemExit(__doc__)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
