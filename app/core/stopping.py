@@ -113,7 +113,7 @@ class StopEstimate:
 
 
 def stop_regressor(min_samples_leaf: int = 200) -> Any:
-    """The trees the stop model is fitted with (chosen on r2r:train by building; scripts/stop_study.py gb): 150
+    """The trees the stop model is fitted with (chosen on r2r:train by building; research/stop_study.py gb): 150
     rounds of 8 leaves, at least `min_samples_leaf` judgments a leaf, seed 0."""
     from sklearn.ensemble import HistGradientBoostingRegressor
 
