@@ -1,5 +1,8 @@
 """Outcome evaluator f_eval: R2R / REVERIE episode metrics (NE, SR, OSR, SPL, TL, nDTW, SDTW, CLS).
 
+Every distance is measured to a place of the reference path (`distance(here, reference_place)`), so scoring an
+episode costs one graph search per distinct reference place, the goal's serving NE, SR, OSR and SPL.
+
 Definitions follow Matterport3DSimulator `tasks/R2R/eval.py` (NE, SR, OSR, SPL, TL) and google-research `r4r`
 (`dtw.py`, `cls.py`): all distances are geodesic (Dijkstra over the environment graph, edge weight = 3-D
 Euclidean distance), and one threshold `success_distance` (3 m) serves success, nDTW and CLS.
@@ -67,12 +70,18 @@ class OutcomeEvaluator:
     def walk_length(self, path: Sequence[str]) -> float:
         """Length of a walk: geodesic between consecutive distinct viewpoints (= the edge length on a walk).
 
-        Consecutive viewpoints that are not connected at all fall back to the straight-line distance, a lower
-        bound of what was travelled, rather than the 100 m unreachable stand-in.
+        Neighbours take their edge's length (which is their geodesic distance: edges are straight lines), so
+        only a hop between non-neighbours costs a search. Consecutive viewpoints that are not connected at all
+        fall back to the straight-line distance, a lower bound of what was travelled, rather than the 100 m
+        unreachable stand-in.
         """
         total = 0.0
         for a, b in zip(path, path[1:], strict=False):
             if a == b:
+                continue
+            edge = self.graph.edge_length(a, b)
+            if edge is not None:
+                total += edge
                 continue
             d = self.graph.distance(a, b)
             total += d if math.isfinite(d) else math.dist(self.graph.position(a), self.graph.position(b))
@@ -104,7 +113,7 @@ class OutcomeEvaluator:
         (a one-node reference and an agent that never moved) LS is taken as 1 instead of 0/0.
         """
         coverage = sum(
-            math.exp(-min(self.distance(r, p) for p in prediction) / self.success_distance) for r in reference
+            math.exp(-min(self.distance(p, r) for p in prediction) / self.success_distance) for r in reference
         ) / len(reference)
         expected = coverage * self.walk_length(reference)
         denominator = expected + abs(expected - self.walk_length(prediction))
