@@ -34,11 +34,13 @@ from app.services.events.bus import EventBus
 from app.services.events.service import EventFanout, EventService
 from app.services.events.tail import TICK_S
 from app.services.experiences.service import ExperienceService
+from app.services.fleets.quotas import FleetQuotaCheck
 from app.services.fleets.service import FleetService
 from app.services.jobs.queue import JobQueue
 from app.services.jobs.queues import LocalJobQueue
 from app.services.jobs.service import JobService
 from app.services.sessions.service import SessionService
+from app.services.tasks.service import TaskService
 from app.settings import OPEN_MODE_WARNING, Settings
 
 log = logging.getLogger(__name__)
@@ -67,9 +69,11 @@ class Resources:
     environments: EnvironmentService
     jobs: JobService
     fleets: FleetService
+    tasks: TaskService
     worker_wakeup: asyncio.Event = field(default_factory=asyncio.Event)
     worker_stop: asyncio.Event = field(default_factory=asyncio.Event)
     worker_task: asyncio.Task[None] | None = None
+    retention_task: asyncio.Task[None] | None = None
     queue: JobQueue | None = None
     graphs: EnvironmentGraphs = field(default_factory=EnvironmentGraphs)
     fanout: Any = None
@@ -195,7 +199,8 @@ async def open_resources(
     graphs = EnvironmentGraphs()
     fleets = FleetService(db=db, bootstrap=settings.keys, cache_s=settings.key_cache_s)
     await fleets.ensure_bootstrap_fleets()
-    experiences = ExperienceService(db=db, retrievers=retrievers, agent=agent)
+    quotas = FleetQuotaCheck(db, settings)
+    experiences = ExperienceService(db=db, retrievers=retrievers, agent=agent, quotas=quotas)
     if sync_index:  # what a crash left between an SQL commit and its index write (docs/service.md)
         await experiences.sync_index()
     return Resources(
@@ -222,11 +227,13 @@ async def open_resources(
             wakeup=wakeup,
             queue=queue,
             graphs=graphs,
+            quotas=quotas,
         ),
         experiences=experiences,
-        environments=EnvironmentService(db=db),
+        environments=EnvironmentService(db=db, graphs=graphs, quotas=quotas),
         jobs=JobService(db=db, bus=bus),
         fleets=fleets,
+        tasks=TaskService(db=db, graphs=graphs),
         worker_wakeup=wakeup,
         queue=queue,
         graphs=graphs,
@@ -278,14 +285,16 @@ def freeze_startup_objects() -> None:
 
 
 async def close_resources(resources: Resources, *, owns_llm: bool) -> None:
-    """Stop the embedded worker (cooperatively, then by cancelling), then close everything opened."""
-    task = resources.worker_task
-    if task is not None:
-        resources.worker_stop.set()
+    """Stop the embedded worker and the retention sweep (cooperatively, then by cancelling), then close
+    everything opened."""
+    resources.worker_stop.set()  # the sweep's stop too
+    for task in (resources.worker_task, resources.retention_task):
+        if task is None:
+            continue
         try:
             await asyncio.wait_for(asyncio.shield(task), timeout=WORKER_GRACE_S)
         except TimeoutError:
-            log.warning("the reflection worker did not stop in %.0f s; cancelling it", WORKER_GRACE_S)
+            log.warning("%s did not stop in %.0f s; cancelling it", task.get_name(), WORKER_GRACE_S)
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task

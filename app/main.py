@@ -12,24 +12,24 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError
 
-from app.api import dashboard, environments, events, experiences, fleets, jobs, ops, overview, sessions
+from app.api import dashboard, environments, events, experiences, fleets, jobs, ops, overview, sessions, tasks
 from app.api.auth import document_roles
+from app.api.authentication import AuthenticationMiddleware
 from app.api.errors import error_response, install_error_handlers
 from app.api.middleware import BodyLimitMiddleware, LoopbackOnlyMiddleware, RequestMetricsMiddleware
-from app.api.rate_limits import (
-    AuthFailureLimitMiddleware,
-    RateLimitMiddleware,
-    RequestRateLimit,
-    parse_limits,
-)
+from app.api.rate_limits import RateLimitMiddleware, RequestRateLimit, parse_limits
 from app.bootstrap import close_resources, freeze_startup_objects, open_resources
 from app.core.ports import ChatModel, Embedder
 from app.observability import ServiceMetrics, redact_tokens_in_server_logs
+from app.services.sessions.retention import run_retention
 from app.settings import Settings
 from app.workers.embedded import embedded_worker
 
 log = logging.getLogger(__name__)
 API_VERSION = "1.0.0"
+# the only routes whose bodies may be large (SEVLN_MAX_BODY_BYTES): a step's observation with its images and an
+# environment's graph; every other body is held to SEVLN_MAX_SMALL_BODY_BYTES
+LARGE_BODY_ROUTES = (("POST", r"/v1/sessions/[^/]+/steps"), ("PUT", r"/v1/environments/[^/]+"))
 
 
 def create_app(
@@ -51,6 +51,9 @@ def create_app(
             resources.worker_task = asyncio.create_task(
                 worker.run_forever(resources.worker_wakeup), name="reflection-worker"
             )
+        resources.retention_task = asyncio.create_task(
+            run_retention(resources.db, settings, resources.worker_stop), name="retention-sweep"
+        )
         freeze_startup_objects()
         try:
             yield
@@ -82,22 +85,27 @@ def create_app(
             {"error": "InternalError", "detail": "The server failed to handle the request."}, status_code=500
         )
 
-    # outermost last: metrics see every answer, then open mode's guard, the rate limit, the body limit
+    # outermost last: metrics see every answer, then open mode's guard, authentication (before any body is
+    # read), the per-key rate limit, the body limit
     app.add_middleware(
         BodyLimitMiddleware,
-        max_body_bytes=settings.max_body_bytes,
+        max_body_bytes=settings.max_small_body_bytes,
+        large=LARGE_BODY_ROUTES,
+        max_large_body_bytes=settings.max_body_bytes,
         own_limit=frozenset({"/v1/experiences/import"}),  # SEVLN_MAX_IMPORT_BYTES, counted as it streams
     )
     shared = settings.events_url or settings.queue_url
     if limits := parse_limits(settings.rate_limit):
         rate = RequestRateLimit(limits, redis_url=shared)
         app.add_middleware(RateLimitMiddleware, limit=rate, open_mode=settings.open_mode)
-    if not settings.open_mode and (failures := parse_limits(settings.auth_failure_limit)):
-        app.add_middleware(AuthFailureLimitMiddleware, limit=RequestRateLimit(failures, redis_url=shared))
+    failures = parse_limits(settings.auth_failure_limit)
+    app.add_middleware(
+        AuthenticationMiddleware, failures=RequestRateLimit(failures, redis_url=shared) if failures else None
+    )
     if settings.open_mode:
         app.add_middleware(LoopbackOnlyMiddleware)
     app.add_middleware(RequestMetricsMiddleware, metrics=metrics)
-    modules = (sessions, environments, jobs, experiences, events, fleets, ops, overview, dashboard)
+    modules = (sessions, environments, tasks, jobs, experiences, events, fleets, ops, overview, dashboard)
     for module in modules:
         app.include_router(module.router)
     document_roles(app, [module.router for module in modules])

@@ -76,10 +76,24 @@ class Settings(BaseSettings):
 
     ws_queue_size: int = Field(default=256, ge=1)
     max_image_chars: int = Field(default=2_000_000, ge=1, le=MAX_IMAGE)
+    # The body limit of the two routes that carry large bodies (a step's observation with its images, an
+    # environment's graph); every other route's body is held to max_small_body_bytes.
     max_body_bytes: int = Field(default=32_000_000, ge=1024)
+    max_small_body_bytes: int = Field(default=1_000_000, ge=1024)
     # POST /v1/experiences/import streams its body: it counts the bytes itself (chunked uploads too) against
     # this limit, applies `import_batch` lines per SQL transaction, and may pause between batches.
     max_import_bytes: int = Field(default=4_000_000_000, ge=1024)
+
+    # What the service keeps of a step's observation: its images only when asked (else each image's size and
+    # SHA-256), and the observation itself for this many days (0: for ever); the step's decision stays.
+    keep_step_images: bool = False
+    step_observation_retention_days: float = Field(default=30.0, ge=0)
+    retention_sweep_s: float = Field(default=3600.0, gt=0)
+    # Per-fleet quotas (an operator may set a fleet's own with PATCH /v1/fleets/{id}): 409 QuotaExceeded past them.
+    quota_sessions: int = Field(default=100_000, ge=0)
+    quota_environments: int = Field(default=1_000, ge=0)
+    quota_experiences: int = Field(default=1_000_000, ge=0)
+    quota_bytes: int = Field(default=10_000_000_000, ge=0)
     import_batch: int = Field(default=256, ge=1, le=5000)
     import_pause_s: float = Field(default=0.0, ge=0, le=10)
 

@@ -72,7 +72,11 @@ class HttpBackend:
         for start in range(0, len(experiences), IMPORT_CHUNK):
             body = "".join(e.model_dump_json() + "\n" for e in experiences[start : start + IMPORT_CHUNK])
             resp = await self.robot.send(
-                "import", "POST", "/v1/experiences/import", content=body.encode(), headers=JSONL
+                "import",
+                "POST",
+                "/v1/experiences/import?keep_status=true",
+                content=body.encode(),
+                headers=JSONL,
             )
             created += int(expect(resp, 200).get("created", 0))
         self.initial_store += created
@@ -109,7 +113,7 @@ class HttpBackend:
 
     # -- one episode --------------------------------------------------------------------------------------
     async def _create(self, episode: Episode, cfg: BenchConfig) -> tuple[dict[str, Any], float]:
-        body = {
+        body: dict[str, Any] = {
             "instruction": episode.instruction,
             "environment_id": episode.scan,
             "external_id": f"{episode.dataset}:{episode.id}",
@@ -120,6 +124,8 @@ class HttpBackend:
                 "path_id": str(episode.path_id),
             },
         }
+        if cfg.evaluator:  # scored by the server against the episode, held as a task
+            body["task_id"] = await self.robot.ensure_task(episode)
         t0 = time.perf_counter()
         session = await self.robot.create_session(body)
         return session, elapsed_ms(t0)
@@ -168,9 +174,8 @@ class HttpBackend:
             )
         first = walk.steps[0].get("server_timing") or {}
         retrieval_ms = float(first.get("retrieval_ms", 0.0))
-        finish_body: dict[str, Any] = {"reference_path": list(episode.path)} if cfg.evaluator else {}
         t0 = time.perf_counter()
-        finished = await self.robot.finish(sid, finish_body)
+        finished = await self.robot.finish(sid, {})  # a task session is scored against its task
         finish_ms = elapsed_ms(t0)
         if finished is None:
             raise RobotError(

@@ -1,6 +1,7 @@
 """The HTTP robot: drives text-world episodes against a service that speaks contract v1 (docs/contract.md).
 
-Per episode: PUT /v1/environments/{scan} (once per scan and robot), POST /v1/sessions, POST
+Per episode: PUT /v1/environments/{scan} (once per scan and robot), PUT /v1/tasks/{id} where the episode is
+scored (once per episode and robot; an admin key), POST /v1/sessions naming the task, POST
 /v1/sessions/{id}/steps with the world's observation until `done`, moving as told, POST /v1/sessions/{id}/finish,
 and GET /v1/jobs/{id} (a long poll) until the reflection job is done. Requests that are safe to repeat (the
 environment PUT, steps with the same step_index, finish) are re-sent after a transport error or 502/503/504;
@@ -19,6 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 from httpx_aiohttp import AiohttpTransport
@@ -153,6 +155,7 @@ class HttpRobot:
         self.resends = 0
         self._environment_locks: dict[str, asyncio.Lock] = {}
         self._environments: set[str] = set()
+        self._tasks: set[str] = set()
 
     # -- requests -----------------------------------------------------------------------------------------
     async def send(self, kind: str, method: str, url: str, **kwargs: Any) -> httpx.Response:
@@ -211,6 +214,25 @@ class HttpRobot:
             resp, _ = await self.send_repeatable("environment", "PUT", f"/v1/environments/{scan}", json=body)
             expect(resp, 200, 201)
             self._environments.add(scan)
+
+    async def ensure_task(self, episode: Episode) -> str:
+        """PUT the episode as a server-held task (needs an admin key; its environment registered first) and
+        return its id: a session that names it is scored by the server against the episode's reference path,
+        the only outcome the default `verified` admission lets land active."""
+        task_id = f"{episode.dataset}:{episode.id}"
+        if task_id in self._tasks:
+            return task_id
+        await self.ensure_environment(episode.scan)
+        body = {
+            "instruction": episode.instruction,
+            "environment_id": episode.scan,
+            "reference_path": list(episode.path),
+        }
+        url = f"/v1/tasks/{quote(task_id, safe=':')}"
+        resp, _ = await self.send_repeatable("task", "PUT", url, json=body)
+        expect(resp, 200, 201)
+        self._tasks.add(task_id)
+        return task_id
 
     async def create_session(self, body: dict[str, Any]) -> dict[str, Any]:
         """POST /v1/sessions, once: a second POST would open a second session."""

@@ -55,7 +55,7 @@ async def measure_overhead(opts: OverheadOptions) -> dict[str, Any]:
             robot = HttpRobot(client, world)
             imported = expect(
                 await client.post(
-                    "/v1/experiences/import",
+                    "/v1/experiences/import?keep_status=true",  # seeded active, as written
                     content=seed_lines(opts.experiences, rng),
                     headers={"content-type": "application/x-ndjson"},
                     timeout=900,

@@ -16,15 +16,22 @@ async def register(client: httpx.AsyncClient, world: NavigationWorld, scan: str)
 
 
 async def drive(
-    client: httpx.AsyncClient, world: NavigationWorld, episode: Episode, config: dict[str, Any] | None = None
+    client: httpx.AsyncClient,
+    world: NavigationWorld,
+    episode: Episode,
+    config: dict[str, Any] | None = None,
+    *,
+    task: bool = False,
 ) -> tuple[dict[str, Any], list[dict[str, Any]], list[str]]:
-    """Create a session, step until done; returns (session, step responses, trajectory walked)."""
+    """Create a session, step until done; returns (session, step responses, trajectory walked). With `task`
+    the episode is registered as a server-held task first (an admin key) and the session names it, so its
+    finish is scored by the server (send `{}`) and its experience is `server_scored`."""
     robot = HttpRobot(client, world)
-    body: dict[str, Any] = {
-        "instruction": episode.instruction,
-        "environment_id": episode.scan,
-        "external_id": episode.id,
-    }
+    body: dict[str, Any] = {"external_id": episode.id}
+    if task:
+        body["task_id"] = await robot.ensure_task(episode)
+    else:
+        body |= {"instruction": episode.instruction, "environment_id": episode.scan}
     if config is not None:
         body["config"] = config
     session = await robot.create_session(body)

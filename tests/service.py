@@ -40,11 +40,13 @@ async def running(app: FastAPI, headers: dict[str, str] | None = None) -> AsyncI
             yield client
 
 
-async def wait_job(client: httpx.AsyncClient, job_id: str, timeout: float = 20.0) -> dict[str, Any]:
+async def wait_job(
+    client: httpx.AsyncClient, job_id: str, timeout: float = 20.0, headers: dict[str, str] | None = None
+) -> dict[str, Any]:
     """Poll GET /v1/jobs/{id} until done or failed."""
     deadline = asyncio.get_running_loop().time() + timeout
     while True:
-        job = (await client.get(f"/v1/jobs/{job_id}")).json()
+        job = (await client.get(f"/v1/jobs/{job_id}", headers=headers)).json()
         if job["status"] in ("done", "failed"):
             return job
         if asyncio.get_running_loop().time() > deadline:

@@ -13,6 +13,8 @@ from app.services.fleets.service import FleetService
 from app.services.principal import OPEN, Principal
 from app.settings import Role, Settings
 
+PRINCIPAL = "principal"  # the key in scope["state"] where the authentication middleware leaves the principal
+
 
 async def authenticate(settings: Settings, fleets: FleetService, token: str | None) -> Principal:
     """The principal for a bearer token; open mode (no bootstrap keys) makes everyone admin and operator."""
@@ -42,6 +44,13 @@ def authorize(principal: Principal, roles: frozenset[Role]) -> Principal:
     )
 
 
+def authenticated(scope: Any) -> Principal | None:
+    """The principal app.api.authentication's middleware left for this request, if it ran and the key was valid."""
+    state = scope.get("state")
+    found = state.get(PRINCIPAL) if isinstance(state, dict) else None
+    return found if isinstance(found, Principal) else None
+
+
 def bearer_token(header: str | None) -> str | None:
     if not header:
         return None
@@ -55,8 +64,10 @@ def require(*roles: Role) -> Callable[[Request], Awaitable[Principal]]:
 
     async def dependency(request: Request) -> Principal:
         resources = request.app.state.resources
-        token = bearer_token(request.headers.get("authorization"))
-        principal = await authenticate(resources.settings, resources.fleets, token)
+        principal = authenticated(request.scope)  # checked before the body by AuthenticationMiddleware
+        if principal is None:
+            token = bearer_token(request.headers.get("authorization"))
+            principal = await authenticate(resources.settings, resources.fleets, token)
         return authorize(principal, wanted)
 
     dependency.roles = admitted(wanted)  # type: ignore[attr-defined]  # read by document_roles

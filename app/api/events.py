@@ -10,7 +10,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from app.api.auth import authenticate, authorize, bearer_token
+from app.api.auth import authenticate, authenticated, authorize, bearer_token
 from app.bootstrap import Resources
 from app.services.errors import ServiceError
 from app.services.events.bus import Subscription
@@ -49,7 +49,7 @@ async def _authorize(websocket: WebSocket, token: str | None) -> Principal | Non
     """The viewer (or the fleet's admin) asking for a stream; None once the socket is closed with the reason."""
     resources: Resources = websocket.app.state.resources
     try:
-        principal = await authenticate(
+        principal = authenticated(websocket.scope) or await authenticate(
             resources.settings,
             resources.fleets,
             token or bearer_token(websocket.headers.get("authorization")),

@@ -90,15 +90,30 @@ async def export_experiences(
     "/import",
     openapi_extra={"requestBody": {"required": True, "content": {JSONL: {"schema": {"type": "string"}}}}},
 )
-async def import_experiences(request: Request, service: ExperiencesDep, caller: AdminCaller) -> ImportResult:
+async def import_experiences(
+    request: Request,
+    service: ExperiencesDep,
+    caller: AdminCaller,
+    keep_status: Annotated[
+        bool,
+        Query(
+            description="Keep each line's `status` and `provenance` as the file gives them (a restore of this "
+            "fleet's own export). Otherwise the fleet's admission decides: `verified` quarantines every "
+            "imported experience until an admin approves it."
+        ),
+    ] = False,
+) -> ImportResult:
     """JSON Lines of experiences, read as they arrive and applied in batches: new ids are created, newer
     versions update, the rest are skipped; re-sending a file finishes what an interrupted import left."""
-    settings = request.app.state.resources.settings
+    resources = request.app.state.resources
+    settings = resources.settings
     limits = ImportLimits(
         max_bytes=settings.max_import_bytes,
         max_line_bytes=settings.max_body_bytes,
         batch=settings.import_batch,
         pause_s=settings.import_pause_s,
+        keep_status=keep_status,
+        admission=await resources.fleets.admission(caller.fleet) or settings.experience_admission,
     )
     declared = request.headers.get("content-length", "")
     if declared.isdigit() and int(declared) > limits.max_bytes:

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
+import re
 import time
+from collections.abc import Iterable
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -67,25 +69,44 @@ class BodyTooLarge(HTTPException):
 
 
 class BodyLimitMiddleware:
-    """Refuse bodies over `max_body_bytes` with 413: a declared Content-Length at once, before reading, and any
+    """Refuse bodies over the route's limit with 413 (`max_large_body_bytes` for the routes in `large`,
+    `max_body_bytes` for the rest): a declared Content-Length at once, before reading, and any
     body (chunked included) as soon as the bytes received pass the limit; nothing is buffered here.
 
     Starlette's own RequestBodyLimitMiddleware (FastAPI's `max_body_size`) counts the same way but answers a
     declared over-long body in plain text from outside the app, which breaks the contract's error shape.
     Paths in `own_limit` (the streamed experience import) count their bytes themselves, against their own limit."""
 
-    def __init__(self, app: ASGIApp, *, max_body_bytes: int, own_limit: frozenset[str] = frozenset()) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        max_body_bytes: int,
+        large: Iterable[tuple[str, str]] = (),
+        max_large_body_bytes: int | None = None,
+        own_limit: frozenset[str] = frozenset(),
+    ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.large = [(method, re.compile(pattern)) for method, pattern in large]
+        self.max_large_body_bytes = max_large_body_bytes or max_body_bytes
         self.own_limit = own_limit
+
+    def limit_for(self, scope: Scope) -> int:
+        """The large limit for the (method, path) patterns in `large`, the default one for every other route."""
+        method, path = scope.get("method", ""), scope.get("path", "")
+        if any(method == m and pattern.fullmatch(path) for m, pattern in self.large):
+            return self.max_large_body_bytes
+        return self.max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope.get("path") in self.own_limit:
             await self.app(scope, receive, send)
             return
+        limit = self.limit_for(scope)
         length = _content_length(scope)
-        if length is not None and length > self.max_body_bytes:
-            await self._refuse(scope, receive, send)
+        if length is not None and length > limit:
+            await self._refuse(scope, receive, send, limit)
             return
         received = 0
         exceeded = started = refused = False
@@ -93,13 +114,13 @@ class BodyLimitMiddleware:
         async def counting_receive() -> Message:
             nonlocal received, exceeded
             if exceeded:
-                raise BodyTooLarge(self.max_body_bytes)
+                raise BodyTooLarge(limit)
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
-                if received > self.max_body_bytes:
+                if received > limit:
                     exceeded = True
-                    raise BodyTooLarge(self.max_body_bytes)
+                    raise BodyTooLarge(limit)
             return message
 
         async def guarded_send(message: Message) -> None:
@@ -108,7 +129,7 @@ class BodyLimitMiddleware:
                 # whatever the app made of the refused read (a 400 from a parser, a 422 from a handler that
                 # caught it), the answer is the 413; what the app sends after it is dropped
                 started = refused = True
-                await self._refuse(scope, receive, send)
+                await self._refuse(scope, receive, send, limit)
                 return
             if refused:
                 return
@@ -121,10 +142,10 @@ class BodyLimitMiddleware:
             if not exceeded:
                 raise
             if not started:
-                await self._refuse(scope, receive, send)
+                await self._refuse(scope, receive, send, limit)
 
-    async def _refuse(self, scope: Scope, receive: Receive, send: Send) -> None:
-        detail = f"The request body is larger than {self.max_body_bytes} bytes."
+    async def _refuse(self, scope: Scope, receive: Receive, send: Send, limit: int) -> None:
+        detail = f"The request body is larger than {limit} bytes."
         await error_response(413, "PayloadTooLarge", detail, {"Connection": "close"})(scope, receive, send)
 
 

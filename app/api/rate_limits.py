@@ -1,5 +1,5 @@
-"""Per-key request rate limits (SEVLN_RATE_LIMIT) and a limit on requests with unknown keys per client address
-(SEVLN_AUTH_FAILURE_LIMIT): 429 `TooManyRequests` with `Retry-After`, counted with the `limits` library in
+"""Per-key request rate limits (SEVLN_RATE_LIMIT) and the counter behind the limit on requests with unknown keys
+per client address (SEVLN_AUTH_FAILURE_LIMIT, applied by app.api.authentication): 429 `TooManyRequests` with `Retry-After`, counted with the `limits` library in
 fixed windows, in process memory, or in Redis when the deployment has one (so every API process counts
 against the same limit)."""
 
@@ -13,7 +13,7 @@ from limits import RateLimitItem, parse_many
 from limits.aio.storage import MemoryStorage, Storage
 from limits.aio.strategies import FixedWindowRateLimiter
 from limits.storage import storage_from_string
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.api.auth import bearer_token
 from app.api.errors import error_response
@@ -122,48 +122,10 @@ class RateLimitMiddleware:
         if wait is None:
             await self.app(scope, receive, send)
             return
-        detail = (
-            f"Too many requests for this key (the limit is {_describe(self.limit.items)}); retry in {wait} s."
-        )
+        detail = f"Too many requests for this key (the limit is {describe_limits(self.limit.items)}); retry in {wait} s."
         response = error_response(429, "TooManyRequests", detail, {"Retry-After": str(wait)})
         await response(scope, receive, send)
 
 
-def _describe(items: list[RateLimitItem]) -> str:
+def describe_limits(items: list[RateLimitItem]) -> str:
     return ", ".join(str(item) for item in items)  # "1200 per 1 minute"
-
-
-class AuthFailureLimitMiddleware:
-    """Answer 429 to every HTTP request from a client address that sent more than SEVLN_AUTH_FAILURE_LIMIT
-    requests answered 401 (an unknown, revoked or missing key): the per-key limit cannot stop someone trying
-    a different key each time. Counted like SEVLN_RATE_LIMIT (memory, or Redis when the deployment has one)."""
-
-    def __init__(self, app: ASGIApp, *, limit: RequestRateLimit) -> None:
-        self.app = app
-        self.limit = limit
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("path") in UNLIMITED:
-            await self.app(scope, receive, send)
-            return
-        bucket = f"authfail:{address_of(scope)}"
-        wait = await self.limit.exhausted(bucket)
-        if wait is not None:
-            detail = (
-                "Too many requests with an unknown key from this address (the limit is "
-                f"{_describe(self.limit.items)}); retry in {wait} s."
-            )
-            response = error_response(429, "TooManyRequests", detail, {"Retry-After": str(wait)})
-            await response(scope, receive, send)
-            return
-        status = 0
-
-        async def watch(message: Message) -> None:
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = int(message["status"])
-            await send(message)
-
-        await self.app(scope, receive, watch)
-        if status == 401:
-            await self.limit.retry_after(bucket)

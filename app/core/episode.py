@@ -107,6 +107,9 @@ class ReflectionInput:
     # The reference path's id where the robot named one (session metadata `path_id`): lets the leakage-free
     # protocols tell experience of the same path from experience of other paths.
     path_id: str | None = None
+    # The graph and reference path are the server's (a task an admin registered, or the simulator's own),
+    # not what a robot sent: only then is the outcome `server_scored` (app/core/admission.py).
+    server_truth: bool = False
 
     @property
     def scored(self) -> bool:

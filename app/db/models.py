@@ -8,6 +8,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     ForeignKey,
@@ -19,6 +20,7 @@ from sqlalchemy import (
     TypeDecorator,
     UniqueConstraint,
 )
+from sqlalchemy import false as sa_false
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -82,6 +84,8 @@ class FleetRow(Base):
     name: Mapped[str] = mapped_column(String(200))
     # Which new experiences land active in this fleet ("verified" / "open"); None: SEVLN_EXPERIENCE_ADMISSION.
     admission: Mapped[str | None] = mapped_column(String(16))
+    # The operator's overrides of the server's per-fleet quotas ({"sessions": n, ...}); None: the defaults.
+    quotas: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_by: Mapped[str] = mapped_column(String(100))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
@@ -127,6 +131,10 @@ class SessionRow(Base):
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     feedback: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     reference_path: Mapped[list[Any] | None] = mapped_column(JSON)
+    # The server-held task the session runs (scored against it at finish; its environment version is pinned).
+    task_id: Mapped[str | None] = mapped_column(String(200))
+    # Bytes the session stores (its metadata, each step's observation and response), against SEVLN_QUOTA_BYTES.
+    stored_bytes: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
     created_by: Mapped[str | None] = mapped_column(String(100))
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -138,13 +146,18 @@ class StepRow(Base):
     """One decided step; `response` is the exact body returned, replayed on an idempotent retry."""
 
     __tablename__ = "steps"
-    __table_args__ = (UniqueConstraint("session_id", "step_index"),)
+    __table_args__ = (
+        UniqueConstraint("session_id", "step_index"),
+        Index("ix_steps_observation_expired_id", "observation_expired", "id"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"))
     step_index: Mapped[int]
     viewpoint_id: Mapped[str] = mapped_column(String(200))
     observation: Mapped[dict[str, Any]]
+    # True once SEVLN_STEP_OBSERVATION_RETENTION_DAYS replaced the observation by {"expired": true}
+    observation_expired: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
     decision: Mapped[dict[str, Any]]
     response: Mapped[dict[str, Any]]
     done: Mapped[bool] = mapped_column(Boolean)
@@ -177,6 +190,24 @@ class EnvironmentVersionRow(Base):
     edges: Mapped[list[Any]]
     created_by: Mapped[str] = mapped_column(String(100))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class TaskRow(Base):
+    """The truth an episode is scored against, held by the server: registered by a fleet's admin on a version of
+    an environment an admin registered. `goal` is the reference path's last place when there is a path."""
+
+    __tablename__ = "tasks"
+
+    fleet_id: Mapped[str] = fleet_column(primary_key=True)
+    id: Mapped[str] = mapped_column(String(200), primary_key=True)
+    instruction: Mapped[str] = mapped_column(Text)
+    environment_id: Mapped[str] = mapped_column(String(200))
+    environment_version: Mapped[int] = mapped_column(Integer)
+    reference_path: Mapped[list[Any] | None] = mapped_column(JSON)
+    goal: Mapped[str] = mapped_column(String(200))
+    created_by: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class JobRow(Base):

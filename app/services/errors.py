@@ -95,3 +95,9 @@ def validation_sentence(errors: list[Any]) -> str:
     msg = str(first.get("msg", "is not valid")).removeprefix("Value error, ")
     more = f" ({len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""
     return f"{where}: {msg}{more}."
+
+
+class QuotaExceeded(Conflict):
+    """A fleet is at one of its storage quotas (sessions, environments, experiences, bytes)."""
+
+    code = "QuotaExceeded"

@@ -117,6 +117,7 @@ class EpisodeRunner:
                     reference_path=episode.path,
                     metrics=metrics,
                     path_id=str(episode.path_id),
+                    server_truth=True,  # the simulator's own graph and path
                 )
             )
             if exp is not None:

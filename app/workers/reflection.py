@@ -322,13 +322,29 @@ class ReflectionJobRunner:
             metrics=session.metrics,
             feedback=Feedback.model_validate(session.feedback) if session.feedback else None,
             tags=session.meta,
+            server_truth=session.task_id is not None,
         )
+
+    async def _room_for_experience(self, lease: Lease) -> bool:
+        """Whether the session's fleet may store one more experience (its SEVLN_QUOTA_EXPERIENCES)."""
+        quotas = self.experiences.quotas
+        if quotas is None:
+            return True
+        async with self.db() as db:
+            owner = await sessions_repo.get(db, lease.session_id, with_state=False)
+        fleet = owner.fleet_id if owner is not None else DEFAULT_FLEET
+        if await quotas.room(fleet, "experiences") > 0:
+            return True
+        log.warning("fleet %s is at its experience quota: job %s stores no experience", fleet, lease.job_id)
+        return False
 
     async def _complete(self, lease: Lease, experience: Experience | None) -> None:
         """Record first, index second, then done: the experience and its outbox mark commit, the index follows
         (an unreachable one parks the job, whose retry finds the row and the mark), and only then is the job
         done and its events written. The experience is the session's fleet's, admitted by its policy."""
         outbox = Outbox()
+        if experience is not None and not await self._room_for_experience(lease):
+            experience = None  # the fleet is at SEVLN_QUOTA_EXPERIENCES: the job completes without storing
         vectors = await self.experiences.embed([experience]) if experience is not None else None
         created = announce = False
         if experience is not None:

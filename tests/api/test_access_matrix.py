@@ -16,7 +16,7 @@ import httpx
 import pytest
 
 from tests import house
-from tests.service import AppFactory, running, strong_key
+from tests.service import AppFactory, running, strong_key, wait_job
 
 OPENAPI = json.loads((Path(__file__).parents[2] / "openapi" / "openapi.json").read_text())
 KEYS = {
@@ -77,7 +77,21 @@ class AlphaFleet:
         )
         job = str(out["reflection_job"]["id"])
         self.ids.add(job)
+        # done before it is used, so nothing changes it behind the read-back of a refused write
+        await wait_job(self.client, job, headers=auth(KEYS["admin"]))
         return job
+
+    async def task_id(self) -> str:
+        task = f"task-alpha-{next(_ids)}"
+        body = {
+            "instruction": house.INSTRUCTION,
+            "environment_id": await self.environment_id(),
+            "goal": "kitchen",
+        }
+        response = await self.client.put(f"/v1/tasks/{task}", json=body, headers=auth(KEYS["admin"]))
+        assert response.status_code == 201, response.text
+        self.ids.add(task)
+        return task
 
     async def experience_id(self) -> str:
         body = {"id": f"exp-alpha-{next(_ids)}", "landmarks": ["stove"], "instruction": "Stop at the stove."}
@@ -99,6 +113,7 @@ def example(operation_id: str) -> tuple[Any, str | None]:
     n = next(_ids)
     bodies: dict[str, Any] = {
         "put_environment": house.environment(),
+        "put_task": {"instruction": house.INSTRUCTION, "environment_id": "scan-alpha", "goal": "kitchen"},
         "create_session": {"instruction": house.INSTRUCTION},
         "post_step": {"step_index": 0, "observation": house.observation("hall0")},
         "finish_session": {"reference_path": house.REFERENCE},
@@ -134,20 +149,70 @@ def operations() -> list[tuple[str, str, str, list[str]]]:
     return out
 
 
-async def call(
-    client: httpx.AsyncClient, fleet: AlphaFleet, method: str, path: str, op: str, key: str | None
-) -> httpx.Response:
-    url = path
-    for name in ("environment_id", "session_id", "job_id", "experience_id", "fleet_id", "key_id"):
+RESOURCES = ("environment_id", "session_id", "job_id", "experience_id", "fleet_id", "key_id", "task_id")
+# Where alpha's admin reads back what a write names (the resource itself, or the list a create adds to).
+READ_BACK = {
+    "environment_id": "/v1/environments/{environment_id}",
+    "session_id": "/v1/sessions/{session_id}",
+    "job_id": "/v1/jobs/{job_id}",
+    "experience_id": "/v1/experiences/{experience_id}",
+    "fleet_id": "/v1/fleets/alpha",
+    "key_id": "/v1/fleets/alpha/keys",
+    "task_id": "/v1/tasks/{task_id}",
+}
+LISTS = {
+    "/v1/sessions": "/v1/sessions?limit=500",
+    "/v1/experiences": "/v1/experiences?limit=500",
+    "/v1/experiences/import": "/v1/experiences?limit=500",
+    "/v1/fleets": "/v1/fleets",
+    "/v1/fleets/{fleet_id}/keys": "/v1/fleets/alpha/keys",
+}
+
+
+async def resolve(fleet: AlphaFleet, path: str) -> tuple[str, str | None]:
+    """The URL to call (fresh resources of alpha's filled in) and where its owner reads back what it names."""
+    url, back = path, None
+    for name in RESOURCES:
         if "{" + name + "}" in url:
             maker: Callable[[], Awaitable[str]] = getattr(fleet, name)
-            url = url.replace("{" + name + "}", await maker())
+            value = await maker()
+            url = url.replace("{" + name + "}", value)
+            back = READ_BACK[name].replace("{" + name + "}", value)
+    if back is None:
+        back = LISTS.get(path)
+    return url, back
+
+
+async def send(client: httpx.AsyncClient, method: str, url: str, op: str, key: str | None) -> httpx.Response:
     body, content_type = example(op)
     headers = auth(key)
     if content_type is not None:
         headers["Content-Type"] = content_type
         return await client.request(method, url, content=body, headers=headers)
     return await client.request(method, url, json=body, headers=headers)
+
+
+async def call(
+    client: httpx.AsyncClient, fleet: AlphaFleet, method: str, path: str, op: str, key: str | None
+) -> httpx.Response:
+    """One request; a refused write is checked to have changed nothing its owner can read back."""
+    url, back = await resolve(fleet, path)
+    write = method in ("POST", "PUT", "PATCH", "DELETE") and op not in READ_ONLY_POSTS
+    before = await read_back(client, back) if write and back else None
+    response = await send(client, method, url, op, key)
+    if before is not None and response.status_code in (401, 403, 404):
+        after = await read_back(client, back)
+        assert after == before, f"{method} {path} was refused ({response.status_code}) but changed {back}"
+    return response
+
+
+# POSTs that read (search) or that an operator's own fleet changes make no write to alpha's resources.
+READ_ONLY_POSTS = {"search_experiences"}
+
+
+async def read_back(client: httpx.AsyncClient, url: str) -> tuple[int, str]:
+    response = await client.get(url, headers=auth(KEYS["admin"]))
+    return response.status_code, response.text
 
 
 def test_every_operation_says_who_may_call_it() -> None:
@@ -196,14 +261,16 @@ async def test_role_by_fleet_matrix(app_factory: AppFactory) -> None:
                 elif fleet_path:
                     if code != 403:
                         failures.append(f"{method} {path} on alpha as beta's {role}: {code}, not 403")
-                elif "{" in path and op != "put_environment":
+                elif "{" in path and op not in ("put_environment", "put_task"):  # upserts into its own fleet
                     if code != 404:
                         failures.append(
                             f"{method} {path} on alpha's resource as beta's {role}: {code}, not 404"
                         )
                 else:
                     leaked = [i for i in alpha.ids if i in response.text]
-                    if code >= 400 or leaked:
+                    # beta's task can rest only on beta's own graph of that id (none, or a robot's: refused)
+                    refused_task = op == "put_task" and code in (404, 409)
+                    if (code >= 400 and not refused_task) or leaked:
                         failures.append(f"{method} {path} as beta's {role}: {code}, alpha's {leaked} visible")
         assert not failures, "\n".join(failures)
 

@@ -57,9 +57,11 @@ async def test_an_import_whose_index_write_fails_stops_with_503_and_a_resend_fin
     first_half = "".join(json.dumps(x) + "\n" for x in lines[:3])
     async with running(app_factory(import_batch=2)) as client:
         experiences = resources_of(client).experiences
-        assert (await client.post("/v1/experiences/import", content=first_half)).status_code == 200
+        assert (
+            await client.post("/v1/experiences/import?keep_status=true", content=first_half)
+        ).status_code == 200
         _fail_index_writes(client, monkeypatch, 1)
-        resp = await client.post("/v1/experiences/import", content=data)
+        resp = await client.post("/v1/experiences/import?keep_status=true", content=data)
         assert resp.status_code == 503 and error_of(resp) == "Unavailable"
         detail = resp.json()["detail"]
         assert (
@@ -69,7 +71,7 @@ async def test_an_import_whose_index_write_fails_stops_with_503_and_a_resend_fin
         lag = await experiences.divergence()
         assert lag.missing == ["exp_i3"] and lag.pending_marks == 1
 
-        again = await client.post("/v1/experiences/import", content=data)
+        again = await client.post("/v1/experiences/import?keep_status=true", content=data)
         assert again.json() == {"created": 2, "updated": 0, "skipped": 4}
         done = await experiences.divergence()
         assert done.consistent and done.indexed == 6 and done.pending_marks == 0

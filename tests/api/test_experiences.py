@@ -200,12 +200,12 @@ async def test_export_import_round_trip_is_lossless(
 
     async with running(app_factory(var_dir=tmp_path / "other")) as fresh:
         resp = await fresh.post(
-            "/v1/experiences/import",
+            "/v1/experiences/import?keep_status=true",
             content=exported.content,
             headers={"content-type": "application/x-ndjson"},
         )
         assert resp.json() == {"created": 4, "updated": 0, "skipped": 0}
-        again = await fresh.post("/v1/experiences/import", content=exported.content)
+        again = await fresh.post("/v1/experiences/import?keep_status=true", content=exported.content)
         assert again.json() == {"created": 0, "updated": 0, "skipped": 4}
         copied = (await fresh.get("/v1/experiences/export")).text.splitlines()
         assert {json.loads(line)["id"]: json.loads(line) for line in copied} == original
@@ -214,13 +214,15 @@ async def test_export_import_round_trip_is_lossless(
         assert one["id"] not in {h["experience"]["id"] for h in hits} and len(hits) == 3
 
         newer = dict(original[one["id"]], version=3, instruction="newer text")
-        resp = await fresh.post("/v1/experiences/import", content=json.dumps(newer) + "\n")
+        resp = await fresh.post("/v1/experiences/import?keep_status=true", content=json.dumps(newer) + "\n")
         assert resp.json() == {"created": 0, "updated": 1, "skipped": 0}
         assert (await fresh.get(f"/v1/experiences/{one['id']}")).json()["instruction"] == "newer text"
 
-        bad = await fresh.post("/v1/experiences/import", content=lines[0] + "\n{not json\n")
+        bad = await fresh.post("/v1/experiences/import?keep_status=true", content=lines[0] + "\n{not json\n")
         assert bad.status_code == 422 and bad.json()["detail"].startswith("Line 2:")
-        twice = await fresh.post("/v1/experiences/import", content=lines[0] + "\n" + lines[0] + "\n")
+        twice = await fresh.post(
+            "/v1/experiences/import?keep_status=true", content=lines[0] + "\n" + lines[0] + "\n"
+        )
         assert twice.status_code == 422 and "twice" in twice.json()["detail"]
 
 

@@ -271,11 +271,18 @@ async def test_experience_stays_in_its_fleet_until_an_admin_shares_it(app_factor
             headers={**auth("ab"), "Content-Type": "application/x-ndjson"},
         )
         assert imported.json()["created"] == 1
+        # beta's `verified` admission quarantines what it imports, whatever the file says, until its admin approves
+        copy = (await client.get(f"/v1/experiences/{ea}", headers=auth("vb"))).json()
+        assert copy["status"] == "quarantined" and copy["metadata"]["provenance"]["imported"] is True
+        held = (await client.post("/v1/sessions", json=body, headers=auth("rb"))).json()
+        assert ea not in [e["id"] for e in held["experiences"]]
+        approved = await client.patch(f"/v1/experiences/{ea}", json={"status": "active"}, headers=auth("ab"))
+        assert approved.status_code == 200, approved.text
         again = (await client.post("/v1/sessions", json=body, headers=auth("rb"))).json()
         assert ea in [e["id"] for e in again["experiences"]]
         # the copy is beta's: alpha's row is untouched, and each fleet's history is its own
         history_b = (await client.get(f"/v1/experiences/{ea}/history", headers=auth("vb"))).json()
-        assert [h["action"] for h in history_b] == ["imported"]
+        assert sorted(h["action"] for h in history_b) == ["imported", "status"]
         assert [
             h["action"]
             for h in (await client.get(f"/v1/experiences/{ea}/history", headers=auth("va"))).json()

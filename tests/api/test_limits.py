@@ -56,7 +56,7 @@ async def test_a_chunked_body_is_refused_as_soon_as_it_passes_the_limit(app_fact
     """httpx's ASGI transport hands the app one chunk per `receive`: the app answers 413 with the error shape
     after taking the chunks that pass the limit, and never the rest of the 64 MiB."""
     taken, chunks = [0], 4096
-    async with running(app_factory(max_body_bytes=LIMIT)) as client:
+    async with running(app_factory(max_small_body_bytes=LIMIT)) as client:
         resp = await client.post(
             "/v1/sessions", content=_oversized(chunks, taken), headers={"content-type": "application/json"}
         )
@@ -74,7 +74,10 @@ async def test_a_chunked_upload_over_real_http_is_cut_short(app_factory: AppFact
     limit, while the client still had most of its 64 MiB to send. (The 413 is sent; whether a client that is
     still writing reads it before the connection resets depends on the client: httpx often does not.)"""
     sent, chunks = [0], 4096
-    async with served(app_factory(max_body_bytes=LIMIT)) as url, httpx.AsyncClient(base_url=url) as client:
+    async with (
+        served(app_factory(max_small_body_bytes=LIMIT)) as url,
+        httpx.AsyncClient(base_url=url) as client,
+    ):
         try:
             resp = await client.post(
                 "/v1/sessions",
@@ -97,7 +100,7 @@ async def test_a_chunked_body_under_the_limit_goes_through(app_factory: AppFacto
         for part in (b'{"instruction": ', b'"go to ', b'the kitchen"}'):
             yield part
 
-    async with running(app_factory(max_body_bytes=LIMIT)) as client:
+    async with running(app_factory(max_small_body_bytes=LIMIT)) as client:
         resp = await client.post("/v1/sessions", content=body(), headers={"content-type": "application/json"})
         assert resp.status_code == 201, resp.text
         assert resp.json()["instruction"] == "go to the kitchen"
@@ -157,8 +160,10 @@ async def test_an_address_guessing_keys_is_refused_whatever_key_it_tries(app_fac
             assert refused.status_code == 429 and error_of(refused) == "TooManyRequests"
             assert 1 <= int(refused.headers["retry-after"]) <= 60
             assert "unknown key from this address" in refused.json()["detail"]
-            # the address is refused even with a good key until the window ends; probes still answer
-            assert (await guesser.get("/v1/sessions", headers=_auth("robot-key"))).status_code == 429
+            # a valid key from the locked address keeps working (robots behind one NAT do not lock each other
+            # out); an unknown or missing one stays refused until the window ends; probes still answer
+            assert (await guesser.get("/v1/sessions", headers=_auth("robot-key"))).status_code == 200
+            assert (await guesser.get("/v1/sessions")).status_code == 429
             assert (await guesser.get("/healthz")).status_code == 200
             # another address with good keys is not affected, and its successes count for nothing
             for _ in range(5):
@@ -335,3 +340,77 @@ def test_loopback_names_and_addresses() -> None:
         assert is_loopback_name(name), name
     for name in ("localhost.evil.example", "evil.example", "10.0.0.5", "[2001:db8::1]", "test.example", ""):
         assert not is_loopback_name(name), name
+
+
+# -- authentication before the body -------------------------------------------------------------------------
+async def test_a_keyless_body_is_refused_before_a_byte_of_it_is_read(app_factory: AppFactory) -> None:
+    """A 29 MB step with no key, or a bad one, is answered 401 from its headers: the app never pulls a chunk of
+    the body (so nothing is parsed), and says so by closing the connection it did not drain."""
+    for headers in ({}, _auth("guess")):
+        taken = [0]
+        async with running(app_factory(api_keys=KEYS)) as client:
+
+            async def body() -> AsyncIterator[bytes]:
+                for _ in range(29 * 64):
+                    taken[0] += 1
+                    yield b"x" * 16 * 1024
+
+            resp = await client.post(
+                "/v1/sessions/ses_x/steps",
+                content=body(),
+                headers={**headers, "content-type": "application/json"},
+            )
+            assert resp.status_code == 401 and error_of(resp) == "Unauthorized", resp.text
+            assert resp.headers["www-authenticate"] == "Bearer" and resp.headers["connection"] == "close"
+            assert taken[0] == 0
+            wanted = "The API key is not valid." if headers else "An API key is required"
+            assert resp.json()["detail"].startswith(wanted)
+
+
+async def test_body_limits_are_per_route_small_unless_the_route_carries_observations_or_graphs(
+    app_factory: AppFactory,
+) -> None:
+    big = {"instruction": "go to the kitchen", "metadata": {}, "external_id": "x" * 10, "pad": "y" * 200_000}
+    async with running(app_factory(max_small_body_bytes=100_000, max_body_bytes=1_000_000)) as client:
+        small = await client.post("/v1/sessions", json=big)
+        assert small.status_code == 413 and "larger than 100000 bytes" in small.json()["detail"]
+        made = (await client.post("/v1/sessions", json={"instruction": house.INSTRUCTION})).json()
+        # a step may be larger: this one passes the body limit and is judged by its schema instead
+        step = {"step_index": 0, "observation": house.observation("hall0"), "pad": "y" * 200_000}
+        stepped = await client.post(f"/v1/sessions/{made['id']}/steps", json=step)
+        assert stepped.status_code == 200, stepped.text
+        graph = house.environment()
+        graph["nodes"][0]["pad"] = "y" * 200_000
+        put = await client.put("/v1/environments/big", json=graph)
+        assert put.status_code in (201, 422), put.text  # not a 413
+        huge = {"step_index": 1, "observation": house.observation("hall0"), "pad": "y" * 1_000_001}
+        assert (await client.post(f"/v1/sessions/{made['id']}/steps", json=huge)).status_code == 413
+
+
+async def test_websocket_guesses_count_and_a_valid_key_keeps_working_from_a_locked_address(
+    app_factory: AppFactory,
+) -> None:
+    app = app_factory(api_keys=KEYS, auth_failure_limit="3/minute")
+    async with served(app) as url:
+        ws_url = url.replace("http://", "ws://") + "/v1/events?token="
+        for i in range(3):  # bad handshakes count like bad HTTP keys (closed before accepting: a 403)
+            with pytest.raises(websockets.InvalidStatus) as bad:
+                await websockets.connect(ws_url + strong_key(f"guess-{i}"))
+            assert bad.value.response.status_code == 403
+        async with httpx.AsyncClient(base_url=url) as client:
+            locked = await client.get("/v1/sessions", headers=_auth("guess-http"))
+            assert locked.status_code == 429 and "unknown key from this address" in locked.json()["detail"]
+            assert (await client.get("/v1/sessions", headers=_auth("robot-key"))).status_code == 200
+        refused = await websockets.connect(ws_url + strong_key("guess-ws"))
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            await asyncio.wait_for(refused.recv(), timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 4429
+        assert "unknown key from this address" in closed.value.rcvd.reason
+        good = await websockets.connect(ws_url + strong_key("viewer-key"))
+        async with httpx.AsyncClient(base_url=url, headers=_auth("robot-key")) as robot:
+            assert (
+                await robot.post("/v1/sessions", json={"instruction": house.INSTRUCTION})
+            ).status_code == 201
+        event = json.loads(await asyncio.wait_for(good.recv(), timeout=10))
+        assert event["type"] == "session.created"
+        await good.close()

@@ -65,7 +65,7 @@ async def test_retrieval_failure_degrades_to_zero_shot(
 
 
 async def test_oversized_body_is_413(app_factory: AppFactory) -> None:
-    async with running(app_factory(max_body_bytes=4096)) as client:
+    async with running(app_factory(max_small_body_bytes=4096)) as client:
         resp = await client.post("/v1/sessions", json={"instruction": "go " * 2000})
         assert resp.status_code == 413 and error_of(resp) == "PayloadTooLarge"
 

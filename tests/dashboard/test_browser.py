@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from app.services.principal import fingerprint
 from tests.dashboard.harness import KEYS, Robots, Server, Stepper, run_axe, sign_in

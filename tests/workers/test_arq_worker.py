@@ -18,11 +18,11 @@ from app.core.agent import NavigationAgent
 from app.core.episode import ReflectionInput
 from app.db.models import EventRow, ExperienceHistoryRow, ExperienceRow
 from app.services.jobs import repository as jobs_repo
+from app.services.jobs.queues import JOB_FUNCTION
 from app.settings import Settings
 from app.sim.synthetic import SyntheticWorld
 from app.workers.arq_worker import backoff_s, build_worker
-from app.workers.queue import JOB_FUNCTION
-from tests.robot import drive, register
+from tests.robot import drive
 from tests.scaled.redis_server import RedisServer, require_redis_server
 from tests.servers import unavailable
 from tests.service import AppFactory, resources_of, running, wait_job
@@ -95,9 +95,8 @@ async def _outcome_of(deliveries: asyncio.Queue[tuple[str, str]], job_id: str, t
 
 async def _finish(client: httpx.AsyncClient) -> tuple[str, str]:
     episode = WORLD.episodes("synthetic:test")[0]
-    await register(client, WORLD, episode.scan)
-    session, _, _ = await drive(client, WORLD, episode)
-    resp = await client.post(f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path})
+    session, _, _ = await drive(client, WORLD, episode, task=True)  # server-scored: active and indexed
+    resp = await client.post(f"/v1/sessions/{session['id']}/finish", json={})
     assert resp.status_code == 202, resp.text
     return session["id"], resp.json()["reflection_job"]["id"]
 

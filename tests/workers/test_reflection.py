@@ -24,9 +24,8 @@ WORLD = SyntheticWorld(seed=5, houses=2)
 
 async def _finished_episode(client: httpx.AsyncClient, index: int = 0) -> tuple[str, dict[str, Any]]:
     episode = WORLD.episodes("synthetic:test")[index]
-    await register(client, WORLD, episode.scan)
-    session, _, _ = await drive(client, WORLD, episode)
-    resp = await client.post(f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path})
+    session, _, _ = await drive(client, WORLD, episode, task=True)  # scored by the server: active
+    resp = await client.post(f"/v1/sessions/{session['id']}/finish", json={})
     assert resp.status_code == 202, resp.text
     return session["id"], resp.json()
 
@@ -69,10 +68,10 @@ async def test_reflection_writes_lessons_that_are_indexed_curated_and_rebuilt(
     episode = WORLD.episodes("synthetic:test")[0]
     await register(client, WORLD, episode.scan)
     robot = HttpRobot(client, WORLD)
-    body = {"instruction": episode.instruction, "environment_id": episode.scan, "metadata": {"path_id": "p9"}}
+    body = {"task_id": await robot.ensure_task(episode), "metadata": {"path_id": "p9"}}
     session = await robot.create_session(body)
     await robot.drive(session["id"], episode, max_steps=15)
-    fin = await robot.finish(session["id"], {"reference_path": episode.path})
+    fin = await robot.finish(session["id"], {})
     assert fin is not None
     job = await wait_job(client, fin["reflection_job"]["id"])
     (exp_id,) = job["result"]["experience_ids"]

@@ -20,9 +20,15 @@ class EnvNode(BaseModel):
         return value
 
 
+# The largest graph one PUT may register (docs/contract.md): 14x the largest Matterport3D scan (348 places,
+# ~600 edges), small enough that building and searching it stays a few milliseconds per search.
+MAX_NODES = 5_000
+MAX_EDGES = 50_000
+
+
 class EnvironmentIn(BaseModel):
-    nodes: list[EnvNode] = Field(min_length=1, max_length=20_000)
-    edges: list[tuple[str, str]] = Field(default_factory=list, max_length=200_000)
+    nodes: list[EnvNode] = Field(min_length=1, max_length=MAX_NODES)
+    edges: list[tuple[str, str]] = Field(default_factory=list, max_length=MAX_EDGES)
 
 
 class EnvironmentOut(BaseModel):

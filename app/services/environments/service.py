@@ -10,8 +10,10 @@ from app.core.navgraph import NavigationGraph
 from app.db.engine import Database
 from app.db.models import EnvironmentRow, EnvironmentVersionRow, utcnow
 from app.services.environments import repository as repo
+from app.services.environments.graphs import EnvironmentGraphs
 from app.services.environments.schemas import EnvironmentIn, EnvironmentOut
 from app.services.errors import Forbidden, Invalid, NotFound, sentence
+from app.services.fleets.quotas import FleetQuotaCheck
 from app.services.principal import Principal
 
 
@@ -34,8 +36,12 @@ class EnvironmentService:
     """PUT registers the graph of an environment id in the caller's fleet (replacing one needs the fleet's
     admin: every session's metrics and reference geometry rest on it); GET returns it."""
 
-    def __init__(self, *, db: Database) -> None:
+    def __init__(
+        self, *, db: Database, graphs: EnvironmentGraphs | None = None, quotas: FleetQuotaCheck | None = None
+    ) -> None:
         self.db = db
+        self.graphs = graphs or EnvironmentGraphs()
+        self.quotas = quotas  # SEVLN_QUOTA_ENVIRONMENTS for a new id (None: no quota)
 
     async def put(
         self, environment_id: str, body: EnvironmentIn, principal: Principal
@@ -45,8 +51,13 @@ class EnvironmentService:
             raise Invalid("Node ids must be unique within an environment.")
         nodes = [n.model_dump(mode="json") for n in body.nodes]
         edges = [[a, b] for a, b in body.edges]
-        try:
-            NavigationGraph.from_wire(nodes, edges)
+        if self.quotas is not None:
+            async with self.db() as db:
+                known = await repo.get(db, principal.fleet, environment_id) is not None
+            if not known:
+                await self.quotas.require(principal.fleet, "environments")
+        try:  # built off the event loop, under the fleet's graph-work bound
+            await self.graphs.work.run(principal.fleet, NavigationGraph.from_wire, nodes, edges)
         except ValueError as exc:
             raise Invalid(sentence(str(exc))) from exc
         try:

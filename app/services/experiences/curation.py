@@ -66,8 +66,10 @@ class Curation(IndexSync):
         exp = Experience(
             id=body.id or f"exp_{uuid.uuid4().hex[:24]}", version=1, created_at=now, updated_at=now, **data
         )
-        vectors = await self.embed([exp])
         fleet = principal.fleet
+        if self.quotas is not None:
+            await self.quotas.require(fleet, "experiences")
+        vectors = await self.embed([exp])
         async with self.db.begin() as db:
             if await repo.get(db, fleet, exp.id) is not None:
                 raise Conflict(f"An experience with id {exp.id} already exists.")

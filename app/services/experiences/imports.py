@@ -12,9 +12,10 @@ import numpy as np
 from pydantic import ValidationError
 from sqlalchemy.ext.asyncio import AsyncSession
 
+from app.core.admission import AdmissionPolicy, admitted_import
 from app.core.experience import Experience
 from app.db.models import ExperienceHistoryRow, ExperienceRow, utcnow
-from app.services.errors import Invalid, PayloadTooLarge, Unavailable, validation_sentence
+from app.services.errors import Invalid, PayloadTooLarge, QuotaExceeded, Unavailable, validation_sentence
 from app.services.experiences import repository as repo
 from app.services.experiences.index_sync import Embedded, IndexSync
 from app.services.experiences.rows import body_of, fill_row, history_values, row_values
@@ -110,9 +111,18 @@ class Imports(IndexSync):
         async with self.db() as db:
             known = await repo.versions(db, fleet, [e.id for e in incoming])
         todo = [e for e in incoming if e.id not in known or e.version > known[e.id]]
+        if not limits.keep_status:  # the fleet's admission decides, not the status the file gives
+            todo = [_admitted(e, limits.admission) for e in todo]
         result.skipped += len(incoming) - len(todo)
         if not todo:
             return
+        if self.quotas is not None:
+            new = sum(1 for e in todo if e.id not in known)
+            if new and await self.quotas.room(fleet, "experiences") < new:
+                raise QuotaExceeded(
+                    f"This batch would take fleet '{fleet}' past its experience quota "
+                    f"(SEVLN_QUOTA_EXPERIENCES, or the fleet's own). {_applied(result, stopped=True)}"
+                )
         embedded = await self._embed_in_chunks(todo, limits.embed_chunk)
         written: list[Experience] = []
         creates: list[Experience] = []
@@ -123,14 +133,14 @@ class Imports(IndexSync):
                 if row is None:
                     creates.append(exp)
                 elif exp.version > row.version:
-                    self._replace(db, row, exp, actor=principal.actor)
+                    self._replace(db, row, exp, actor=principal.actor, keep_status=limits.keep_status)
                 else:
                     continue
                 written.append(exp)
             await repo.insert_many(
                 db,
                 [row_values(e, fleet) for e in creates],
-                [history_values(e, principal.actor, fleet) for e in creates],
+                [history_values(e, principal.actor, fleet, keep_status=limits.keep_status) for e in creates],
             )
             await self.mark(db, [e.id for e in written], fleet=fleet)
         result.created += len(creates)
@@ -161,7 +171,9 @@ class Imports(IndexSync):
             [v for p in pieces for v in p.lessons],
         )
 
-    def _replace(self, db: AsyncSession, row: ExperienceRow, exp: Experience, *, actor: str) -> None:
+    def _replace(
+        self, db: AsyncSession, row: ExperienceRow, exp: Experience, *, actor: str, keep_status: bool
+    ) -> None:
         before = dict(row.body)
         fill_row(row, exp)
         after = body_of(exp)
@@ -174,11 +186,19 @@ class Imports(IndexSync):
                 actor=actor,
                 at=utcnow(),
                 changes={
-                    k: {"from": before.get(k), "to": after[k]} for k in after if before.get(k) != after[k]
+                    **{
+                        k: {"from": before.get(k), "to": after[k]} for k in after if before.get(k) != after[k]
+                    },
+                    "import": {"keep_status": keep_status},
                 },
                 snapshot=after,
             )
         )
+
+
+def _admitted(exp: Experience, policy: AdmissionPolicy) -> Experience:
+    metadata, status = admitted_import(dict(exp.metadata), policy)
+    return exp.model_copy(update={"metadata": metadata, "status": status})
 
 
 @dataclass(frozen=True)
@@ -191,6 +211,10 @@ class ImportLimits:
     batch: int = 256
     embed_chunk: int = 32
     pause_s: float = 0.0
+    # keep_status (an admin's ?keep_status=true): the file's status and provenance stand; else the fleet's
+    # `admission` decides each line's status and its provenance is marked imported
+    keep_status: bool = False
+    admission: AdmissionPolicy = "verified"
 
 
 class LineReader:

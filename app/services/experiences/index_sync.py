@@ -21,6 +21,7 @@ from app.services.bulk_lane import BulkLane
 from app.services.errors import Unavailable
 from app.services.experiences import repository as repo
 from app.services.experiences.rows import to_experience
+from app.services.fleets.quotas import FleetQuotaCheck
 
 INDEX_PIECE = 64  # experiences per index write (far under Chroma's max batch; a short hold of its lock)
 # An import's index write: Chroma's upsert holds the GIL throughout (~17 ms for 8 experiences), so keep it short.
@@ -58,8 +59,10 @@ class IndexSync:
         db: Database,
         retrievers: FleetRetrievers,
         agent: NavigationAgent,
+        quotas: FleetQuotaCheck | None = None,
     ) -> None:
         self.db = db
+        self.quotas = quotas  # SEVLN_QUOTA_EXPERIENCES for creates and imports (None: no quota)
         self.retrievers = retrievers
         self.retriever = retrievers.default  # its embedder is the one every fleet shares
         self.agent = agent

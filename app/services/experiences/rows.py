@@ -52,7 +52,7 @@ def row_values(exp: Experience, fleet: str) -> dict[str, Any]:
     }
 
 
-def history_values(exp: Experience, actor: str, fleet: str) -> dict[str, Any]:
+def history_values(exp: Experience, actor: str, fleet: str, *, keep_status: bool = False) -> dict[str, Any]:
     body = body_of(exp)
     return {
         "fleet_id": fleet,
@@ -61,6 +61,6 @@ def history_values(exp: Experience, actor: str, fleet: str) -> dict[str, Any]:
         "action": "imported",
         "actor": actor,
         "at": utcnow(),
-        "changes": {"fields": sorted(body)},
+        "changes": {"fields": sorted(body), "import": {"keep_status": keep_status}},
         "snapshot": body,
     }

@@ -19,6 +19,20 @@ ADMISSION_HELP = (
 )
 
 
+class FleetQuotas(BaseModel):
+    """An operator's overrides of the server's per-fleet quotas (SEVLN_QUOTA_*); a field left out or null keeps
+    the server's value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    sessions: int | None = Field(default=None, ge=0, description="Sessions the fleet may hold.")
+    environments: int | None = Field(default=None, ge=0, description="Environments the fleet may register.")
+    experiences: int | None = Field(default=None, ge=0, description="Experiences the fleet may hold.")
+    bytes: int | None = Field(
+        default=None, ge=0, description="Bytes the fleet's sessions may store (steps, responses, metadata)."
+    )
+
+
 class FleetCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -32,12 +46,19 @@ class FleetPatch(BaseModel):
 
     name: str | None = Field(default=None, max_length=200)
     admission: Admission | None = Field(default=None, description=ADMISSION_HELP)
+    quotas: FleetQuotas | None = Field(
+        default=None,
+        description="Operator only: this fleet's quotas (null: the server's SEVLN_QUOTA_* for every one).",
+    )
 
 
 class FleetOut(BaseModel):
     id: str
     name: str
     admission: Admission | None = None
+    quotas: FleetQuotas | None = Field(
+        default=None, description="The operator's overrides of the server's quotas (null: none)."
+    )
     created_by: str
     created_at: datetime
 

@@ -22,7 +22,15 @@ from app.db.engine import Database
 from app.db.models import ApiKeyRow, FleetRow, utcnow
 from app.services.errors import Conflict, Forbidden, NotFound
 from app.services.fleets import repository as repo
-from app.services.fleets.schemas import FleetCreate, FleetOut, FleetPatch, KeyCreate, KeyOut, KeySecret
+from app.services.fleets.schemas import (
+    FleetCreate,
+    FleetOut,
+    FleetPatch,
+    FleetQuotas,
+    KeyCreate,
+    KeyOut,
+    KeySecret,
+)
 from app.services.principal import Principal, fingerprint, key_hash
 from app.settings import Role
 
@@ -43,6 +51,7 @@ def _fleet_out(row: FleetRow) -> FleetOut:
         id=row.id,
         name=row.name,
         admission=row.admission,  # type: ignore[arg-type]
+        quotas=FleetQuotas.model_validate(row.quotas) if row.quotas else None,
         created_by=row.created_by,
         created_at=row.created_at,
     )
@@ -148,8 +157,11 @@ class FleetService:
         return _fleet_out(row)
 
     async def patch_fleet(self, fleet_id: str, body: FleetPatch, principal: Principal) -> FleetOut:
-        """Rename a fleet or set its admission policy (an operator, or the fleet's admin)."""
+        """Rename a fleet or set its admission policy (an operator, or the fleet's admin); its quotas (an operator
+        only: a fleet's admin raising its own would make them no bound)."""
         self._may_manage(principal, fleet_id)
+        if "quotas" in body.model_fields_set and not principal.operator:
+            raise Forbidden("Only an operator may set a fleet's quotas.")
         async with self.db.begin() as db:
             row = await repo.get_fleet(db, fleet_id)
             if row is None:
@@ -158,6 +170,9 @@ class FleetService:
                 row.name = body.name
             if "admission" in body.model_fields_set:
                 row.admission = body.admission
+            if "quotas" in body.model_fields_set:
+                set_quotas = body.quotas.model_dump(exclude_none=True) if body.quotas is not None else {}
+                row.quotas = set_quotas or None
             out = _fleet_out(row)
         return out
 

@@ -40,6 +40,7 @@ def reflection_input(
     metrics: dict[str, Any] | None,
     feedback: Feedback | None,
     tags: dict[str, Any] | None = None,
+    server_truth: bool = False,
 ) -> ReflectionInput:
     """What reflection gets for a finished session (the graph only while it still holds the reference path)."""
     if graph is not None and reference_path and any(vp not in graph for vp in reference_path):
@@ -53,6 +54,7 @@ def reflection_input(
         metrics=metrics,
         feedback=feedback,
         path_id=path_tag(tags),
+        server_truth=server_truth,
     )
 
 

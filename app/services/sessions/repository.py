@@ -60,6 +60,35 @@ def _advance(*, stop: bool) -> Any:
 _ADVANCE = {stop: _advance(stop=stop) for stop in (False, True)}
 
 
+async def add_stored_bytes(db: AsyncSession, session_id: str, size: int) -> None:
+    """Count `size` more bytes against the session (and so its fleet's SEVLN_QUOTA_BYTES)."""
+    await db.execute(
+        update(SessionRow)
+        .where(SessionRow.id == session_id)
+        .values(stored_bytes=SessionRow.stored_bytes + size)
+    )
+
+
+async def expirable_steps(db: AsyncSession, before: datetime, *, limit: int) -> list[int]:
+    """Up to `limit` ids of steps stored before `before` whose observation is still kept."""
+    stmt = (
+        select(StepRow.id)
+        .where(StepRow.observation_expired.is_(False), StepRow.created_at < before)
+        .order_by(StepRow.id)
+        .limit(limit)
+    )
+    return list((await db.execute(stmt)).scalars().all())
+
+
+async def expire_observations(db: AsyncSession, ids: Sequence[int]) -> None:
+    """Replace these steps' observations by `{"expired": true}`."""
+    await db.execute(
+        update(StepRow)
+        .where(StepRow.id.in_(ids))
+        .values(observation={"expired": True}, observation_expired=True)
+    )
+
+
 async def advance(
     db: AsyncSession,
     session_id: str,

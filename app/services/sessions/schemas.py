@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import json
 import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from app.core.decision import Action
 from app.core.episode import AgentConfig, Feedback
 from app.core.observation import MAX_TEXT, Observation
+from app.services.tasks.schemas import MAX_REFERENCE_PATH
+
+# The most a session's `metadata` may hold, as compact JSON (it comes back in every list page).
+MAX_METADATA_BYTES = 16 * 1024
 
 IdStr = Field(default=None, min_length=1, max_length=200)
 
@@ -39,18 +44,45 @@ class SessionCreate(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
 
-    instruction: str = Field(max_length=MAX_TEXT)
+    instruction: str | None = Field(
+        default=None,
+        max_length=MAX_TEXT,
+        description="Required unless `task_id` is given (then it is the task's; if sent, it must be the same).",
+    )
     environment_id: str | None = IdStr
     external_id: str | None = IdStr
+    task_id: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=200,
+        description="A server-held task (PUT /v1/tasks/{id}): the session runs its instruction on its "
+        "environment and is scored against its reference path at finish (v1.x, additive).",
+    )
     config: AgentConfig = Field(default_factory=AgentConfig)
-    metadata: dict[str, Any] = Field(default_factory=dict)
+    metadata: dict[str, Any] = Field(
+        default_factory=dict, description=f"Free JSON, at most {MAX_METADATA_BYTES} bytes as compact JSON."
+    )
 
     @field_validator("instruction")
     @classmethod
-    def _not_empty(cls, value: str) -> str:
-        if not value.strip():
+    def _not_empty(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
             raise ValueError("the instruction must not be empty")
         return value
+
+    @field_validator("metadata")
+    @classmethod
+    def _bounded(cls, value: dict[str, Any]) -> dict[str, Any]:
+        size = len(json.dumps(value, separators=(",", ":"), ensure_ascii=False).encode())
+        if size > MAX_METADATA_BYTES:
+            raise ValueError(f"metadata is {size} bytes as JSON; the limit is {MAX_METADATA_BYTES}")
+        return value
+
+    @model_validator(mode="after")
+    def _instruction_or_task(self) -> SessionCreate:
+        if self.instruction is None and self.task_id is None:
+            raise ValueError("an instruction is required unless a task_id is given")
+        return self
 
 
 class RetrievedRef(BaseModel):
@@ -73,6 +105,8 @@ class SessionOut(BaseModel):
     # The version of the environment's graph the metrics were computed on (set at finish; v1.x, additive).
     environment_version: int | None = None
     external_id: str | None = None
+    # The server-held task the session runs, if any (v1.x, additive): then its metrics are the server's.
+    task_id: str | None = None
     metadata: dict[str, Any] = Field(default_factory=dict)
     step_count: int = 0
     retrieval_note: str | None = None
@@ -119,7 +153,13 @@ class FinishIn(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
 
-    reference_path: list[str] | None = Field(default=None, min_length=1, max_length=500)
+    reference_path: list[str] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_REFERENCE_PATH,
+        description="Scores the episode on its registered environment; such experience is `self_reported` "
+        "(a session on a task is scored against the task's path instead, and this is ignored).",
+    )
     metrics: dict[str, float] | None = None
     feedback: Feedback | None = None
 

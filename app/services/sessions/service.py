@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import json
 import logging
 import time
 import uuid
@@ -17,13 +19,13 @@ from sqlalchemy.ext.asyncio import AsyncSession
 
 from app.core.agent import EpisodeStopped, InvalidDecision, NavigationAgent, StepResult
 from app.core.decision import TokenUsage
-from app.core.episode import EpisodeState
+from app.core.episode import EpisodeState, Feedback
 from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
 from app.core.retrieval import FleetRetrievers
 from app.core.topological_map import VerbalTopologicalMap
 from app.db.engine import Database
-from app.db.models import JobRow, SessionRow, StepRow, utcnow
+from app.db.models import JobRow, SessionRow, StepRow, TaskRow, utcnow
 from app.observability import ServiceMetrics
 from app.services.environments.graphs import EnvironmentGraphs
 from app.services.errors import (
@@ -38,6 +40,7 @@ from app.services.errors import (
 )
 from app.services.events import repository as events_repo
 from app.services.events.service import EventService, Outbox
+from app.services.fleets.quotas import FleetQuotaCheck
 from app.services.jobs.queue import JobHandoff, JobQueue, reflection_input
 from app.services.paging import BadCursor, Page, encode_cursor
 from app.services.principal import OPEN, Principal
@@ -57,12 +60,14 @@ from app.services.sessions.schemas import (
     wire_action,
 )
 from app.services.sessions.state_cache import SessionLessons, StateCache
+from app.services.tasks import repository as tasks_repo
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
 # A queue that does not take a job id this fast is treated as down: finish answers anyway (the job row is
 # committed) and the worker's sweep enqueues the job when the queue is back.
 QUEUE_SUBMIT_TIMEOUT_S = 2.0
+FINISH_ATTEMPTS = 3  # scorings of one finish while other processes keep storing steps of its session
 STATE_CACHE_SIZE = 512  # sessions whose latest state stays in memory (~40 kB each on R2R)
 OWNER_CACHE_SIZE = 100_000  # sessions whose owner (a short string) stays in memory
 
@@ -83,6 +88,7 @@ def session_out(row: SessionRow) -> SessionOut:
         environment_id=row.environment_id,
         environment_version=row.environment_version,
         external_id=row.external_id,
+        task_id=row.task_id,
         metadata=row.meta,
         step_count=row.step_count,
         retrieval_note=row.retrieval_note,
@@ -109,8 +115,10 @@ class SessionService:
         graphs: EnvironmentGraphs | None = None,
         handoff: JobHandoff | None = None,
         retrievers: FleetRetrievers | None = None,
+        quotas: FleetQuotaCheck | None = None,
     ) -> None:
         self.db = db
+        self.quotas = quotas  # SEVLN_QUOTA_SESSIONS and SEVLN_QUOTA_BYTES at create (None: no quota)
         self.graphs = graphs or EnvironmentGraphs()
         self.agent = agent
         # Each fleet retrieves from its own indexes; without fleets configured, everything is the agent's.
@@ -187,9 +195,13 @@ class SessionService:
                 f"The '{body.config.policy}' policy is not available: no LLM is configured on this server "
                 "(set SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL)."
             )
+        task = await self._task_for(body, principal) if body.task_id else None
+        if self.quotas is not None:
+            await self.quotas.require(principal.fleet, "sessions", "bytes")
+        instruction = task.instruction if task is not None else str(body.instruction)
         retriever = await self.retrievers.get(principal.fleet)
         try:
-            state = await self.agent.start(body.instruction, body.config, retriever=retriever)
+            state = await self.agent.start(instruction, body.config, retriever=retriever)
         except ValueError as exc:
             raise Invalid(sentence(str(exc))) from exc
         lessons = await self.agent.lessons_for(state, retriever)
@@ -202,11 +214,14 @@ class SessionService:
             id=new_id("ses"),
             fleet_id=principal.fleet,
             status="active",
-            instruction=body.instruction,
-            environment_id=body.environment_id,
+            instruction=instruction,
+            environment_id=task.environment_id if task is not None else body.environment_id,
+            environment_version=task.environment_version if task is not None else None,
+            task_id=task.id if task is not None else None,
             external_id=body.external_id,
             config=body.config.model_dump(mode="json"),
             meta=body.metadata,
+            stored_bytes=json_bytes(body.metadata),
             landmarks=list(state.landmarks),
             retrieved=retrieved,
             retrieval_note=state.retrieval_note,
@@ -234,12 +249,27 @@ class SessionService:
                     "config": row.config,
                     "environment_id": row.environment_id,
                     "external_id": row.external_id,
+                    "task_id": row.task_id,
                 },
             )
         self.events.publish(outbox)
         self._lessons.put(row.id, lessons)
         self.metrics.sessions.inc()
         return session_out(row)
+
+    async def _task_for(self, body: SessionCreate, principal: Principal) -> TaskRow:
+        """The fleet's task a new session names; what the body also says must agree with it."""
+        async with self.db() as db:
+            task = await tasks_repo.get(db, principal.fleet, str(body.task_id))
+        if task is None:
+            raise NotFound(f"There is no task {body.task_id}.")
+        if body.instruction is not None and body.instruction != task.instruction:
+            raise Invalid(f"The instruction differs from task {task.id}'s; send none to use the task's.")
+        if body.environment_id is not None and body.environment_id != task.environment_id:
+            raise Invalid(
+                f"environment_id {body.environment_id} differs from task {task.id}'s ({task.environment_id})."
+            )
+        return task
 
     async def get(self, session_id: str, principal: Principal) -> SessionOut:
         async with self.db() as db:
@@ -374,6 +404,7 @@ class SessionService:
         decision = result.decision
         now = utcnow()
         events = 2 if result.done else 1  # step.decided, and session.stopped when the episode ends
+        observation = stored_observation(body.observation, keep_images=self.settings.keep_step_images)
         async with self.db.begin() as db:
             last_seq = await repo.advance(
                 db,
@@ -398,14 +429,16 @@ class SessionService:
                     db, outbox, seq, "session.stopped", {"reason": reason, "steps": body.step_index + 1}
                 )
             response.server_timing.total_ms = round((time.perf_counter() - started) * 1000.0, 3)
+            stored_response = response.model_dump(mode="json")
+            await repo.add_stored_bytes(db, session_id, json_bytes(observation) + json_bytes(stored_response))
             db.add(
                 StepRow(
                     session_id=session_id,
                     step_index=body.step_index,
                     viewpoint_id=body.observation.viewpoint_id,
-                    observation=body.observation.model_dump(mode="json"),
+                    observation=observation,
                     decision=decision.model_dump(mode="json"),
-                    response=response.model_dump(mode="json"),
+                    response=stored_response,
                     done=result.done,
                     created_at=now,
                 )
@@ -421,31 +454,26 @@ class SessionService:
 
     # -- finish -------------------------------------------------------------------------------------------
     async def finish(self, session_id: str, body: FinishIn, principal: Principal = OPEN) -> FinishOut:
-        """Close the episode, score it when the environment is known, and queue (or hand over) reflection."""
+        """Close the episode, score it when the environment is known, and queue (or hand over) reflection.
+
+        Scoring runs first, off the event loop and outside any transaction, under the fleet's graph-work bound;
+        the closing transaction then only checks that no step landed meanwhile (else it scores again)."""
         await self.check_owner(session_id, principal)
         async with self._lock(session_id):
             cached = self._states.latest(session_id)
             self._states.drop(session_id)
             self._lessons.drop(session_id)
-            outbox = Outbox()
-            handoff: JobHandoff | None = None  # the idle in-process worker the job is leased to, if any
-            try:
-                # One transaction reads, scores and closes the episode (scoring is a fraction of a millisecond
-                # on a cached graph), so no step stored by another process in between can be missed.
-                async with self.db.begin() as db:
-                    closed = await self._close(db, outbox, session_id, body, cached)
-                    job = self._reflection_job(closed) if closed.state.config.reflection else None
-                    if job is not None:
-                        handoff = self._reserve_handoff(job, closed.now)
-                        db.add(job)
-                    await self._emit_finished(db, outbox, closed, job, handed=handoff is not None)
-            except BaseException:
-                if handoff is not None:
-                    handoff.hand_over(None)
-                raise
-            self.events.publish(outbox)
+            for _ in range(FINISH_ATTEMPTS):
+                scored = await self._score(session_id, body, cached)
+                try:
+                    job, handoff, closed = await self._commit_finish(session_id, body, scored)
+                    break
+                except _Raced:
+                    cached = None  # another process stored a step since: score the longer episode
+            else:
+                raise StepOutOfOrder(f"Session {session_id} kept taking steps while it was being finished.")
         if job is not None:
-            await self._dispatch(job, handoff, closed, body)
+            await self._dispatch(job, handoff, closed)
         return FinishOut(
             session_id=session_id,
             status="finished",
@@ -454,29 +482,98 @@ class SessionService:
             usage=session_usage(closed.state),
         )
 
+    async def _commit_finish(
+        self, session_id: str, body: FinishIn, scored: _Scored
+    ) -> tuple[JobRow | None, JobHandoff | None, _Closed]:
+        """One short transaction: mark the session finished with its scores, add its reflection job."""
+        outbox = Outbox()
+        handoff: JobHandoff | None = None  # the idle in-process worker the job is leased to, if any
+        try:
+            async with self.db.begin() as db:
+                closed = await self._close(db, outbox, session_id, body, scored)
+                job = self._reflection_job(closed) if closed.state.config.reflection else None
+                if job is not None:
+                    handoff = self._reserve_handoff(job, closed.now)
+                    db.add(job)
+                await self._emit_finished(db, outbox, closed, job, handed=handoff is not None)
+        except BaseException:
+            if handoff is not None:
+                handoff.hand_over(None)
+            raise
+        self.events.publish(outbox)
+        return job, handoff, closed
+
+    async def _score(
+        self, session_id: str, body: FinishIn, cached: tuple[int, EpisodeState] | None
+    ) -> _Scored:
+        """Read the episode and score it (no transaction held): against the session's task when it has one
+        (the server's truth), else against the reference path the robot sent on the registered graph."""
+        async with self.db() as db:
+            row = await self._load(db, session_id, with_state=False)
+            if row.status == "finished":
+                raise AlreadyFinished(f"Session {session_id} is already finished.")
+            if cached is not None and cached[0] == row.step_count:
+                state = cached[1]
+            else:
+                await db.refresh(row, ["state"])
+                state = EpisodeState.model_validate(row.state)
+            scored = _Scored(step_count=row.step_count, state=state, task_id=row.task_id)
+            if row.task_id is not None:
+                task = await tasks_repo.get(db, row.fleet_id, row.task_id)
+                version = row.environment_version
+                if task is None or version is None:
+                    scored.metrics = body.metrics  # the task was removed since: nothing to score against
+                    return scored
+                graph = await self.graphs.at(db, row.fleet_id, task.environment_id, version)
+                path: list[str] | None = list(task.reference_path) if task.reference_path else None
+                goal: str | None = task.goal
+            else:
+                found = (
+                    await self.graphs.current(db, row.fleet_id, row.environment_id)
+                    if row.environment_id
+                    else None
+                )
+                if found is None:
+                    scored.metrics = body.metrics
+                    return scored
+                version, graph = found
+                path, goal = body.reference_path, None
+        scored.version, scored.graph = version, graph
+        if graph is None or not (path or goal):
+            scored.metrics = body.metrics
+            return scored
+        if path is not None:
+            unknown = [vp for vp in path if vp not in graph]
+            if unknown:
+                raise Invalid(
+                    f"reference_path names viewpoints not in environment {row.environment_id}: "
+                    f"{', '.join(unknown[:5])}."
+                )
+        if not state.steps:
+            scored.metrics = body.metrics if row.task_id is None else None
+            scored.reference_path = path
+            return scored
+        try:
+            reference, metrics = await self.graphs.work.run(
+                row.fleet_id, _evaluate, self.agent, state, graph, path, goal
+            )
+        except ValueError as exc:
+            raise Invalid(sentence(str(exc))) from exc
+        scored.reference_path, scored.metrics = reference, metrics
+        return scored
+
     async def _close(
-        self,
-        db: AsyncSession,
-        outbox: Outbox,
-        session_id: str,
-        body: FinishIn,
-        cached: tuple[int, EpisodeState] | None,
+        self, db: AsyncSession, outbox: Outbox, session_id: str, body: FinishIn, scored: _Scored
     ) -> _Closed:
-        """Read the session under its lock, score it, and mark it finished (stopping it first if active)."""
+        """Mark the session finished (stopping it first if active), as scored; raises _Raced when a step landed
+        since it was scored."""
         row = await self._load(db, session_id, for_update=True, with_state=False)
         if row.status == "finished":
             raise AlreadyFinished(f"Session {session_id} is already finished.")
-        if cached is not None and cached[0] == row.step_count:
-            state = cached[1]
-        else:
-            await db.refresh(row, ["state"])
-            state = EpisodeState.model_validate(row.state)
-        graph: NavigationGraph | None = None
-        if row.environment_id:
-            current = await self.graphs.current(db, row.fleet_id, row.environment_id)
-            if current is not None:
-                row.environment_version, graph = current  # scored on this version, kept for good
-        metrics = await self._score(row, state, graph, body)
+        if row.step_count != scored.step_count:
+            raise _Raced()
+        if scored.version is not None:
+            row.environment_version = scored.version  # scored on this version, kept for good
         now = utcnow()
         if row.status == "active":
             row.stopped_at = now
@@ -486,26 +583,19 @@ class SessionService:
         row.status = "finished"
         row.finished_at = now
         row.updated_at = now
-        row.metrics = metrics
-        row.reference_path = body.reference_path
+        row.metrics = scored.metrics
+        # A task session keeps the server's reference path; any other the one the robot sent.
+        row.reference_path = scored.reference_path if row.task_id is not None else body.reference_path
         row.feedback = body.feedback.model_dump(mode="json") if body.feedback else None
-        return _Closed(row=row, state=state, graph=graph, metrics=metrics, now=now)
-
-    async def _score(
-        self, row: SessionRow, state: EpisodeState, graph: NavigationGraph | None, body: FinishIn
-    ) -> dict[str, float] | None:
-        """Metrics computed here from the reference path on the registered graph, else those the robot sent."""
-        if not body.reference_path or graph is None:
-            return body.metrics
-        unknown = [vp for vp in body.reference_path if vp not in graph]
-        if unknown:
-            raise Invalid(
-                f"reference_path names viewpoints not in environment {row.environment_id}: "
-                f"{', '.join(unknown[:5])}."
-            )
-        if not state.steps:
-            return body.metrics
-        return await asyncio.to_thread(self.agent.evaluate, state, graph, body.reference_path)
+        return _Closed(
+            row=row,
+            state=scored.state,
+            graph=scored.graph,
+            metrics=scored.metrics,
+            now=now,
+            reference_path=row.reference_path,
+            feedback=body.feedback,
+        )
 
     def _reflection_job(self, closed: _Closed) -> JobRow:
         return JobRow(
@@ -542,9 +632,7 @@ class SessionService:
                 db, outbox, row, "reflection.started", {"job_id": job.id, "attempt": job.attempts}
             )
 
-    async def _dispatch(
-        self, job: JobRow, handoff: JobHandoff | None, closed: _Closed, body: FinishIn
-    ) -> None:
+    async def _dispatch(self, job: JobRow, handoff: JobHandoff | None, closed: _Closed) -> None:
         """After commit: hand the leased job to the in-process worker, or wake/enqueue whoever runs jobs."""
         if handoff is not None:
             handoff.hand_over(
@@ -554,10 +642,11 @@ class SessionService:
                     session_id=closed.row.id,
                     environment_id=closed.row.environment_id,
                     graph=closed.graph,
-                    reference_path=body.reference_path,
+                    reference_path=closed.reference_path,
                     metrics=closed.metrics,
-                    feedback=body.feedback,
+                    feedback=closed.feedback,
                     tags=closed.row.meta,
+                    server_truth=closed.row.task_id is not None,
                 ),
             )
             return
@@ -571,14 +660,46 @@ class SessionService:
 
 
 @dataclass
+class _Scored:
+    """An episode as scored before its closing transaction: at `step_count` steps, on `graph` (its version)."""
+
+    step_count: int
+    state: EpisodeState
+    task_id: str | None
+    graph: NavigationGraph | None = None
+    version: int | None = None
+    reference_path: list[str] | None = None
+    metrics: dict[str, float] | None = None
+
+
+@dataclass
 class _Closed:
-    """A session closed by finish, with what scoring and reflection need."""
+    """A session closed by finish, with what reflection needs."""
 
     row: SessionRow
     state: EpisodeState
     graph: NavigationGraph | None
     metrics: dict[str, float] | None
     now: datetime
+    reference_path: list[str] | None
+    feedback: Feedback | None
+
+
+def _evaluate(
+    agent: NavigationAgent,
+    state: EpisodeState,
+    graph: NavigationGraph,
+    path: list[str] | None,
+    goal: str | None,
+) -> tuple[list[str], dict[str, float]]:
+    """The reference path and the metrics against it (in a worker thread): a goal-only task's path is the
+    shortest one from where the robot started."""
+    if path is None:
+        start = state.trajectory()[0]
+        if start not in graph:
+            raise ValueError(f"the episode started at {start}, which is not in the task's environment")
+        path = graph.shortest_path(start, str(goal))
+    return path, agent.evaluate(state, graph, path)
 
 
 def step_response(step_index: int, result: StepResult) -> StepOut:
@@ -617,6 +738,25 @@ def session_usage(state: EpisodeState) -> TokenUsageOut:
         cached_tokens=usage.cached_tokens,
         cached_tokens_estimated=usage.cached_estimated,
     )
+
+
+def stored_observation(observation: Observation, *, keep_images: bool) -> dict[str, Any]:
+    """A step's observation as its row keeps it: without `keep_images` every image is replaced by its length in
+    characters and its SHA-256 (`image: null, image_stored: {chars, sha256}`), so a step stores its text only."""
+    data = observation.model_dump(mode="json")
+    if keep_images:
+        return data
+    for item in (*data["views"], *data["candidates"]):
+        image = item.get("image")
+        if image is not None:
+            item["image"] = None
+            item["image_stored"] = {"chars": len(image), "sha256": hashlib.sha256(image.encode()).hexdigest()}
+    return data
+
+
+def json_bytes(value: Any) -> int:
+    """The size of a value as compact JSON (what SEVLN_QUOTA_BYTES counts)."""
+    return len(json.dumps(value, separators=(",", ":"), ensure_ascii=False).encode())
 
 
 def step_event(step_index: int, result: StepResult) -> dict[str, Any]:
