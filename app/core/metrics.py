@@ -144,7 +144,9 @@ class OutcomeEvaluator:
         ne = self.distance(trajectory[-1], goal)
         tl = self.walk_length(trajectory)
         shortest = self.distance(reference[0], goal)
-        longest = max(tl, shortest)
+        # the walk's edge lengths and the search's distances add the same floats in another order: a shortest walk
+        # is 1.0, not 0.9999999999999998
+        longest = shortest if math.isclose(tl, shortest, rel_tol=1e-12) else max(tl, shortest)
         spl = sr * shortest / longest if longest > 0.0 else sr
         ndtw = self.ndtw(trajectory, reference)
         return EpisodeMetrics(
