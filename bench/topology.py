@@ -163,6 +163,9 @@ class ScaledTopology:
             SEVLN_EVENTS_URL=self.redis_url,
             SEVLN_EMBEDDED_WORKER="false",
             SEVLN_RATE_LIMIT="off",  # every robot of a run is one loopback client: never throttle it
+            # the benchmark is the servers' only, trusted client, as for bench.server.EmbeddedServer: its robots'
+            # reference paths are self_reported, and a run learns from them as the in-process mode does
+            SEVLN_EXPERIENCE_ADMISSION="open",
             SEVLN_VAR_DIR=str(self.out_dir / "var"),
             HF_HUB_OFFLINE=env.get("HF_HUB_OFFLINE", "1"),
             TOKENIZERS_PARALLELISM="false",

@@ -346,18 +346,18 @@ def test_loopback_names_and_addresses() -> None:
 async def test_a_keyless_body_is_refused_before_a_byte_of_it_is_read(app_factory: AppFactory) -> None:
     """A 29 MB step with no key, or a bad one, is answered 401 from its headers: the app never pulls a chunk of
     the body (so nothing is parsed), and says so by closing the connection it did not drain."""
+
+    async def body(taken: list[int]) -> AsyncIterator[bytes]:
+        for _ in range(29 * 64):
+            taken[0] += 1
+            yield b"x" * 16 * 1024
+
     for headers in ({}, _auth("guess")):
         taken = [0]
         async with running(app_factory(api_keys=KEYS)) as client:
-
-            async def body() -> AsyncIterator[bytes]:
-                for _ in range(29 * 64):
-                    taken[0] += 1
-                    yield b"x" * 16 * 1024
-
             resp = await client.post(
                 "/v1/sessions/ses_x/steps",
-                content=body(),
+                content=body(taken),
                 headers={**headers, "content-type": "application/json"},
             )
             assert resp.status_code == 401 and error_of(resp) == "Unauthorized", resp.text

@@ -65,7 +65,9 @@ def test_fifty_robots_keep_the_page_responsive(open_server: Server, browser: Any
     try:
         robots.register_all()
         page.goto(f"{open_server.url}/dashboard/")
-        page.get_by_text("open mode").wait_for()  # no key asked: everyone is admin on loopback
+        page.get_by_text(
+            "admin (open mode: the server has no keys)"
+        ).wait_for()  # no key asked: everyone is admin on loopback
         page.get_by_text("Stream: Live").wait_for()
         fleet = robots.submit(_fleet(robots, LOAD_S))
         samples = []

@@ -27,8 +27,9 @@ async def _episode(
     client: httpx.AsyncClient, index: int, finish: dict[str, Any] | None = None
 ) -> dict[str, Any]:
     episode = WORLD.episodes("synthetic:test")[index]
-    session, steps, _ = await drive(client, WORLD, episode)
-    body = finish if finish is not None else {"reference_path": episode.path}
+    # without a finish body of its own: a task, scored by the server (its experience lands active)
+    session, steps, _ = await drive(client, WORLD, episode, task=finish is None)
+    body = finish if finish is not None else {}
     done = (await client.post(f"/v1/sessions/{session['id']}/finish", json=body)).json()
     if done["reflection_job"]:
         await wait_job(client, done["reflection_job"]["id"])

@@ -50,9 +50,9 @@ async def _episode(client: httpx.AsyncClient, index: int) -> tuple[dict[str, Any
     """Drive one synthetic episode and finish it; (session, steps, reflection job id)."""
     episode = WORLD.episodes("synthetic:test")[index]
     await register(client, WORLD, episode.scan)
-    session, steps, _ = await drive(client, WORLD, episode)
+    session, steps, _ = await drive(client, WORLD, episode, task=True)
     t0 = time.monotonic()
-    fin = await client.post(f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path})
+    fin = await client.post(f"/v1/sessions/{session['id']}/finish", json={})
     assert fin.status_code == 202, fin.text
     assert time.monotonic() - t0 < 5.0, "finish must not wait for a store that is down"
     return session, steps, fin.json()["reflection_job"]["id"]

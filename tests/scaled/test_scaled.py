@@ -192,10 +192,8 @@ async def test_two_apis_one_worker_shared_engines(topology: Topology) -> None:
         async def robot(index: int) -> tuple[str, str, str]:
             episode = episodes[index]
             await register(api1, WORLD, episode.scan)
-            session, _, _ = await drive(api1, WORLD, episode)
-            fin = await api1.post(
-                f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path}
-            )
+            session, _, _ = await drive(api1, WORLD, episode, task=True)
+            fin = await api1.post(f"/v1/sessions/{session['id']}/finish", json={})
             assert fin.status_code == 202, fin.text
             return session["id"], fin.json()["reflection_job"]["id"], episode.instruction
 
@@ -266,7 +264,7 @@ async def test_dashboard_reconnects_to_the_other_api_and_misses_nothing(topology
         while not done and index < 100:  # the robot keeps going on API 1 meanwhile
             done = await step(index)
             index += 1
-        fin = await api1.post(f"/v1/sessions/{sid}/finish", json={"reference_path": episode.path})
+        fin = await api1.post(f"/v1/sessions/{sid}/finish", json={})
         assert fin.status_code == 202
 
         resumed: list[dict[str, Any]] = []
@@ -300,10 +298,8 @@ async def test_worker_killed_mid_job_completes_exactly_once_after_restart(topolo
         topology.worker.kill()
         topology.worker.wait(timeout=10)
 
-        session, _, _ = await drive(api1, WORLD, episodes[0])
-        fin = await api1.post(
-            f"/v1/sessions/{session['id']}/finish", json={"reference_path": episodes[0].path}
-        )
+        session, _, _ = await drive(api1, WORLD, episodes[0], task=True)
+        fin = await api1.post(f"/v1/sessions/{session['id']}/finish", json={})
         held_sid, held_id = session["id"], fin.json()["reflection_job"]["id"]
         engine = create_async_engine(topology.database_url)
         try:
@@ -316,10 +312,8 @@ async def test_worker_killed_mid_job_completes_exactly_once_after_restart(topolo
         topology.start_worker()
         runs = []
         for episode in episodes[1:]:
-            session, _, _ = await drive(api1, WORLD, episode)
-            fin = await api1.post(
-                f"/v1/sessions/{session['id']}/finish", json={"reference_path": episode.path}
-            )
+            session, _, _ = await drive(api1, WORLD, episode, task=True)
+            fin = await api1.post(f"/v1/sessions/{session['id']}/finish", json={})
             runs.append((session["id"], fin.json()["reflection_job"]["id"]))
         await asyncio.sleep(0.05)
         topology.worker.kill()  # wherever its jobs are now
