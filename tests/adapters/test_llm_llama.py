@@ -301,15 +301,16 @@ async def test_usage_is_reported_and_the_cached_share_rises_after_the_first_step
     assert shares[1] > 0.6 and shares[2] > 0.6 and shares[2] > shares[0], shares
 
 
-# -- the README's "Run with an LLM" llama.cpp command ---------------------------------------------------------
+# -- docs/service.md's "Run with an LLM" llama.cpp command ------------------------------------------------------
 README = Path(__file__).resolve().parents[2] / "README.md"
+SERVICE_DOC = README.parent / "docs" / "service.md"
 
 
 def readme_llama_block() -> str:
-    """The first bash block of the README's "Run with an LLM" section (the local llama.cpp server)."""
-    section = README.read_text().split("## Run with an LLM", 1)[1].split("\n## ", 1)[0]
+    """The first bash block of docs/service.md's "Run with an LLM" section (the local llama.cpp server)."""
+    section = SERVICE_DOC.read_text().split("## Run with an LLM", 1)[1].split("\n## ", 1)[0]
     match = re.search(r"```bash\n(.*?)```", section, re.S)
-    assert match, "the README's Run with an LLM section has no bash block"
+    assert match, "docs/service.md's Run with an LLM section has no bash block"
     return match.group(1)
 
 

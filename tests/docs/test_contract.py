@@ -60,6 +60,7 @@ ERROR_STATUS = {
     "SessionNotActive": 409,
     "AlreadyFinished": 409,
     "VersionMismatch": 409,
+    "QuotaExceeded": 409,
     "PayloadTooLarge": 413,
     "UnsupportedMediaType": 415,
     "ValidationError": 422,
