@@ -648,3 +648,37 @@ def import_load_cmd(
     typer.echo(text)
     if not result["ok"]:
         raise typer.Exit(code=1)
+
+
+@bench_app.command("abuse")
+def abuse_cmd(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option(help="folder for abuse.json, abuse.md and the server log")] = Path(
+        "bench-out/abuse"
+    ),
+    robots: Annotated[int, typer.Option(min=1, help="fleet A's robots")] = 8,
+    before: Annotated[float, typer.Option(min=1, help="seconds of fleet A alone first")] = 45.0,
+    abuse: Annotated[float, typer.Option(min=1, help="seconds of fleet B at the caps")] = 45.0,
+    after: Annotated[float, typer.Option(min=1, help="seconds of fleet A alone after")] = 20.0,
+    ws_guesses: Annotated[int, typer.Option(min=0, help="WebSocket handshakes with bad tokens")] = 100,
+    seed: int = 0,
+) -> None:
+    """One fleet at every cap while another fleet's robots step: heavy finishes, keyless 29 MB bodies, key
+    guesses, metadata and quota at their caps.
+
+    Writes OUT/abuse.json and OUT/abuse.md, prints the Markdown; exits 1 when fleet A's step or create p99
+    during the abuse is over 1.5 times its p99 before, or any of A's requests failed."""
+    from bench.abuse import AbuseOptions, abuse_markdown, run_abuse
+
+    opts = AbuseOptions(
+        robots=robots, before_s=before, abuse_s=abuse, after_s=after, ws_guesses=ws_guesses, seed=seed
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    result = asyncio.run(run_abuse(opts, out=out, log=lambda line: typer.echo(line, err=True)))
+    result["command"] = command_line(ctx)
+    (out / "abuse.json").write_text(json.dumps(result, indent=1) + "\n")
+    text = abuse_markdown(result, result["command"])
+    (out / "abuse.md").write_text(text)
+    typer.echo(text)
+    if not result["ok"]:
+        raise typer.Exit(code=1)
