@@ -14,6 +14,8 @@ import pytest
 from app.adapters.embedder import CachedEmbedder, ProcessPoolEmbedder
 from app.settings import Settings
 
+pytestmark = pytest.mark.slow  # slow: real processes, a browser or real stores, seconds each
+
 TEXTS = ["a kitchen with a wooden table", "the stairs going up", "a bedroom with a large bed", "a hallway"]
 
 

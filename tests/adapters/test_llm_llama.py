@@ -30,7 +30,7 @@ from app.core.prompting import PromptGenerator
 from app.core.topological_map import VerbalTopologicalMap
 from tests import factories as make
 
-pytestmark = pytest.mark.llama
+pytestmark = [pytest.mark.llama, pytest.mark.slow]  # slow: processes, servers, seconds each
 
 GGUF_NAME = "SmolLM2-135M-Instruct.Q4_1.gguf"
 

@@ -238,6 +238,7 @@ async def test_search_needs_something_to_search_for(client: httpx.AsyncClient) -
     assert hits[0]["experience"]["id"] == exp["id"]
 
 
+@pytest.mark.slow
 async def test_reindex_rebuilds_the_vector_index_from_sql(
     app_factory: AppFactory, var_dir: Path, monkeypatch: Any
 ) -> None:

@@ -14,10 +14,13 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from bench.fake_llm import FakeLLMServer
 from bench.processes import SOURCE_ROOT, free_port
 from tests import house
+
+pytestmark = pytest.mark.slow  # slow: real processes, a browser or real stores, seconds each
 
 GRACE_S = 4
 LLM_DELAY_MS = 5000  # every LLM call: the decision of the one step, then the reflection SIGTERM interrupts

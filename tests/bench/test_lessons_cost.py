@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from app.sim.synthetic import SyntheticWorld
 from bench.harness import write_experiences
@@ -23,6 +24,8 @@ from bench.perf import (
     lessons_cost,
     perf_markdown,
 )
+
+pytestmark = pytest.mark.slow  # slow: real stores of thousands of lessons, seconds each
 
 
 def test_synthetic_lessons_come_in_the_mix_a_fill_writes_and_with_vectors_of_their_kinds_width() -> None:

@@ -177,6 +177,7 @@ def test_fresh_store_refuses_a_server_that_holds_experience(
     assert len(kept.records[0].retrieved) == 2
 
 
+@pytest.mark.slow
 def test_embedded_server_subprocess(world: SyntheticWorld, tmp_path: Path) -> None:
     """The harness starts `sevln serve`'s app itself (uvicorn subprocess, fresh var dir) and plays over TCP."""
     from bench.harness import run_bench

@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from bench.cli import bench_app
 from bench.report import load_report
 
 
+@pytest.mark.slow
 def test_paper_writes_every_table(tmp_path: Path) -> None:
     args = [
         "paper",

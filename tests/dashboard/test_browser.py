@@ -15,6 +15,8 @@ from app.services.principal import fingerprint
 from tests.dashboard.harness import KEYS, Robots, Server, Stepper, run_axe, sign_in
 from tests.servers import import_or_unavailable
 
+pytestmark = pytest.mark.slow  # slow: real processes, a browser or real stores, seconds each
+
 expect = import_or_unavailable(
     "playwright.sync_api", "the playwright package is not installed (pip install -e '.[dev]')"
 ).expect

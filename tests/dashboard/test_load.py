@@ -12,6 +12,8 @@ import pytest
 
 from tests.dashboard.harness import Robots, Server
 
+pytestmark = pytest.mark.slow  # slow: real processes, a browser or real stores, seconds each
+
 ROBOTS = 50
 LOAD_S = 30.0
 # In-page instrumentation (test only): long tasks, the longest gap between animation frames, and how long a

@@ -15,7 +15,7 @@ from bench.topology import LOCAL_POSTGRES, ScaledTopology, missing_requirements
 from tests.dashboard.harness import Robots, Stepper
 from tests.servers import import_or_unavailable, unavailable
 
-pytestmark = pytest.mark.scaled
+pytestmark = [pytest.mark.scaled, pytest.mark.slow]  # slow: processes, servers, seconds each
 REDIS_URL = "redis://127.0.0.1:6379/13"  # a database of the local Redis of its own (flushed)
 expect = import_or_unavailable(
     "playwright.sync_api", "the playwright package is not installed (pip install -e '.[dev]')"

@@ -30,7 +30,7 @@ from tests.robot import register
 from tests.scaled.redis_server import RedisServer, require_redis_server
 from tests.servers import ChromaServer, postgres_server, unavailable
 
-pytestmark = pytest.mark.scaled
+pytestmark = [pytest.mark.scaled, pytest.mark.slow]  # slow: processes, servers, seconds each
 WORLD = SyntheticWorld(seed=23, houses=3)
 ROBOTS = 10
 RESTARTS = 5

@@ -10,7 +10,7 @@ from bench.load import LoadConfig, bootstrap_keys, markdown, run_load
 from bench.topology import LOCAL_POSTGRES, ScaledTopology, missing_requirements
 from tests.servers import unavailable
 
-pytestmark = pytest.mark.scaled
+pytestmark = [pytest.mark.scaled, pytest.mark.slow]  # slow: processes, servers, seconds each
 REDIS_URL = "redis://127.0.0.1:6379/14"  # a database of the local Redis of its own (flushed)
 
 

@@ -28,7 +28,7 @@ from tests.scaled.redis_server import RedisServer, require_redis_server
 from tests.servers import ChromaServer, unavailable
 from tests.service import make_settings, running
 
-pytestmark = pytest.mark.scaled
+pytestmark = [pytest.mark.scaled, pytest.mark.slow]  # slow: processes, servers, seconds each
 WORLD = SyntheticWorld(seed=11, houses=2)
 
 

@@ -24,7 +24,7 @@ from bench.processes import chroma_executable, free_port
 from tests.robot import drive, register
 from tests.servers import ChromaServer, PostgresServer, postgres_server, unavailable
 
-pytestmark = pytest.mark.scaled
+pytestmark = [pytest.mark.scaled, pytest.mark.slow]  # slow: processes, servers, seconds each
 WORLD = SyntheticWorld(seed=5, houses=2)
 REDIS_URL = "redis://127.0.0.1:6379/13"
 START_TIMEOUT_S = 180.0

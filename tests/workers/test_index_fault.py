@@ -19,6 +19,8 @@ from app.observability import ServiceMetrics
 from bench.processes import SOURCE_ROOT
 from tests.service import make_settings
 
+pytestmark = pytest.mark.slow  # slow: real processes, a browser or real stores, seconds each
+
 
 async def _divergence(var_dir: Path, embedder: Any, *, restart: bool) -> Any:
     """SQL against the index as a restarted server (start-up sync) or as `reindex --check` (no sync) sees it."""
