@@ -72,8 +72,8 @@ class Recorder:
             return _error(400, "messages must not be empty")
         if scenario == "always_503":
             return _error(503, "overloaded")
-        if scenario == "slow":
-            await asyncio.sleep(1.5)
+        if scenario == "slow":  # far past every timeout the tests set: a client that waits for it is wrong
+            await asyncio.sleep(10.0)
             return _ok()
         if scenario == "llamalike":  # llama-cpp-python: OpenAI's json_schema form → 500
             if fmt == "json_schema":
@@ -202,7 +202,7 @@ async def test_timeout_raises_llm_timeout_after_retries(server: tuple[str, Recor
     async with llm:
         with pytest.raises(LLMTimeout, match=r"did not answer within 0.3 s \(2 attempts\)"):
             await llm.complete(USER)
-    assert len(seen) == 2 and time.monotonic() - started < 1.4
+    assert len(seen) == 2 and time.monotonic() - started < 5.0  # never waited for the 10 s answer
 
 
 async def test_connection_refused_is_retried_then_llm_error() -> None:

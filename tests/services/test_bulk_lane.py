@@ -44,7 +44,7 @@ async def test_waiting_work_gets_no_rest_and_a_failure_reaches_the_caller() -> N
     lane = BulkLane(rest=10.0)
     started = time.perf_counter()
     await lane.wait(time.sleep, 0.05)
-    assert time.perf_counter() - started < 0.5
+    assert time.perf_counter() - started < 5.0  # half the 10 s rest: it took none
 
     def fails() -> None:
         raise ValueError("the index refused the write")

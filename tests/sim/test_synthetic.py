@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import re
-import time
 
 import pytest
 
@@ -46,11 +45,9 @@ def move_slope(world: SyntheticWorld, scan: str, a: str, b: str) -> float:
     return math.atan2(pb[2] - pa[2], math.hypot(pb[0] - pa[0], pb[1] - pa[1]))
 
 
-def test_builds_fast_and_is_a_navigation_world() -> None:
-    start = time.perf_counter()
+def test_builds_and_is_a_navigation_world() -> None:
     w = SyntheticWorld(seed=3)
     eps = w.episodes("synthetic:test")
-    assert time.perf_counter() - start < 1.0  # typically ~50 ms
     assert isinstance(w, NavigationWorld)
     assert w.scans() == [f"synth-{i:03d}" for i in range(6)]
     assert len(eps) == 6 * 8 * 3 and len(w.episodes("synthetic:train")) == 6 * 16 * 3

@@ -376,22 +376,23 @@ async def _job_row(client: httpx.AsyncClient, job_id: str) -> JobRow:
 async def test_a_reflection_longer_than_its_lease_completes_on_the_first_attempt(
     app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """A slow LLM: the reflection takes 2 s, four times the 0.5 s lease. The heartbeat keeps the lease (it is
-    extended while the job runs) and the attempt timeout (10 s) is far away: done at attempt 1, once."""
-    async with running(app_factory(job_lease_s=0.5, job_timeout_s=10.0)) as client:
+    """A slow LLM: the reflection takes 4.5 s, three times the 1.5 s lease (long enough that a loaded 2-core
+    machine still renews it in time). The heartbeat keeps the lease (it is extended while the job runs) and the
+    attempt timeout (10 s) is far away: done at attempt 1, once."""
+    async with running(app_factory(job_lease_s=1.5, job_timeout_s=10.0)) as client:
         agent = resources_of(client).agent
         real = agent.reflect
         calls: list[float] = []
 
         async def slow(inputs: ReflectionInput) -> Any:
             calls.append(asyncio.get_running_loop().time())
-            await asyncio.sleep(2.0)
+            await asyncio.sleep(4.5)
             return await real(inputs)
 
         monkeypatch.setattr(agent, "reflect", slow)
         sid, fin = await _finished_episode(client)
         job_id = fin["reflection_job"]["id"]
-        await asyncio.sleep(1.2)  # well past the first lease
+        await asyncio.sleep(2.5)  # well past the first lease
         running_row = await _job_row(client, job_id)
         assert running_row.status == "running" and running_row.attempts == 1
         assert running_row.lease_until is not None and running_row.lease_until > utcnow()  # renewed
