@@ -52,6 +52,7 @@ class AbuseOptions:
     abuse_s: float = 45.0
     after_s: float = 20.0
     ws_guesses: int = 100
+    loops: tuple[str, ...] = ("finish", "keyless", "guesses", "metadata")  # which of fleet B's loops run
     seed: int = 0
 
 
@@ -268,8 +269,13 @@ class _FleetB:
                     await asyncio.sleep(0.2)
 
     def start(self) -> list[asyncio.Task[None]]:
-        loops = (self.heavy_finishes, self.keyless_bodies, self.guesses, self.metadata_and_quota)
-        return [asyncio.create_task(loop()) for loop in loops]
+        loops = {
+            "finish": self.heavy_finishes,
+            "keyless": self.keyless_bodies,
+            "guesses": self.guesses,
+            "metadata": self.metadata_and_quota,
+        }
+        return [asyncio.create_task(loops[name]()) for name in self.opts.loops]
 
 
 def _auth(key: str) -> dict[str, str]:
@@ -349,7 +355,8 @@ def abuse_markdown(result: dict[str, Any], command: str) -> str:
     return "\n".join(
         [
             f"`{command}` — fleet A: {o['robots']} robots (built-in policy) stepping over HTTP against the embedded "
-            f"default with keys; fleet B at the caps for {o['abuse_s']:g} s; {result['cpu_count']} CPUs, load "
+            f"default with keys; fleet B at the caps ({', '.join(o['loops'])}) for {o['abuse_s']:g} s; "
+            f"{result['cpu_count']} CPUs, load "
             f"average {result['loadavg_before'][0]:.2f} before, {result['loadavg_after'][0]:.2f} after.",
             "",
             "| fleet A | phase | requests | p50 ms | p99 ms | max ms |",

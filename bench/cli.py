@@ -661,6 +661,9 @@ def abuse_cmd(
     abuse: Annotated[float, typer.Option(min=1, help="seconds of fleet B at the caps")] = 45.0,
     after: Annotated[float, typer.Option(min=1, help="seconds of fleet A alone after")] = 20.0,
     ws_guesses: Annotated[int, typer.Option(min=0, help="WebSocket handshakes with bad tokens")] = 100,
+    loops: Annotated[
+        str, typer.Option(help="fleet B's loops, comma-separated: finish, keyless, guesses, metadata")
+    ] = "finish,keyless,guesses,metadata",
     seed: int = 0,
 ) -> None:
     """One fleet at every cap while another fleet's robots step: heavy finishes, keyless 29 MB bodies, key
@@ -670,8 +673,18 @@ def abuse_cmd(
     during the abuse is over 1.5 times its p99 before, or any of A's requests failed."""
     from bench.abuse import AbuseOptions, abuse_markdown, run_abuse
 
+    chosen = tuple(name.strip() for name in loops.split(",") if name.strip())
+    unknown = sorted(set(chosen) - {"finish", "keyless", "guesses", "metadata"})
+    if unknown or not chosen:
+        raise typer.BadParameter(f"unknown loops {unknown}; choose from finish, keyless, guesses, metadata")
     opts = AbuseOptions(
-        robots=robots, before_s=before, abuse_s=abuse, after_s=after, ws_guesses=ws_guesses, seed=seed
+        robots=robots,
+        before_s=before,
+        abuse_s=abuse,
+        after_s=after,
+        ws_guesses=ws_guesses,
+        loops=chosen,
+        seed=seed,
     )
     out.mkdir(parents=True, exist_ok=True)
     result = asyncio.run(run_abuse(opts, out=out, log=lambda line: typer.echo(line, err=True)))
