@@ -6,6 +6,7 @@ out (which is why bootstrap keys must be long and generated ones carry 128 bits)
 
 from __future__ import annotations
 
+import logging
 from urllib.parse import parse_qsl
 
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -14,8 +15,10 @@ from app.api.auth import PRINCIPAL, bearer_token
 from app.api.errors import error_response
 from app.api.rate_limits import RequestRateLimit, address_of, describe_limits
 
+log = logging.getLogger(__name__)
 PROTECTED_PREFIX = "/v1/"  # everything under /v1 needs a key; probes, the page and the schema do not
 TOO_MANY_GUESSES = 4429
+TRY_AGAIN_LATER = 1013  # the WebSocket close code for "the server cannot serve this now"
 
 
 def token_of(scope: Scope) -> str | None:
@@ -48,7 +51,13 @@ class AuthenticationMiddleware:
             await self.app(scope, receive, send)
             return
         token = token_of(scope)
-        principal = await resources.fleets.authenticate(token) if token else None
+        try:
+            principal = await resources.fleets.authenticate(token) if token else None
+        except Exception as exc:  # noqa: BLE001 - an unreachable key store is a 503 to retry, never a 500
+            log.warning("could not check an API key: %s", exc)
+            detail = "The API key could not be checked (the key store is unavailable); retry shortly."
+            await self._refuse(scope, receive, send, 503, "Unavailable", detail, {"Retry-After": "2"})
+            return
         if principal is not None:
             scope.setdefault("state", {})[PRINCIPAL] = principal
             await self.app(scope, receive, send)
@@ -92,7 +101,8 @@ class AuthenticationMiddleware:
             # client as a bare HTTP 403
             await receive()  # websocket.connect
             await send({"type": "websocket.accept"})
-            await send({"type": "websocket.close", "code": TOO_MANY_GUESSES, "reason": detail[:120]})
+            code_ws = TOO_MANY_GUESSES if status == 429 else TRY_AGAIN_LATER
+            await send({"type": "websocket.close", "code": code_ws, "reason": detail[:120]})
             return
         if _has_body(scope):  # never read: close the connection rather than have the server drain it
             headers = {**headers, "Connection": "close"}

@@ -414,3 +414,18 @@ async def test_websocket_guesses_count_and_a_valid_key_keeps_working_from_a_lock
         event = json.loads(await asyncio.wait_for(good.recv(), timeout=10))
         assert event["type"] == "session.created"
         await good.close()
+
+
+async def test_a_key_store_that_fails_is_a_503_to_retry_never_a_500(
+    app_factory: AppFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    async with running(app_factory(api_keys=KEYS)) as client:
+        fleets = client._transport.app.state.resources.fleets  # type: ignore[attr-defined]
+
+        async def down(_token: str) -> None:
+            raise ConnectionError("database is down")
+
+        monkeypatch.setattr(fleets, "authenticate", down)
+        resp = await client.post("/v1/sessions", json={"instruction": "go"}, headers=_auth("robot-key"))
+        assert resp.status_code == 503 and error_of(resp) == "Unavailable"
+        assert resp.headers["retry-after"] == "2" and "key store is unavailable" in resp.json()["detail"]
