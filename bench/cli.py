@@ -102,7 +102,11 @@ def run(
     ] = False,
     server: Annotated[str | None, typer.Option(help="service URL (default: start the embedded one)")] = None,
     api_key: Annotated[
-        str | None, typer.Option(envvar="SEVLN_BENCH_API_KEY", help="bearer key for --server")
+        str | None,
+        typer.Option(
+            envvar="SEVLN_BENCH_API_KEY",
+            help="bearer key for --server (an admin key with the evaluator: it registers the episodes as tasks)",
+        ),
     ] = None,
     max_steps: Annotated[int, typer.Option(min=1, max=100)] = 15,
     look_past_stop: Annotated[
