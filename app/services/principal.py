@@ -29,6 +29,11 @@ class Principal:
         return self.role == "admin"
 
 
+def is_admin_actor(actor: str) -> bool:
+    """Whether a recorded actor (`role:fingerprint`, as `Principal.actor` writes it) was a fleet's admin."""
+    return actor.split(":", 1)[0] == "admin"
+
+
 # Open mode (no keys): everyone is admin of the default fleet and may manage fleets and keys.
 OPEN = Principal(role="admin", key_id="open", fleet=DEFAULT_FLEET, operator=True)
 

@@ -193,14 +193,22 @@ async def send(client: httpx.AsyncClient, method: str, url: str, op: str, key: s
 
 
 async def call(
-    client: httpx.AsyncClient, fleet: AlphaFleet, method: str, path: str, op: str, key: str | None
+    client: httpx.AsyncClient,
+    fleet: AlphaFleet,
+    method: str,
+    path: str,
+    op: str,
+    key: str | None,
+    *,
+    foreign: bool = False,
 ) -> httpx.Response:
-    """One request; a refused write is checked to have changed nothing its owner can read back."""
+    """One request; a refused write is checked to have changed nothing its owner can read back, and so is
+    any write of another fleet (`foreign`: an upsert of beta's lands in beta, never on alpha's resource)."""
     url, back = await resolve(fleet, path)
     write = method in ("POST", "PUT", "PATCH", "DELETE") and op not in READ_ONLY_POSTS
     before = await read_back(client, back) if write and back else None
     response = await send(client, method, url, op, key)
-    if before is not None and response.status_code in (401, 403, 404):
+    if before is not None and (foreign or response.status_code in (401, 403, 404)):
         after = await read_back(client, back)
         assert after == before, f"{method} {path} was refused ({response.status_code}) but changed {back}"
     return response
@@ -254,7 +262,7 @@ async def test_role_by_fleet_matrix(app_factory: AppFactory) -> None:
             for role, key in OTHER.items():
                 if role not in roles:
                     continue
-                response = await call(client, alpha, method, path, op, key)
+                response = await call(client, alpha, method, path, op, key, foreign=True)
                 code = response.status_code
                 if code >= 500:
                     failures.append(f"{method} {path} as beta's {role}: {code}")
@@ -267,8 +275,11 @@ async def test_role_by_fleet_matrix(app_factory: AppFactory) -> None:
                             f"{method} {path} on alpha's resource as beta's {role}: {code}, not 404"
                         )
                 else:
-                    leaked = [i for i in alpha.ids if i in response.text]
-                    # beta's task can rest only on beta's own graph of that id (none, or a robot's: refused)
+                    # the id beta itself named in the path comes back in its own upsert's answer: not a leak
+                    named = response.request.url.path
+                    leaked = [i for i in alpha.ids if i in response.text and i not in named]
+                    # beta's task rests only on beta's own graph of that id: none (404), a robot's (409), or
+                    # one its admin vouched for (its own task, 201)
                     refused_task = op == "put_task" and code in (404, 409)
                     if (code >= 400 and not refused_task) or leaked:
                         failures.append(f"{method} {path} as beta's {role}: {code}, alpha's {leaked} visible")

@@ -78,6 +78,15 @@ async def test_a_task_needs_an_environment_an_admin_registered(keyed: httpx.Asyn
     assert refused.status_code == 409 and "registered by a robot" in refused.json()["detail"]
     missing = await keyed.put("/v1/tasks/t1", json={**TASK, "environment_id": "nowhere"}, headers=auth(ADMIN))
     assert missing.status_code == 404
+    # the robot sending its graph again changes nothing; the admin sending it vouches for it: a new version
+    again = await keyed.put("/v1/environments/home", json=house.environment(), headers=auth(ROBOT))
+    assert again.status_code == 200 and again.json()["version"] == 1
+    vouched = await keyed.put("/v1/environments/home", json=house.environment(), headers=auth(ADMIN))
+    assert vouched.status_code == 200 and vouched.json()["version"] == 2
+    task = await keyed.put("/v1/tasks/t1", json=TASK, headers=auth(ADMIN))
+    assert task.status_code == 201 and task.json()["environment_version"] == 2
+    twice = await keyed.put("/v1/environments/home", json=house.environment(), headers=auth(ADMIN))
+    assert twice.json()["version"] == 2  # the admin's own graph again: nothing new
 
 
 @pytest.mark.parametrize(

@@ -14,7 +14,7 @@ from app.services.environments.graphs import EnvironmentGraphs
 from app.services.environments.schemas import EnvironmentIn, EnvironmentOut
 from app.services.errors import Forbidden, Invalid, NotFound, sentence
 from app.services.fleets.quotas import FleetQuotaCheck
-from app.services.principal import Principal
+from app.services.principal import Principal, is_admin_actor
 
 
 def environment_out(row: EnvironmentRow, at: EnvironmentVersionRow | None = None) -> EnvironmentOut:
@@ -86,7 +86,14 @@ class EnvironmentService:
                 )
                 db.add(row)
             elif row.nodes == nodes and row.edges == edges:
-                return environment_out(row), False  # the same graph again: nothing is replaced
+                current = await repo.get_version(db, principal.fleet, environment_id, row.version)
+                robots_word = current is not None and not is_admin_actor(current.created_by)
+                if not (principal.is_admin and robots_word):
+                    return environment_out(row), False  # the same graph again: nothing is replaced
+                # a robot's graph sent again by the fleet's admin: a new version the admin vouches for, on
+                # which tasks (the server's truth) may rest
+                row.updated_at = now
+                row.version += 1
             elif not principal.is_admin:
                 raise Forbidden(
                     f"Environment {environment_id} is registered already; only the fleet's admin may replace "

@@ -13,7 +13,7 @@ from app.services.environments import repository as environments_repo
 from app.services.environments.graphs import EnvironmentGraphs
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.paging import BadCursor, Page, encode_cursor
-from app.services.principal import Principal
+from app.services.principal import Principal, is_admin_actor
 from app.services.tasks import repository as repo
 from app.services.tasks.schemas import TaskIn, TaskOut
 
@@ -46,11 +46,6 @@ def _check_truth(graph: NavigationGraph, environment_id: str, body: TaskIn) -> N
         )
 
 
-def registered_by_admin(actor: str) -> bool:
-    """Whether an environment version's `created_by` (role:fingerprint) is a fleet admin's."""
-    return actor.split(":", 1)[0] == "admin"
-
-
 class TaskService:
     def __init__(self, *, db: Database, graphs: EnvironmentGraphs) -> None:
         self.db = db
@@ -67,10 +62,11 @@ class TaskService:
             graph = await self.graphs.at(db, principal.fleet, env.id, env.version)
         if version is None or graph is None:
             raise NotFound(f"There is no environment {body.environment_id}.")
-        if not registered_by_admin(version.created_by):
+        if not is_admin_actor(version.created_by):
             raise Conflict(
                 f"Version {env.version} of environment {env.id} was registered by a robot; a task's truth must "
-                "be the server's, so register the graph with an admin key first (PUT /v1/environments/{id})."
+                "be the server's, so send the graph with an admin key first (PUT /v1/environments/{id}: the same "
+                "graph again makes a new version the admin vouches for)."
             )
         await self.graphs.work.run(principal.fleet, _check_truth, graph, env.id, body)
         goal = body.goal or (body.reference_path or [""])[-1]
