@@ -36,7 +36,8 @@ from app.services.sessions.schemas import MAX_METADATA_BYTES
 from app.services.tasks.schemas import MAX_REFERENCE_PATH
 from app.sim.synthetic import SyntheticWorld
 from bench.distribution import distribution
-from bench.http_robot import CONTRACT_MAX_STEPS, Exchange, HttpRobot, RobotError, expect, http_client
+from bench.http_robot import expect, http_client
+from bench.import_load import SteppingRobots
 from bench.server import EmbeddedServer
 
 TOLERANCE = 1.5  # A's p99 during the abuse may be at most this many times its p99 before
@@ -126,47 +127,6 @@ def _observation(here: int) -> dict[str, Any]:
         "description": "a long corridor",
         "candidates": [{"viewpoint_id": f"p{here + 1:05d}", "heading": 0.0, "text": "further along"}],
     }
-
-
-class _FleetA:
-    """Fleet A's robots looping over synthetic episodes; each step's and create's send time and latency."""
-
-    def __init__(self, client: httpx.AsyncClient, world: SyntheticWorld, robots: int) -> None:
-        self.timings: dict[str, list[tuple[float, float]]] = {"step": [], "create": []}
-        self.failed = 0
-        self.errors: list[str] = []
-        self.stopping = False
-        self.episodes = world.episodes("synthetic:test")
-        self.robot = HttpRobot(client, world, on_exchange=self._record)
-        self.count = robots
-
-    def _record(self, exchange: Exchange) -> None:
-        if exchange.kind in self.timings:
-            self.timings[exchange.kind].append((exchange.started, exchange.ms))
-        if exchange.status == 0 or exchange.status >= 500:
-            self.failed += 1
-
-    async def _one(self, index: int) -> None:
-        n = 0
-        while not self.stopping:
-            episode = self.episodes[(index + n * self.count) % len(self.episodes)]
-            n += 1
-            try:
-                await self.robot.ensure_environment(episode.scan)
-                session = await self.robot.create_session(
-                    {"instruction": episode.instruction, "environment_id": episode.scan}
-                )
-                await self.robot.drive(str(session["id"]), episode, max_steps=CONTRACT_MAX_STEPS)
-                await self.robot.finish(str(session["id"]), {"reference_path": list(episode.path)})
-            except (RobotError, httpx.HTTPError) as exc:
-                self.errors.append(f"robot {index}: {type(exc).__name__}: {exc}"[:300])
-                await asyncio.sleep(0.5)
-
-    def start(self) -> list[asyncio.Task[None]]:
-        return [asyncio.create_task(self._one(i)) for i in range(self.count)]
-
-    def between(self, kind: str, start: float, end: float) -> list[float]:
-        return [ms for at, ms in self.timings[kind] if start <= at < end]
 
 
 class _FleetB:
@@ -292,7 +252,7 @@ async def run_abuse(opts: AbuseOptions, *, out: Path, log: Callable[[str], None]
     with _Server(keys, out / "server.log") as server:
         abuser = _FleetB(server.url, keys, opts)
         async with http_client(server.url, api_key=keys.a_robot, concurrency=opts.robots) as client:
-            fleet_a = _FleetA(client, world, opts.robots)
+            fleet_a = SteppingRobots(client, world, opts.robots)
             robots = fleet_a.start()
             await abuser.prepare()
             await asyncio.sleep(10.0)  # warm-up, not counted
@@ -314,7 +274,7 @@ async def run_abuse(opts: AbuseOptions, *, out: Path, log: Callable[[str], None]
     bounds = {"before": ("before", "abuse"), "abuse": ("abuse", "after"), "after": ("after", "end")}
     latency = {
         kind: {
-            name: distribution(fleet_a.between(kind, marks[a], marks[b])) for name, (a, b) in bounds.items()
+            name: distribution(fleet_a.between(marks[a], marks[b], kind)) for name, (a, b) in bounds.items()
         }
         for kind in ("step", "create")
     }

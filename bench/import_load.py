@@ -78,13 +78,14 @@ async def _chunks(data: bytes) -> AsyncIterator[bytes]:
         yield data[start : start + UPLOAD_CHUNK]
 
 
-class _Robots:
-    """N robots looping over the synthetic episodes until told to stop; every step's send time and latency."""
+class SteppingRobots:
+    """N robots looping over the synthetic episodes until told to stop; every step's and create's send time and
+    latency (bench.import_load and bench.abuse time their phases by these)."""
 
     def __init__(
         self, client: httpx.AsyncClient, world: SyntheticWorld, robots: int, pace_s: float = 0.0
     ) -> None:
-        self.steps: list[tuple[float, float]] = []  # (sent at, perf_counter; ms)
+        self.timings: dict[str, list[tuple[float, float]]] = {"step": [], "create": []}  # (sent at; ms)
         self.errors: list[str] = []
         self.failed = 0
         self.stopping = False
@@ -95,8 +96,8 @@ class _Robots:
         self.pace_s = pace_s
 
     def _record(self, exchange: Exchange) -> None:
-        if exchange.kind == "step":
-            self.steps.append((exchange.started, exchange.ms))
+        if exchange.kind in self.timings:
+            self.timings[exchange.kind].append((exchange.started, exchange.ms))
         if exchange.status == 0 or exchange.status >= 500:
             self.failed += 1
 
@@ -121,8 +122,8 @@ class _Robots:
     def start(self) -> list[asyncio.Task[None]]:
         return [asyncio.create_task(self._one(i)) for i in range(self.count)]
 
-    def between(self, start: float, end: float) -> list[float]:
-        return [ms for at, ms in self.steps if start <= at < end]
+    def between(self, start: float, end: float, kind: str = "step") -> list[float]:
+        return [ms for at, ms in self.timings[kind] if start <= at < end]
 
 
 async def run_import_load(
@@ -145,7 +146,7 @@ async def run_import_load(
             seeded = expect(
                 await uploader.post("/v1/experiences/import", content=seed_file, headers=_JSONL), 200
             )
-            robots = _Robots(client, world, opts.robots, opts.robot_pace_s)
+            robots = SteppingRobots(client, world, opts.robots, opts.robot_pace_s)
             tasks = robots.start()
             await asyncio.sleep(10.0)  # warm-up: environments registered, caches filled; not counted
             marks["baseline"] = time.perf_counter()
