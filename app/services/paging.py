@@ -5,13 +5,27 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+from collections.abc import Sequence
 from datetime import datetime
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 from pydantic import BaseModel
 from sqlalchemy import Select, and_, or_
 
 T = TypeVar("T")
+
+
+class Keyed(Protocol):
+    """A row a cursor can point at."""
+
+    @property
+    def created_at(self) -> datetime: ...
+
+    @property
+    def id(self) -> str: ...
+
+
+R = TypeVar("R", bound=Keyed)
 
 
 class Page(BaseModel, Generic[T]):
@@ -37,6 +51,14 @@ def decode_cursor(cursor: str) -> tuple[datetime, str]:
         return datetime.fromisoformat(stamp), str(row_id)
     except (binascii.Error, ValueError, TypeError, UnicodeDecodeError) as exc:
         raise BadCursor("the cursor is not one this server issued") from exc
+
+
+def split_page(rows: Sequence[R], limit: int) -> tuple[Sequence[R], str | None]:
+    """A page's rows and the cursor to the next page, from the `limit + 1` rows a page query read (the extra
+    row only says there is a next page)."""
+    page = rows[:limit]
+    more = len(rows) > limit
+    return page, encode_cursor(page[-1].created_at, page[-1].id) if more and page else None
 
 
 def after_cursor(stmt: Select[Any], created_col: Any, id_col: Any, cursor: str | None) -> Select[Any]:

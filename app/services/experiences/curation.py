@@ -15,7 +15,7 @@ from app.services.experiences import repository as repo
 from app.services.experiences.index_sync import IndexSync
 from app.services.experiences.rows import body_of, fill_row, new_row, to_experience
 from app.services.experiences.schemas import ExperienceCreate, ExperiencePatch, HistoryEntry
-from app.services.paging import BadCursor, Page, encode_cursor
+from app.services.paging import BadCursor, Page, split_page
 from app.services.principal import Principal
 
 
@@ -93,9 +93,7 @@ class Curation(IndexSync):
                 rows = await repo.page(db, fleet=principal.fleet, limit=limit + 1, cursor=cursor, **filters)
         except BadCursor as exc:
             raise Invalid("The cursor is not one this server issued.") from exc
-        more = len(rows) > limit
-        rows = rows[:limit]
-        nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
+        rows, nxt = split_page(rows, limit)
         return Page[Experience](items=[to_experience(r) for r in rows], next_cursor=nxt)
 
     async def patch(self, experience_id: str, body: ExperiencePatch, principal: Principal) -> Experience:

@@ -45,7 +45,7 @@ from app.services.overview.schemas import (
     SessionSummaryPage,
     StepStats,
 )
-from app.services.paging import BadCursor, decode_cursor, encode_cursor
+from app.services.paging import BadCursor, decode_cursor, split_page
 from app.services.principal import Principal
 
 STEP_SAMPLE = 4000
@@ -174,13 +174,11 @@ class OverviewService:
                 before=before,
                 limit=limit + 1,
             )
-            more = len(rows) > limit
-            rows = rows[:limit]
+            rows, nxt = split_page(rows, limit)
             ids = [r.id for r in rows]
             steps = {s.session_id: s for s in await repo.latest_steps(db, ids)}
             jobs = {j.session_id: j for j in await repo.jobs_of(db, ids)}  # the newest wins
         items = [_summary(r, steps.get(r.id), jobs.get(r.id)) for r in rows]
-        nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
         return SessionSummaryPage(items=items, next_cursor=nxt, latest_event_id=latest_event)
 
     async def session(self, session_id: str, caller: Principal) -> SessionSummary:

@@ -20,6 +20,11 @@ MAX_METADATA_BYTES = 16 * 1024
 IdStr = Field(default=None, min_length=1, max_length=200)
 
 
+def json_bytes(value: Any) -> int:
+    """The size of a value as compact JSON: what MAX_METADATA_BYTES and SEVLN_QUOTA_BYTES count."""
+    return len(json.dumps(value, separators=(",", ":"), ensure_ascii=False).encode())
+
+
 class MoveAction(BaseModel):
     type: Literal["move"]
     viewpoint_id: str
@@ -73,7 +78,7 @@ class SessionCreate(BaseModel):
     @field_validator("metadata")
     @classmethod
     def _bounded(cls, value: dict[str, Any]) -> dict[str, Any]:
-        size = len(json.dumps(value, separators=(",", ":"), ensure_ascii=False).encode())
+        size = json_bytes(value)
         if size > MAX_METADATA_BYTES:
             raise ValueError(f"metadata is {size} bytes as JSON; the limit is {MAX_METADATA_BYTES}")
         return value

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-import json
 import logging
 import time
 import uuid
@@ -42,7 +41,7 @@ from app.services.events import repository as events_repo
 from app.services.events.service import EventService, Outbox
 from app.services.fleets.quotas import FleetQuotaCheck
 from app.services.jobs.queue import JobHandoff, JobQueue, reflection_input
-from app.services.paging import BadCursor, Page, encode_cursor
+from app.services.paging import BadCursor, Page, split_page
 from app.services.principal import OPEN, Principal
 from app.services.sessions import repository as repo
 from app.services.sessions.schemas import (
@@ -57,6 +56,7 @@ from app.services.sessions.schemas import (
     StepIn,
     StepOut,
     TokenUsageOut,
+    json_bytes,
     wire_action,
 )
 from app.services.sessions.state_cache import SessionLessons, StateCache
@@ -296,9 +296,7 @@ class SessionService:
                 )
         except BadCursor as exc:
             raise Invalid("The cursor is not one this server issued.") from exc
-        more = len(rows) > limit
-        rows = rows[:limit]
-        nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
+        rows, nxt = split_page(rows, limit)
         return Page[SessionOut](items=[session_out(r) for r in rows], next_cursor=nxt)
 
     async def map(self, session_id: str, principal: Principal) -> MapOut:
@@ -752,11 +750,6 @@ def stored_observation(observation: Observation, *, keep_images: bool) -> dict[s
             item["image"] = None
             item["image_stored"] = {"chars": len(image), "sha256": hashlib.sha256(image.encode()).hexdigest()}
     return data
-
-
-def json_bytes(value: Any) -> int:
-    """The size of a value as compact JSON (what SEVLN_QUOTA_BYTES counts)."""
-    return len(json.dumps(value, separators=(",", ":"), ensure_ascii=False).encode())
 
 
 def step_event(step_index: int, result: StepResult) -> dict[str, Any]:

@@ -12,7 +12,7 @@ from app.db.models import TaskRow, utcnow
 from app.services.environments import repository as environments_repo
 from app.services.environments.graphs import EnvironmentGraphs
 from app.services.errors import Conflict, Invalid, NotFound
-from app.services.paging import BadCursor, Page, encode_cursor
+from app.services.paging import BadCursor, Page, split_page
 from app.services.principal import Principal, is_admin_actor
 from app.services.tasks import repository as repo
 from app.services.tasks.schemas import TaskIn, TaskOut
@@ -103,9 +103,7 @@ class TaskService:
                 )
         except BadCursor as exc:
             raise Invalid("The cursor is not one this server issued.") from exc
-        more = len(rows) > limit
-        rows = rows[:limit]
-        nxt = encode_cursor(rows[-1].created_at, rows[-1].id) if more and rows else None
+        rows, nxt = split_page(rows, limit)
         return Page[TaskOut](items=[task_out(r) for r in rows], next_cursor=nxt)
 
     async def delete(self, task_id: str, principal: Principal) -> None:
