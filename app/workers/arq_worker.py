@@ -8,7 +8,9 @@ SEVLN_JOB_TIMEOUT_S (arq's own timeout is longer, a backstop); while it runs, th
 arq's in-progress key together, so either notices a dead worker within a lease. A sweep re-enqueues queued jobs and jobs
 whose lease expired, so a job whose enqueue was lost (Redis down at finish) or whose worker died still runs.
 `supervise` keeps the process alive through a Redis outage (at start-up too): arq's worker exits when its
-connection drops, so it is rebuilt, with a growing pause, until Redis answers again.
+connection drops, so it is rebuilt, with a growing pause, until Redis answers again. Any other failure of the
+worker itself (say the store timing out while a rebuilt worker opens its resources) is rebuilt the same way, and
+only MAX_QUICK_FAILURES of them in a row, none after a healthy run, end the process (a bug, not a hiccup).
 """
 
 from __future__ import annotations
@@ -31,6 +33,10 @@ log = logging.getLogger(__name__)
 SWEEP_EVERY_S = 5
 REDIS_RETRY_CAP_S = 10.0
 HEALTHY_RUN_S = 30.0
+FIRST_PAUSE_S = 1.0  # the pause before the first rebuild; it doubles up to REDIS_RETRY_CAP_S
+MAX_QUICK_FAILURES = (
+    5  # failures in a row that are not Redis outages, each within HEALTHY_RUN_S, before exiting
+)
 # arq takes at most `max_jobs` jobs per poll and then sleeps `poll_delay` (default 0.5 s): with 2 jobs of
 # ~0.1 s each, a worker would sit idle 80% of the time under load (~4 reflections/s at most).
 POLL_DELAY_S = 0.05
@@ -169,7 +175,8 @@ async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedd
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stopping.set)
-    pause = 1.0
+    pause = FIRST_PAUSE_S
+    failures = 0  # quick failures in a row that were not Redis outages
     try:
         while not stopping.is_set():
             worker = build_worker(settings, burst=burst, embedder=model, handle_signals=False)
@@ -190,11 +197,26 @@ async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedd
                 if burst:
                     return
                 continue
-            if not is_redis_outage(failure):
-                raise failure
-            if loop.time() - started > HEALTHY_RUN_S:
-                pause = 1.0  # a new outage after a healthy spell starts from the short pause again
-            log.warning("Redis is unreachable (%s); the worker retries in %.0f s", failure, pause)
+            healthy = loop.time() - started > HEALTHY_RUN_S
+            if healthy:
+                pause, failures = (
+                    FIRST_PAUSE_S,
+                    0,
+                )  # a new failure after a healthy spell starts from the short pause again
+            if is_redis_outage(failure):
+                failures = 0
+                log.warning("Redis is unreachable (%s); the worker retries in %.0f s", failure, pause)
+            else:
+                failures += 1
+                log.error(
+                    "the queue worker failed (%s, %d of %d in a row)",
+                    type(failure).__name__,
+                    failures,
+                    MAX_QUICK_FAILURES,
+                    exc_info=failure,
+                )
+                if failures >= MAX_QUICK_FAILURES:
+                    raise failure
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stopping.wait(), timeout=pause)
             pause = min(pause * 2, REDIS_RETRY_CAP_S)

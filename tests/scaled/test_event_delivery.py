@@ -129,6 +129,15 @@ def stack(tmp_path: Path) -> Iterator[Stack]:
         pg.drop_database(db_name)
 
 
+def _assert_alive(stack: Stack) -> None:
+    """Every process outlives the Redis restarts; one that did not is named, with the end of its log."""
+    names = ["api1", "api2", "worker"]
+    for name, proc in zip(names, stack.procs, strict=True):
+        if proc.poll() is not None:
+            log = (stack.logs / f"{name}.log").read_text(errors="replace")[-4000:]
+            raise AssertionError(f"{name} exited with {proc.returncode} under the Redis restarts:\n{log}")
+
+
 def _stored(database_url: str) -> list[tuple[int, str, int, str, datetime]]:
     """(id, session_id, seq, type, ts) of every stored event, in id order."""
     import psycopg
@@ -279,7 +288,7 @@ async def test_five_redis_restarts_under_ten_robots_lose_and_repeat_no_event(sta
             chaos_done.set()
 
         await asyncio.gather(chaos(), *(robot(i) for i in range(ROBOTS)))
-        assert all(p.poll() is None for p in stack.procs), "every process outlives the Redis restarts"
+        _assert_alive(stack)
 
         # Every reflection ends (the worker's events come from its process through the log).
         deadline = time.monotonic() + 240

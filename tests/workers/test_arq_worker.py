@@ -361,3 +361,68 @@ async def test_the_queue_workers_events_reach_the_api_through_the_log_without_an
         ours = [(m["seq"], m["type"]) for m in got if m["session_id"] == sid]
         stored = await _event_types(client, sid)
         assert [t for _, t in ours] == stored and [s for s, _ in ours] == list(range(1, len(stored) + 1))
+
+
+class _FailingWorker:
+    """Stands in for arq's worker: its main loop fails with `error`, or runs until cancelled when None."""
+
+    def __init__(self, error: BaseException | None) -> None:
+        self.error = error
+        self.tasks: dict[str, asyncio.Task[Any]] = {}
+        self.allow_pick_jobs = True
+        self.ctx: dict[str, Any] = {}
+        self.on_shutdown = None
+
+    async def main(self) -> None:
+        if self.error is not None:
+            raise self.error
+        await asyncio.Event().wait()
+
+    async def close(self) -> None:
+        return None
+
+
+async def test_a_worker_that_fails_for_another_reason_than_redis_is_rebuilt(
+    monkeypatch: pytest.MonkeyPatch, embedder: Any
+) -> None:
+    """A rebuilt worker whose start fails (here a store timing out) is rebuilt again; the process lives on."""
+    from app.workers import arq_worker
+
+    errors: list[BaseException | None] = [RuntimeError("the store timed out"), ValueError("again"), None]
+    built: list[_FailingWorker] = []
+
+    def build(*args: Any, **kwargs: Any) -> _FailingWorker:
+        built.append(_FailingWorker(errors[len(built)] if len(built) < len(errors) else None))
+        return built[-1]
+
+    monkeypatch.setattr(arq_worker, "build_worker", build)
+    monkeypatch.setattr(arq_worker, "FIRST_PAUSE_S", 0.01)
+    task = asyncio.create_task(arq_worker.supervise(Settings(_env_file=None), embedder=embedder))  # type: ignore[call-arg]
+    for _ in range(200):
+        if len(built) == 3 or task.done():
+            break
+        await asyncio.sleep(0.01)
+    assert not task.done(), task.exception()
+    assert len(built) == 3  # two failures, then a worker that runs
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+
+
+async def test_a_worker_that_keeps_failing_at_once_ends_the_process(
+    monkeypatch: pytest.MonkeyPatch, embedder: Any
+) -> None:
+    from app.workers import arq_worker
+
+    built: list[_FailingWorker] = []
+
+    def build(*args: Any, **kwargs: Any) -> _FailingWorker:
+        built.append(_FailingWorker(RuntimeError(f"a bug, failure {len(built) + 1}")))
+        return built[-1]
+
+    monkeypatch.setattr(arq_worker, "build_worker", build)
+    monkeypatch.setattr(arq_worker, "FIRST_PAUSE_S", 0.001)
+    monkeypatch.setattr(arq_worker, "REDIS_RETRY_CAP_S", 0.01)
+    with pytest.raises(RuntimeError, match=f"failure {arq_worker.MAX_QUICK_FAILURES}"):
+        await asyncio.wait_for(arq_worker.supervise(Settings(_env_file=None), embedder=embedder), 10)  # type: ignore[call-arg]
+    assert len(built) == arq_worker.MAX_QUICK_FAILURES
