@@ -29,7 +29,11 @@ log = logging.getLogger(__name__)
 API_VERSION = "1.0.0"
 # the only routes whose bodies may be large (SEVLN_MAX_BODY_BYTES): a step's observation with its images and an
 # environment's graph; every other body is held to SEVLN_MAX_SMALL_BODY_BYTES
-LARGE_BODY_ROUTES = (("POST", r"/v1/sessions/[^/]+/steps"), ("PUT", r"/v1/environments/[^/]+"))
+LARGE_BODY_ROUTES = (
+    ("POST", r"/v1/sessions/[^/]+/steps"),
+    ("POST", r"/v1/sessions/[^/]+/walk-on"),
+    ("PUT", r"/v1/environments/[^/]+"),
+)
 
 
 def create_app(

@@ -85,8 +85,9 @@ class BenchConfig(BaseModel):
     store_from: Path | None = None
     store_size: int | None = Field(default=None, ge=0)
     max_steps: int = Field(default=15, ge=1, le=100)
-    # In-process fills: after an episode stops, walk on this many places (built-in policy, never stopping) so
-    # that reflection judges the stop states beyond it too; the episode's own trajectory and metrics are its stop's.
+    # Fills: after an episode stops, walk on this many places (built-in policy, never stopping) so that reflection
+    # judges the stop states beyond it too (in-process the simulator walks; over HTTP the service asks the robot,
+    # `walk_on`); the episode's own trajectory and metrics are its stop's.
     look_past_stop: int = Field(default=0, ge=0, le=8)
     data_dir: Path | None = None
     llm: LLMEndpoint | None = None
@@ -119,9 +120,10 @@ class BenchConfig(BaseModel):
                 "the llm policy needs an OpenAI-compatible endpoint: --llm-base-url and --llm-model "
                 "(or SEVLN_LLM_BASE_URL / SEVLN_LLM_MODEL), or --fake-llm"
             )
-        if self.look_past_stop and (self.mode != "in-process" or not self.reflection):
+        if self.look_past_stop and (not self.reflection or self.policy != "builtin" or not self.evaluator):
             raise ValueError(
-                "--look-past-stop walks on in the simulator before reflecting: it needs --in-process and reflection"
+                "--look-past-stop walks on past each stop so that reflection judges those places: it needs "
+                "reflection, the builtin policy and the reference path (over HTTP the sessions run tasks)"
             )
         if self.builtin_params:
             unknown = sorted(set(self.builtin_params) - set(builtin_param_types()))
@@ -148,6 +150,7 @@ class BenchConfig(BaseModel):
             reflection=self.reflection,
             max_steps=self.max_steps,
             exclude=exclude,
+            look_past_stop=self.look_past_stop,
         )
 
     def resolved_data_dir(self) -> Path:

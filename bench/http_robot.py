@@ -105,6 +105,7 @@ class Walk:
     step_ms: list[float] = field(default_factory=list)  # what the robot waited for each (re-sends included)
     stopped: bool = False
     done: bool = False
+    walked_on: list[str] = field(default_factory=list)  # places walked to past the stop, when asked to
 
     @property
     def decisions(self) -> dict[int, dict[str, Any]]:
@@ -285,8 +286,33 @@ class HttpRobot:
                 walk.stopped = True
             if step["done"]:
                 walk.done = True
+                if step.get("walk_on"):
+                    await self.walk_past_stop(session_id, episode, here, heading, step["walk_on"], walk)
                 return walk
         raise RobotError(f"session {session_id} was not done after {max_steps + 1} steps (max_steps)")
+
+    async def walk_past_stop(
+        self,
+        session_id: str,
+        episode: Episode,
+        here: str,
+        heading: float,
+        request: dict[str, Any],
+        walk: Walk,
+    ) -> None:
+        """Walk on past the stop as the service asks (`walk_on`, for learning), place by place, until it asks
+        for no more; the episode's trajectory stays that of its stop."""
+        asked: dict[str, Any] | None = request
+        while asked:
+            nxt = str(asked["viewpoint_id"])
+            heading = self.world.heading_after_move(episode.scan, here, nxt)
+            here = nxt
+            walk.walked_on.append(here)
+            observation = self.observations.encode(episode.scan, here, heading)
+            body = b'{"place":%d,"observation":%s}' % (int(asked["place"]), observation)
+            url = f"/v1/sessions/{session_id}/walk-on"
+            resp, _ = await self.send_repeatable("walk-on", "POST", url, content=body, headers=_JSON)
+            asked = expect(resp, 200).get("walk_on")
 
     async def finish(self, session_id: str, body: dict[str, Any]) -> dict[str, Any] | None:
         """POST finish (re-sent when unanswered); None when a re-send met 409 because an unanswered earlier

@@ -16,6 +16,8 @@ from app.services.sessions.schemas import (
     SessionOut,
     StepIn,
     StepOut,
+    WalkOnIn,
+    WalkOnOut,
 )
 from app.services.sessions.service import SessionService
 
@@ -59,6 +61,16 @@ async def post_step(session_id: str, body: StepIn, service: SessionsDep, caller:
     """Decide one step; re-sending the last step_index returns the stored decision. Only the key that started
     the session (or an admin) may."""
     return await service.step(session_id, body, caller)
+
+
+@router.post("/{session_id}/walk-on")
+async def post_walk_on(
+    session_id: str, body: WalkOnIn, service: SessionsDep, caller: RobotCaller
+) -> WalkOnOut:
+    """One place of the walk past the stop that the stopping step asked for (`walk_on`); a robot may decline
+    it and finish instead. Re-sending a place returns the stored answer. Only the key that started the session
+    (or an admin) may."""
+    return await service.walk_on(session_id, body, caller)
 
 
 @router.post("/{session_id}/finish", status_code=status.HTTP_202_ACCEPTED)

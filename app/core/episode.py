@@ -38,6 +38,9 @@ class AgentConfig(BaseModel):
     reflection: bool = True
     max_steps: int = Field(default=15, ge=1, le=100)
     exclude: Exclusion | None = None
+    # Places to walk on past the stop for learning (app/core/walking_on.py; at most MAX_BEYOND): a session on a
+    # server-held task whose built-in policy stops asks its robot to (the step's `walk_on`, v1.x, additive).
+    look_past_stop: int = Field(default=0, ge=0, le=8)
 
 
 class Feedback(BaseModel):

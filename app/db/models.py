@@ -136,6 +136,8 @@ class SessionRow(Base):
     # Bytes the session stores (its metadata, each step's observation and response), against SEVLN_QUOTA_BYTES.
     stored_bytes: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
     created_by: Mapped[str | None] = mapped_column(String(100))
+    # The walk past the stop the robot was asked for (app/core/walking_on.PastStopWalk; config.look_past_stop).
+    past_stop_walk: Mapped[dict[str, Any] | None] = mapped_column(JSON, deferred=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
     stopped_at: Mapped[datetime | None]

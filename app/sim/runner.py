@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 from app.core.agent import NavigationAgent
-from app.core.builtin_policy import BuiltinPolicy
 from app.core.episode import AgentConfig, EpisodeState, ReflectionInput
 from app.core.judging import MAX_BEYOND
 from app.core.metrics import EpisodeMetrics, OutcomeEvaluator, summarize
 from app.core.retrieval import MAX_SHOTS
-from app.core.stopping import BEYOND_POLICY_KEY, STATE_POLICY_KEY
+from app.core.stopping import BEYOND_POLICY_KEY
+from app.core.walking_on import begin_walk, walk_on, walking_agent
 from app.sim.world import Episode, NavigationWorld
 
 
@@ -148,39 +148,23 @@ class EpisodeRunner:
         here: str,
         heading: float,
     ) -> dict[str, dict[str, Any]]:
-        """Walk on from the place the episode stopped at (from the state before that step, with a policy that
-        does not stop), recording at each place beyond it the policy's stop state and where it went next."""
-        state: EpisodeState = before
-        beyond: dict[str, dict[str, Any]] = {}
-        last = min(index + self.look_past_stop, self.config.max_steps - 1)
-        for step in range(index, last + 1):
-            obs = self.world.observe(episode.scan, here, heading)
-            result = await walker.step(state, obs, step)
-            state, action = result.state, result.decision.action
-            if action.type != "move" or action.viewpoint_id is None:
-                break
-            if step > index:
-                recorded = state.policy_state.get(STATE_POLICY_KEY, {}).get(str(step))
-                beyond[str(step)] = {"state": recorded, "at": here, "next": action.viewpoint_id}
-            heading = self.world.heading_after_move(episode.scan, here, action.viewpoint_id)
-            here = action.viewpoint_id
-        return beyond
+        """Walk on from the place the episode stopped at (app/core/walking_on.py: from the state before that
+        step, with a policy that does not stop), recording at each place beyond it the policy's stop state and
+        where it went next."""
+        obs = self.world.observe(episode.scan, here, heading)
+        walk = await begin_walk(
+            walker.step, before, obs, index, places=self.look_past_stop, max_steps=self.config.max_steps
+        )
+        while walk is not None and walk.viewpoint_id is not None:
+            heading = self.world.heading_after_move(episode.scan, here, walk.viewpoint_id)
+            here = walk.viewpoint_id
+            walk = await walk_on(walker.step, walk, self.world.observe(episode.scan, here, heading))
+        return walk.beyond if walk is not None else {}
 
     def _walking_agent(self) -> NavigationAgent | None:
-        """The runner's agent with a built-in policy that walks on (BuiltinParams.walk_on); None where the
-        agent's built-in policy is some other kind (nothing to walk on with)."""
+        """The runner's agent with a built-in policy that walks on; None where there is none to walk on with."""
         if self._walker is None:
-            policy = self.agent.policies.get("builtin")
-            if not isinstance(policy, BuiltinPolicy):
-                return None
-            walking = BuiltinPolicy(policy.embedder, replace(policy.params, walk_on=True))
-            self._walker = NavigationAgent(
-                retriever=self.agent.retriever,
-                policies={**self.agent.policies, "builtin": walking},
-                landmarks=self.agent.landmarks,
-                corrector=self.agent.corrector,
-                describer=self.agent.describer,
-            )
+            self._walker = walking_agent(self.agent)
         return self._walker
 
     async def run(

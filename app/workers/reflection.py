@@ -29,6 +29,7 @@ from app.core.episode import EpisodeState, Feedback, ReflectionInput
 from app.core.experience import Experience
 from app.core.fleet import DEFAULT_FLEET
 from app.core.ports import StoreUnavailable
+from app.core.walking_on import with_beyond
 from app.db.engine import Database
 from app.db.models import EventRow, JobRow, SessionRow, utcnow
 from app.observability import ServiceMetrics
@@ -313,8 +314,11 @@ class ReflectionJobRunner:
                 )
             if graph is None:
                 graph = await self.graphs.get(db, session.fleet_id, session.environment_id)
+        state = EpisodeState.model_validate(session.state)
+        if session.task_id is not None:  # the places its robot walked past the stop, judged against the task
+            state = with_beyond(state, await sessions_repo.walked_beyond(db, session))
         return reflection_input(
-            state=EpisodeState.model_validate(session.state),
+            state=state,
             session_id=session.id,
             environment_id=session.environment_id,
             graph=graph,

@@ -116,6 +116,7 @@ def example(operation_id: str) -> tuple[Any, str | None]:
         "put_task": {"instruction": house.INSTRUCTION, "environment_id": "scan-alpha", "goal": "kitchen"},
         "create_session": {"instruction": house.INSTRUCTION},
         "post_step": {"step_index": 0, "observation": house.observation("hall0")},
+        "post_walk_on": {"place": 1, "observation": house.observation("hall1")},
         "finish_session": {"reference_path": house.REFERENCE},
         "create_experience": {
             "id": f"exp-new-{n}",

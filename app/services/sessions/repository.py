@@ -60,6 +60,18 @@ def _advance(*, stop: bool) -> Any:
 _ADVANCE = {stop: _advance(stop=stop) for stop in (False, True)}
 
 
+async def set_past_stop_walk(db: AsyncSession, session_id: str, walk: dict[str, Any]) -> None:
+    """Keep the session's walk past its stop (app/core/walking_on.PastStopWalk as JSON)."""
+    await db.execute(update(SessionRow).where(SessionRow.id == session_id).values(past_stop_walk=walk))
+
+
+async def walked_beyond(db: AsyncSession, row: SessionRow) -> dict[str, Any] | None:
+    """The places the session's robot walked to past its stop, as reflection judges them (None: no walk)."""
+    await db.refresh(row, ["past_stop_walk"])
+    walk = row.past_stop_walk
+    return walk.get("beyond") if walk else None
+
+
 async def add_stored_bytes(db: AsyncSession, session_id: str, size: int) -> None:
     """Count `size` more bytes against the session (and so its fleet's SEVLN_QUOTA_BYTES)."""
     await db.execute(

@@ -143,6 +143,14 @@ class ServerTiming(BaseModel):
     cached_tokens_estimated: bool = False
 
 
+class WalkOnRequest(BaseModel):
+    """The service asks the robot to walk on past its stop, for learning (v1.x, additive; docs/contract.md)."""
+
+    place: int = Field(description="The number, past the stop, of the place asked for (1 for the first).")
+    viewpoint_id: str = Field(description="Where to go: a candidate of the observation just sent.")
+    places_left: int = Field(description="Places still asked for, this one included.")
+
+
 class StepOut(BaseModel):
     step_index: int
     thinking: str
@@ -151,6 +159,23 @@ class StepOut(BaseModel):
     done: bool
     server_timing: ServerTiming
     fallback: bool = False
+    # Set only on the stopping step of a session with config.look_past_stop (a robot may decline it).
+    walk_on: WalkOnRequest | None = None
+
+
+class WalkOnIn(BaseModel):
+    """POST /v1/sessions/{id}/walk-on: the observation at the place a walk past the stop asked for."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    place: int = Field(ge=1, le=8, description="The `place` of the walk_on request this answers.")
+    observation: Observation
+
+
+class WalkOnOut(BaseModel):
+    place: int
+    walk_on: WalkOnRequest | None = Field(description="The next place asked for; null once the walk is over.")
+    server_timing: ServerTiming
 
 
 class FinishIn(BaseModel):

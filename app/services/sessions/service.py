@@ -23,6 +23,7 @@ from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
 from app.core.retrieval import FleetRetrievers
 from app.core.topological_map import VerbalTopologicalMap
+from app.core.walking_on import PastStopWalk, begin_walk, walk_on, walking_agent, with_beyond
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, StepRow, TaskRow, utcnow
 from app.observability import ServiceMetrics
@@ -56,6 +57,9 @@ from app.services.sessions.schemas import (
     StepIn,
     StepOut,
     TokenUsageOut,
+    WalkOnIn,
+    WalkOnOut,
+    WalkOnRequest,
     json_bytes,
     wire_action,
 )
@@ -134,6 +138,9 @@ class SessionService:
         self._lessons = SessionLessons(STATE_CACHE_SIZE)
         # Each session's fleet and who started it (Principal.actor), so a step checks both without reading SQL.
         self._owners: OrderedDict[str, tuple[str, str | None]] = OrderedDict()
+        self._walker = walking_agent(
+            agent
+        )  # walks on past a stop where a session asks (config.look_past_stop)
         agent.usage_listeners.append(metrics.count_llm_usage)  # sevln_llm_tokens_total at /metrics
 
     def _lock(self, session_id: str) -> asyncio.Lock:
@@ -196,6 +203,13 @@ class SessionService:
                 "(set SEVLN_LLM_BASE_URL and SEVLN_LLM_MODEL)."
             )
         task = await self._task_for(body, principal) if body.task_id else None
+        if body.config.look_past_stop and (
+            task is None or body.config.policy != "builtin" or not body.config.reflection
+        ):
+            raise Invalid(
+                "config.look_past_stop needs a session on a task (task_id) with the builtin policy and "
+                "reflection on: the places past the stop are judged against the task's reference path."
+            )
         if self.quotas is not None:
             await self.quotas.require(principal.fleet, "sessions", "bytes")
         instruction = task.instruction if task is not None else str(body.instruction)
@@ -348,7 +362,26 @@ class SessionService:
                 raise SessionNotActive(
                     f"Session {session_id} has stopped; it accepts no more steps."
                 ) from exc
-            return await self._store_step(session_id, principal.fleet, body, result, started)
+            walk = await self._begin_walk(state, body, result, principal.fleet, session_id)
+            return await self._store_step(session_id, principal.fleet, body, result, started, walk)
+
+    async def _begin_walk(
+        self, state: EpisodeState, body: StepIn, result: StepResult, fleet: str, session_id: str
+    ) -> PastStopWalk | None:
+        """Where the session asks for it and its policy just stopped, the first place of a walk past the stop."""
+        places = state.config.look_past_stop
+        if not places or self._walker is None or result.decision.action.type != "stop":
+            return None
+        retriever = await self.retrievers.get(fleet)
+        lessons = self._lessons.get(session_id)
+        walker = self._walker
+
+        async def step(s: EpisodeState, obs: Observation, index: int) -> StepResult:
+            return await walker.step(s, obs, index, retriever=retriever, lessons=lessons)
+
+        return await begin_walk(
+            step, state, body.observation, body.step_index, places=places, max_steps=state.config.max_steps
+        )
 
     async def _state_for_step(self, session_id: str, body: StepIn) -> EpisodeState | StepOut:
         """The state to decide `body` from, read from SQL; or the stored answer when the step is a replay."""
@@ -368,14 +401,21 @@ class SessionService:
             return EpisodeState.model_validate(row.state)
 
     async def _store_step(
-        self, session_id: str, fleet: str, body: StepIn, result: StepResult, started: float
+        self,
+        session_id: str,
+        fleet: str,
+        body: StepIn,
+        result: StepResult,
+        started: float,
+        walk: PastStopWalk | None = None,
     ) -> StepOut:
         """Write the decided step (one transaction), publish its events, and answer it; a step stored first
         by another request is answered from SQL instead."""
         response = step_response(body.step_index, result)
+        response.walk_on = walk_request(walk)
         outbox = Outbox()
         try:
-            await self._write_step(session_id, fleet, body, result, response, outbox, started)
+            await self._write_step(session_id, fleet, body, result, response, outbox, started, walk)
         except (_Raced, IntegrityError):
             # Another process stored this step first: return what it stored (same index) or refuse.
             self._states.drop(session_id)
@@ -396,6 +436,7 @@ class SessionService:
         response: StepOut,
         outbox: Outbox,
         started: float,
+        walk: PastStopWalk | None = None,
     ) -> None:
         """One transaction: advance the session (checking step_count and status as the state was read), append
         the step's events and the step row; raises _Raced when another request advanced it first."""
@@ -428,7 +469,12 @@ class SessionService:
                 )
             response.server_timing.total_ms = round((time.perf_counter() - started) * 1000.0, 3)
             stored_response = response.model_dump(mode="json")
-            await repo.add_stored_bytes(db, session_id, json_bytes(observation) + json_bytes(stored_response))
+            stored = json_bytes(observation) + json_bytes(stored_response)
+            if walk is not None:
+                walk_json = walk.model_dump(mode="json")
+                await repo.set_past_stop_walk(db, session_id, walk_json)
+                stored += json_bytes(walk_json)
+            await repo.add_stored_bytes(db, session_id, stored)
             db.add(
                 StepRow(
                     session_id=session_id,
@@ -449,6 +495,76 @@ class SessionService:
         if stored is None:
             raise StepOutOfOrder(f"step_index {step_index} was overtaken by another request.") from None
         return StepOut.model_validate(stored.response)
+
+    # -- the walk past the stop ---------------------------------------------------------------------------
+    async def walk_on(self, session_id: str, body: WalkOnIn, principal: Principal = OPEN) -> WalkOnOut:
+        """One place of the walk past the stop the session asked for: the walking policy's stop state there is
+        kept for reflection, and the next place is asked for (re-sending a place answers it again)."""
+        started = time.perf_counter()
+        await self.check_owner(session_id, principal)
+        async with self._lock(session_id):
+            walk, answered = await self._walk_for(session_id, body)
+            if answered is not None:
+                return answered
+            if body.observation.viewpoint_id != walk.viewpoint_id:
+                raise Invalid(
+                    f"Place {body.place} of the walk is {walk.viewpoint_id}; the observation was taken at "
+                    f"{body.observation.viewpoint_id}."
+                )
+            self._check_observation(body.observation)
+            retriever = await self.retrievers.get(principal.fleet)
+            lessons = self._lessons.get(session_id)
+            assert self._walker is not None  # a walk was begun, so there is a walker
+            walker = self._walker
+
+            async def step(s: EpisodeState, obs: Observation, index: int) -> StepResult:
+                return await walker.step(s, obs, index, retriever=retriever, lessons=lessons)
+
+            t0 = time.perf_counter()
+            try:
+                walked = await walk_on(step, walk, body.observation)
+            except InvalidDecision as exc:
+                raise Invalid(sentence(str(exc))) from exc
+            policy_ms = (time.perf_counter() - t0) * 1000.0
+            answer = WalkOnOut(
+                place=body.place,
+                walk_on=walk_request(walked),
+                server_timing=ServerTiming(total_ms=0.0, llm_ms=0.0, retrieval_ms=0.0, policy_ms=policy_ms),
+            )
+            answer.server_timing.total_ms = round((time.perf_counter() - started) * 1000.0, 3)
+            answers = {**walk.answers, str(body.place): answer.model_dump(mode="json")}
+            walk_json = walked.model_copy(update={"answers": answers}).model_dump(mode="json")
+            async with self.db.begin() as db:
+                row = await self._load(db, session_id, for_update=True, with_state=False)
+                await db.refresh(row, ["past_stop_walk"])
+                kept = row.past_stop_walk or {}
+                if row.status != "stopped" or kept.get("next_index") != walk.next_index:
+                    raise StepOutOfOrder(f"Place {body.place} of the walk was answered by another request.")
+                await repo.set_past_stop_walk(db, session_id, walk_json)
+                await repo.add_stored_bytes(db, session_id, json_bytes(walk_json) - json_bytes(kept))
+            return answer
+
+    async def _walk_for(self, session_id: str, body: WalkOnIn) -> tuple[PastStopWalk, WalkOnOut | None]:
+        """The session's walk in progress, and the stored answer when `body` re-sends an answered place."""
+        async with self.db() as db:
+            row = await self._load(db, session_id, with_state=False)
+            await db.refresh(row, ["past_stop_walk"])
+        if row.past_stop_walk is None:
+            raise SessionNotActive(
+                f"Session {session_id} has no walk past its stop: it is asked for only at the stop of a session "
+                "on a task with config.look_past_stop."
+            )
+        if row.status == "finished":
+            raise SessionNotActive(f"Session {session_id} is finished; its walk past the stop is over.")
+        walk = PastStopWalk.model_validate(row.past_stop_walk)
+        stored = walk.answers.get(str(body.place))
+        if stored is not None:
+            return walk, WalkOnOut.model_validate(stored)
+        if walk.viewpoint_id is None:
+            raise SessionNotActive(f"The walk past the stop of session {session_id} is over; finish it.")
+        if body.place != walk.place:
+            raise StepOutOfOrder(f"place {body.place} is out of order: the walk asks for place {walk.place}.")
+        return walk, None
 
     # -- finish -------------------------------------------------------------------------------------------
     async def finish(self, session_id: str, body: FinishIn, principal: Principal = OPEN) -> FinishOut:
@@ -515,6 +631,8 @@ class SessionService:
             else:
                 await db.refresh(row, ["state"])
                 state = EpisodeState.model_validate(row.state)
+            if row.task_id is not None:  # the places walked past the stop are judged against the task
+                state = with_beyond(state, await repo.walked_beyond(db, row))
             scored = _Scored(step_count=row.step_count, state=state, task_id=row.task_id)
             if row.task_id is not None:
                 task = await tasks_repo.get(db, row.fleet_id, row.task_id)
@@ -698,6 +816,13 @@ def _evaluate(
             raise ValueError(f"the episode started at {start}, which is not in the task's environment")
         path = graph.shortest_path(start, str(goal))
     return path, agent.evaluate(state, graph, path)
+
+
+def walk_request(walk: PastStopWalk | None) -> WalkOnRequest | None:
+    """The contract's request for the next place of a walk past the stop (None: there is none, or it is over)."""
+    if walk is None or walk.viewpoint_id is None:
+        return None
+    return WalkOnRequest(place=walk.place, viewpoint_id=walk.viewpoint_id, places_left=walk.places_left)
 
 
 def step_response(step_index: int, result: StepResult) -> StepOut:
