@@ -14,7 +14,9 @@ from app.core.navgraph import NavigationGraph
 from app.core.stopping import BEYOND_POLICY_KEY, NEXT_POLICY_KEY, STATE_POLICY_KEY
 
 SUCCESS_DISTANCE = 3.0
-MAX_BEYOND = 8  # places past the stop a simulator may have walked on to and recorded, per episode
+MAX_BEYOND = (
+    8  # places past the stop walked on to and recorded, per episode (AgentConfig.look_past_stop's cap)
+)
 
 
 class _Route:
@@ -86,8 +88,9 @@ def judge_steps(state: EpisodeState, graph: NavigationGraph, reference_path: Seq
 
 
 def _beyond_lessons(state: EpisodeState, route: _Route, final: str) -> list[Lesson]:
-    """Stop-state judgments of the places a simulator walked on to past the stop (BEYOND_POLICY_KEY): what
-    stopping there, or walking on from there, would have brought. Malformed entries are skipped."""
+    """Stop-state judgments of the places walked on to past the stop (BEYOND_POLICY_KEY; app/core/walking_on.py,
+    by the simulator or a robot asked to): what stopping there, or walking on from there, would have brought.
+    Malformed entries are skipped."""
     raw = state.policy_state.get(BEYOND_POLICY_KEY)
     if not isinstance(raw, dict):
         return []

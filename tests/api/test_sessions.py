@@ -44,6 +44,7 @@ async def test_whole_episode_on_synthetic_world(client: httpx.AsyncClient) -> No
         "reflection": True,
         "max_steps": 15,
         "exclude": None,
+        "look_past_stop": 0,
     }
     assert [s["step_index"] for s in steps] == list(range(len(steps)))
     assert steps[-1]["done"] and all(not s["done"] for s in steps[:-1])

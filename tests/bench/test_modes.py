@@ -214,3 +214,28 @@ def test_an_offset_shards_one_seeded_sample(world: SyntheticWorld) -> None:
     whole = ids(limit=8)
     assert ids(limit=4) + ids(offset=4, limit=4) == whole  # two shards, run apart, make up the one sample
     assert ids(offset=len(ids())) == []
+
+
+def test_a_fill_that_walks_past_the_stop_writes_the_same_lessons_over_http(
+    world: SyntheticWorld, embedder: Any, tmp_path: Path
+) -> None:
+    """--look-past-stop over HTTP (the service asks the robot to walk on, walk_on) and in-process (the simulator
+    walks on) judge the same places: the same lessons, the extra stop-state judgments included."""
+    cfg = BenchConfig(limit=LIMIT, look_past_stop=2)
+    http = run_http(cfg, world, embedder, tmp_path)
+    local = run_in_process(cfg.model_copy(update={"mode": "in-process"}), world, embedder)
+    plain = run_in_process(
+        cfg.model_copy(update={"mode": "in-process", "look_past_stop": 0}), world, embedder
+    )
+    assert http.error is None and local.error is None
+    assert [r.trajectory for r in http.records] == [r.trajectory for r in local.records]
+
+    def lessons(result: BenchResult) -> list[list[dict[str, Any]]]:
+        return [[lesson.model_dump() for lesson in exp.lessons] for exp in result.experiences]
+
+    def judged_states(result: BenchResult) -> int:
+        return sum(1 for exp in result.experiences for lesson in exp.lessons if lesson.kind == "stop_state")
+
+    assert len(http.experiences) == len(local.experiences) == LIMIT
+    assert lessons(http) == lessons(local)
+    assert judged_states(local) > judged_states(plain)  # the walk judged places the stop alone does not

@@ -154,9 +154,12 @@ def test_cli_rejects_bad_switches(tmp_path: Path) -> None:
     assert result.exit_code != 0 and "unknown dataset" in result.output
     result = CliRunner().invoke(bench_app, ["--policy", "llm", "--in-process", "--out", str(tmp_path)])
     assert result.exit_code != 0 and "OpenAI-compatible endpoint" in result.output
-    for switches in (["--look-past-stop", "2"], ["--look-past-stop", "2", "--in-process", "--no-reflection"]):
+    for switches in (
+        ["--look-past-stop", "2", "--no-evaluator"],
+        ["--look-past-stop", "2", "--in-process", "--no-reflection"],
+    ):
         result = CliRunner().invoke(bench_app, [*switches, "--out", str(tmp_path)])
-        assert result.exit_code != 0 and "needs --in-process and reflection" in result.output
+        assert result.exit_code != 0 and "--look-past-stop walks on past each stop" in result.output
 
 
 def test_distribution_is_numpys_linear_percentile_and_rolling() -> None:

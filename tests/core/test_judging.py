@@ -250,3 +250,10 @@ def test_feedback_judges_the_last_stop_state_weakly() -> None:
         ls.kind
         for ls in lessons_from_feedback(make.episode_state(INSTRUCTION, steps=steps), Feedback(success=True))
     ] == ["stop"]
+
+
+def test_a_session_may_ask_for_no_more_places_past_the_stop_than_are_judged() -> None:
+    from app.core.episode import AgentConfig
+    from app.core.judging import MAX_BEYOND
+
+    assert AgentConfig.model_fields["look_past_stop"].metadata[-1].le == MAX_BEYOND
