@@ -3,13 +3,14 @@ few places for learning (`walk_on`); the places it walks to are judged at the fi
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 import httpx
 import pytest
 
 from tests import house
-from tests.service import AppFactory, error_of, running, wait_job
+from tests.service import AppFactory, error_of, resources_of, running, wait_job
 
 ROBOT = "robot-key-of-fleet-alpha-0123456789"
 OTHER_ROBOT = "other-robot-of-fleet-alpha-0123456"
@@ -172,3 +173,19 @@ async def test_a_walk_is_asked_only_of_a_task_session_that_requested_it(keyed: h
     assert stop["walk_on"] is None
     refused = await _walk_on(keyed, plain, 1, house.neighbours(here)[0])
     assert refused.status_code == 409 and "no walk past its stop" in refused.json()["detail"]
+
+
+async def test_two_processes_answering_one_place_give_the_same_answer(
+    keyed: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without the per-process session lock (as two API processes are), the same place sent twice at once is
+    walked once: the later writer sees the walk moved on and answers with what the first stored."""
+    sid = await _session(keyed, look_past_stop=2)
+    _, _, stop = await _drive(keyed, sid)
+    at = stop["walk_on"]["viewpoint_id"]
+    service = resources_of(keyed).sessions
+    monkeypatch.setattr(service, "_lock", lambda session_id: asyncio.Lock())
+    first, second = await asyncio.gather(_walk_on(keyed, sid, 1, at), _walk_on(keyed, sid, 1, at))
+    assert first.status_code == second.status_code == 200, (first.text, second.text)
+    assert first.json() == second.json()
+    assert (await _walk_on(keyed, sid, 1, at)).json() == first.json()

@@ -538,10 +538,19 @@ class SessionService:
                 row = await self._load(db, session_id, for_update=True, with_state=False)
                 await db.refresh(row, ["past_stop_walk"])
                 kept = row.past_stop_walk or {}
-                if row.status != "stopped" or kept.get("next_index") != walk.next_index:
-                    raise StepOutOfOrder(f"Place {body.place} of the walk was answered by another request.")
-                await repo.set_past_stop_walk(db, session_id, walk_json)
-                await repo.add_stored_bytes(db, session_id, json_bytes(walk_json) - json_bytes(kept))
+                raced = row.status != "stopped" or kept.get("next_index") != walk.next_index
+                if not raced:
+                    await repo.set_past_stop_walk(db, session_id, walk_json)
+                    await repo.add_stored_bytes(db, session_id, json_bytes(walk_json) - json_bytes(kept))
+            if raced:  # another process answered this place first, or finished the session
+                if row.status != "stopped":
+                    raise SessionNotActive(
+                        f"Session {session_id} is {row.status}; its walk past the stop is over."
+                    )
+                stored = (kept.get("answers") or {}).get(str(body.place))
+                if stored is None:
+                    raise StepOutOfOrder(f"Place {body.place} of the walk was overtaken by another request.")
+                return WalkOnOut.model_validate(stored)
             return answer
 
     async def _walk_for(self, session_id: str, body: WalkOnIn) -> tuple[PastStopWalk, WalkOnOut | None]:
