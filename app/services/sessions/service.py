@@ -23,7 +23,7 @@ from app.core.navgraph import NavigationGraph
 from app.core.observation import Observation
 from app.core.retrieval import FleetRetrievers
 from app.core.topological_map import VerbalTopologicalMap
-from app.core.walking_on import PastStopWalk, begin_walk, walk_on, walking_agent, with_beyond
+from app.core.walking_on import PastStopWalk, StepFn, begin_walk, walk_on, walking_agent, with_beyond
 from app.db.engine import Database
 from app.db.models import JobRow, SessionRow, StepRow, TaskRow, utcnow
 from app.observability import ServiceMetrics
@@ -138,9 +138,8 @@ class SessionService:
         self._lessons = SessionLessons(STATE_CACHE_SIZE)
         # Each session's fleet and who started it (Principal.actor), so a step checks both without reading SQL.
         self._owners: OrderedDict[str, tuple[str, str | None]] = OrderedDict()
-        self._walker = walking_agent(
-            agent
-        )  # walks on past a stop where a session asks (config.look_past_stop)
+        # Walks on past a stop where a session asks (config.look_past_stop); None without a built-in policy.
+        self._walker = walking_agent(agent)
         agent.usage_listeners.append(metrics.count_llm_usage)  # sevln_llm_tokens_total at /metrics
 
     def _lock(self, session_id: str) -> asyncio.Lock:
@@ -372,16 +371,23 @@ class SessionService:
         places = state.config.look_past_stop
         if not places or self._walker is None or result.decision.action.type != "stop":
             return None
-        retriever = await self.retrievers.get(fleet)
-        lessons = self._lessons.get(session_id)
-        walker = self._walker
-
-        async def step(s: EpisodeState, obs: Observation, index: int) -> StepResult:
-            return await walker.step(s, obs, index, retriever=retriever, lessons=lessons)
-
+        step = await self._walking_step(fleet, session_id)
         return await begin_walk(
             step, state, body.observation, body.step_index, places=places, max_steps=state.config.max_steps
         )
+
+    async def _walking_step(self, fleet: str, session_id: str) -> StepFn:
+        """A step of the walking policy with the fleet's store and the session's lessons."""
+        retriever = await self.retrievers.get(fleet)
+        lessons = self._lessons.get(session_id)
+        walker = self._walker
+        if walker is None:
+            raise PolicyUnavailable("This server has no built-in policy to walk on past the stop with.")
+
+        async def step(state: EpisodeState, observation: Observation, index: int) -> StepResult:
+            return await walker.step(state, observation, index, retriever=retriever, lessons=lessons)
+
+        return step
 
     async def _state_for_step(self, session_id: str, body: StepIn) -> EpisodeState | StepOut:
         """The state to decide `body` from, read from SQL; or the stored answer when the step is a replay."""
@@ -512,14 +518,7 @@ class SessionService:
                     f"{body.observation.viewpoint_id}."
                 )
             self._check_observation(body.observation)
-            retriever = await self.retrievers.get(principal.fleet)
-            lessons = self._lessons.get(session_id)
-            assert self._walker is not None  # a walk was begun, so there is a walker
-            walker = self._walker
-
-            async def step(s: EpisodeState, obs: Observation, index: int) -> StepResult:
-                return await walker.step(s, obs, index, retriever=retriever, lessons=lessons)
-
+            step = await self._walking_step(principal.fleet, session_id)
             t0 = time.perf_counter()
             try:
                 walked = await walk_on(step, walk, body.observation)
