@@ -34,9 +34,8 @@ SWEEP_EVERY_S = 5
 REDIS_RETRY_CAP_S = 10.0
 HEALTHY_RUN_S = 30.0
 FIRST_PAUSE_S = 1.0  # the pause before the first rebuild; it doubles up to REDIS_RETRY_CAP_S
-MAX_QUICK_FAILURES = (
-    5  # failures in a row that are not Redis outages, each within HEALTHY_RUN_S, before exiting
-)
+# Failures in a row that are not Redis outages, each within HEALTHY_RUN_S of its build, before the process exits.
+MAX_QUICK_FAILURES = 5
 # arq takes at most `max_jobs` jobs per poll and then sleeps `poll_delay` (default 0.5 s): with 2 jobs of
 # ~0.1 s each, a worker would sit idle 80% of the time under load (~4 reflections/s at most).
 POLL_DELAY_S = 0.05
@@ -197,12 +196,9 @@ async def supervise(settings: Settings, *, burst: bool = False, embedder: Embedd
                 if burst:
                     return
                 continue
-            healthy = loop.time() - started > HEALTHY_RUN_S
-            if healthy:
-                pause, failures = (
-                    FIRST_PAUSE_S,
-                    0,
-                )  # a new failure after a healthy spell starts from the short pause again
+            if loop.time() - started > HEALTHY_RUN_S:
+                # a new failure after a healthy spell starts from the short pause, and a fresh count, again
+                pause, failures = FIRST_PAUSE_S, 0
             if is_redis_outage(failure):
                 failures = 0
                 log.warning("Redis is unreachable (%s); the worker retries in %.0f s", failure, pause)
