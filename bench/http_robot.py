@@ -2,9 +2,10 @@
 
 Per episode: PUT /v1/environments/{scan} (once per scan and robot), PUT /v1/tasks/{id} where the episode is
 scored (once per episode and robot; an admin key), POST /v1/sessions naming the task, POST
-/v1/sessions/{id}/steps with the world's observation until `done`, moving as told, POST /v1/sessions/{id}/finish,
-and GET /v1/jobs/{id} (a long poll) until the reflection job is done. Requests that are safe to repeat (the
-environment PUT, steps with the same step_index, finish) are re-sent after a transport error or 502/503/504;
+/v1/sessions/{id}/steps with the world's observation until `done`, moving as told (and where the stopping step
+asks, `walk_on`, POST /v1/sessions/{id}/walk-on place by place), POST /v1/sessions/{id}/finish, and GET
+/v1/jobs/{id} (a long poll) until the reflection job is done. Requests that are safe to repeat (the environment
+PUT, steps with the same step_index, walk-on places, finish) are re-sent after a transport error or 502/503/504;
 session creation is not (a second POST would open a second session).
 
 The one HTTP episode runner of the benchmark: the harness's HttpBackend, the load driver and the overhead figure
