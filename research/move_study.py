@@ -20,7 +20,6 @@ nearest the goal, where one brings the agent closer), on the reference path and 
 from __future__ import annotations
 
 import math
-import random
 import sys
 import time
 from collections.abc import Callable
@@ -35,9 +34,7 @@ from app.core.perception import scene_description
 from app.core.policy import DecisionContext
 from app.core.topological_map import VerbalTopologicalMap
 from app.sim.runner import evaluate_episode
-from app.sim.worlds import open_world
-from research.stop_study import warm
-from research.teacher_forced import split_by_building
+from research.stop_study import select, warm
 
 FEATURES = [
     "score",  # the hand-set score
@@ -147,20 +144,6 @@ def walk(
         heading = world.heading_after_move(ep.scan, here, nxt)
         here = nxt
     return out
-
-
-def select(split: str, n: int, half: str = "all", scans: int = 0) -> tuple[Any, list[Any]]:
-    """As research.stop_study.select: SPLIT in order, or a seeded half of r2r:train by building."""
-    world = open_world(split)
-    eps = world.episodes(split)
-    if split == "r2r:train":
-        random.Random(0).shuffle(eps)
-        a, b = split_by_building(eps)
-        eps = {"a": a, "b": b, "all": eps}[half]
-    if scans:
-        order = list(dict.fromkeys(e.scan for e in eps))[:scans]
-        eps = [e for e in eps if e.scan in order]
-    return world, eps[:n]
 
 
 def cmd_walk(split: str, n: int, out: str, half: str = "all", scans: int = 0) -> None:
