@@ -66,7 +66,10 @@ async def set_past_stop_walk(db: AsyncSession, session_id: str, walk: dict[str, 
 
 
 async def walked_beyond(db: AsyncSession, row: SessionRow) -> dict[str, Any] | None:
-    """The places the session's robot walked to past its stop, as reflection judges them (None: no walk)."""
+    """The places the session's robot walked to past its stop, as reflection judges them (None: no walk). The
+    walk (a deferred column) is read only for a session whose config asked for one."""
+    if not (row.config or {}).get("look_past_stop"):
+        return None
     await db.refresh(row, ["past_stop_walk"])
     walk = row.past_stop_walk
     return walk.get("beyond") if walk else None
