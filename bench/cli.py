@@ -11,9 +11,10 @@ import json
 import os
 import shlex
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -36,6 +37,20 @@ def default_out(dataset: str, mode: str) -> Path:
 
 def fake_endpoint(base_url: str) -> LLMEndpoint:
     return LLMEndpoint(base_url=base_url, model="fake", timeout_s=60.0)
+
+
+def write_result(
+    ctx: typer.Context, stem: Path, result: dict[str, Any], markdown: Callable[[dict[str, Any], str], str]
+) -> None:
+    """A checking benchmark's result as STEM.json and STEM.md (with the command that ran it), the Markdown
+    printed; exits 1 when the result is not `ok`."""
+    result["command"] = command_line(ctx)
+    stem.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    text = markdown(result, result["command"])
+    stem.with_suffix(".md").write_text(text)
+    typer.echo(text)
+    if not result["ok"]:
+        raise typer.Exit(code=1)
 
 
 def command_line(ctx: typer.Context) -> str:
@@ -645,13 +660,7 @@ def import_load_cmd(
     )
     out.mkdir(parents=True, exist_ok=True)
     result = asyncio.run(run_import_load(opts, out=out, log=lambda line: typer.echo(line, err=True)))
-    result["command"] = command_line(ctx)
-    (out / "import-load.json").write_text(json.dumps(result, indent=1) + "\n")
-    text = import_load_markdown(result, result["command"])
-    (out / "import-load.md").write_text(text)
-    typer.echo(text)
-    if not result["ok"]:
-        raise typer.Exit(code=1)
+    write_result(ctx, out / "import-load", result, import_load_markdown)
 
 
 @bench_app.command("abuse")
@@ -692,10 +701,4 @@ def abuse_cmd(
     )
     out.mkdir(parents=True, exist_ok=True)
     result = asyncio.run(run_abuse(opts, out=out, log=lambda line: typer.echo(line, err=True)))
-    result["command"] = command_line(ctx)
-    (out / "abuse.json").write_text(json.dumps(result, indent=1) + "\n")
-    text = abuse_markdown(result, result["command"])
-    (out / "abuse.md").write_text(text)
-    typer.echo(text)
-    if not result["ok"]:
-        raise typer.Exit(code=1)
+    write_result(ctx, out / "abuse", result, abuse_markdown)
